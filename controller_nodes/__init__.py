@@ -1,0 +1,1 @@
+"""Control laws behind the :class:`~controller_nodes.base.Controller` protocol, and their ROS nodes."""

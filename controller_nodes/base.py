@@ -1,0 +1,44 @@
+"""The one interface every control law implements (state in, command out).
+
+A :class:`Controller` sees the *error* state (thesis ch. 3.1: "the state fed to the
+controller is itself the error"), in SPEC section 1 order, and returns the command in
+SI units: rotor thrusts ``[f_l, f_r]`` in N, plus the tail joint torque in N m for the
+tailed vehicle. The simulator node, the in-process runner and the evaluator depend
+only on this protocol (cf. stable-baselines3's ``PolicyPredictor``).
+
+A goal point other than the origin is a shift of coordinates: :func:`error_state`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from sim_node.params import VehicleParams
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """State in, command out."""
+
+    vehicle: VehicleParams
+
+    def reset(self) -> None:
+        """Forget any internal state (start of a run)."""
+
+    def compute(self, error: np.ndarray) -> np.ndarray:
+        """Command for the error state ``error``: [f_l, f_r] N (+ tau_tail N m)."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """What the run file's metadata records about this controller (type, gains or policy hash)."""
+        ...
+
+
+def error_state(state: np.ndarray, goal: tuple[float, float] | np.ndarray = (0.0, 0.0)) -> np.ndarray:
+    """The error state for a goal position (p_x, p_y): the goal is level and at rest."""
+    err = np.array(state, dtype=float, copy=True)
+    err[0] -= goal[0]
+    err[1] -= goal[1]
+    return err

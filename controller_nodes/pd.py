@@ -1,0 +1,170 @@
+"""Cascaded PD controller (thesis 3.13-3.20, SPEC section 3) and its tail extension (5.4-5.6).
+
+Outer loop: horizontal and vertical PD give the desired force (3.15/3.16, with the
+vehicle's *total* mass in the feed-forward); the total thrust keeps its vertical
+projection (3.17); the desired body angle is the direction of the desired force,
+clipped (3.18/3.19). Inner loop: an angular PD gives the torque (3.20); the mixer
+(3.14) turns thrust and torque into rotor thrusts.
+
+**Erratum 3.18.** The thesis prints ``theta_des = atan2(f_x,des, f_y,des)``. Since
+``f_x = -f sin(theta)`` (3.6), that tilts the wrong way (from (2, 0) the vehicle flies
+off). The consistent law is ``theta_des = atan2(-f_x,des, f_y,des)``; the printed one
+is kept behind ``PDGains.printed_eq_3_18`` so a test can show it diverging.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from sim_node.params import VehicleParams
+
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+
+
+@dataclass(frozen=True)
+class PDGains:
+    """Gains of the cascaded PD (Table 6.1 names). Tail gains are used only with tail.
+
+    ``theta_max`` (rad) is the clip of 3.18/3.19, symmetric. The thesis does not give
+    it; our default keeps the total thrust needed to hold altitude, M g / cos(theta),
+    within the 1.5 thrust-to-weight ratio with a margin (acos(1/1.5) = 0.84 rad).
+    """
+
+    k_px: float = 3.23
+    k_dx: float = 2.57
+    k_py: float = 4.45
+    k_dy: float = 2.89
+    k_ptheta: float = 11.79
+    k_dtheta: float = 2.40
+    k_ptheta_tail: float = 0.0
+    k_dtheta_tail: float = 0.0
+    k_pphi: float = 0.0
+    k_dphi: float = 0.0
+    theta_max: float = 0.6
+    printed_eq_3_18: bool = False
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "printed_eq_3_18":
+                if not isinstance(value, bool):
+                    raise ValueError(f"printed_eq_3_18 must be a bool, got {value!r}")
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"gain {f.name} must be a finite number, got {value!r}")
+        if not 0.0 < self.theta_max < math.pi / 2:
+            raise ValueError(f"theta_max must be in (0, pi/2) rad, got {self.theta_max!r}")
+
+    # --- Table 6.1 --------------------------------------------------------------------
+    @classmethod
+    def thesis(cls, tail: bool) -> PDGains:
+        """The thesis's Table 6.1 gains (tuned on its Box2D model)."""
+        if not tail:
+            return cls()
+        return cls(
+            k_px=3.42, k_dx=2.78, k_py=5.18, k_dy=3.18, k_ptheta=4.40, k_dtheta=1.11,
+            k_ptheta_tail=3.43, k_dtheta_tail=0.93, k_pphi=-0.80, k_dphi=1.00,
+        )
+
+    @classmethod
+    def default(cls, tail: bool) -> PDGains:
+        """The gains shipped with this project (found by ``birotor tune-pd``)."""
+        return cls.from_yaml(default_gains_path(tail))
+
+    # --- YAML (ros__parameters layout) ------------------------------------------------
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> PDGains:
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown PD gain(s): {sorted(unknown)}; known: {sorted(known)}")
+        return replace(cls(), **values)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> PDGains:
+        """Read gains from ``<node>: {ros__parameters: {gains...}}`` or a flat mapping."""
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{path}: not valid YAML: {exc}") from exc
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read gains file: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of gains, got {type(data).__name__}")
+        if len(data) == 1:
+            (inner,) = data.values()
+            if isinstance(inner, dict) and "ros__parameters" in inner:
+                data = inner["ros__parameters"]
+        params = {k: v for k, v in data.items() if k in {f.name for f in fields(cls)}}
+        extra = set(data) - set(params) - {"use_sim_time", "controller", "tail", "provenance"}
+        if extra:
+            raise ValueError(f"{path}: unknown PD gain(s) {sorted(extra)}")
+        return cls.from_dict(params)
+
+    def to_yaml(self, path: str | Path, node_name: str = "pd_controller", provenance: str = "") -> None:
+        body: dict[str, Any] = {"ros__parameters": asdict(self)}
+        text = yaml.safe_dump({node_name: body}, sort_keys=False)
+        header = "".join(f"# {line}\n" for line in provenance.splitlines())
+        Path(path).write_text(header + text)
+
+    def as_vector(self, tail: bool) -> np.ndarray:
+        return np.array([getattr(self, n) for n in tunable_names(tail)])
+
+    @classmethod
+    def from_vector(cls, vector: np.ndarray, tail: bool, base: PDGains | None = None) -> PDGains:
+        values = {n: float(v) for n, v in zip(tunable_names(tail), vector, strict=True)}
+        return replace(base or cls(), **values)
+
+
+def tunable_names(tail: bool) -> tuple[str, ...]:
+    names = ("k_px", "k_dx", "k_py", "k_dy", "k_ptheta", "k_dtheta")
+    return names + ("k_ptheta_tail", "k_dtheta_tail", "k_pphi", "k_dphi") if tail else names
+
+
+def default_gains_path(tail: bool) -> Path:
+    return CONFIG_DIR / ("pd_gains_tail.yaml" if tail else "pd_gains_no_tail.yaml")
+
+
+class PDController:
+    """The cascaded PD of SPEC section 3 as a :class:`~controller_nodes.base.Controller`."""
+
+    def __init__(self, vehicle: VehicleParams, gains: PDGains | None = None) -> None:
+        self.vehicle = vehicle
+        self.gains = gains if gains is not None else PDGains.default(vehicle.tail)
+        self._lo = np.array([0.0, 0.0] + ([-vehicle.tail_torque_max] if vehicle.tail else []))
+        self._hi = np.array([vehicle.f_max] * 2 + ([vehicle.tail_torque_max] if vehicle.tail else []))
+
+    def reset(self) -> None:
+        """The PD is memoryless."""
+
+    def compute(self, error: np.ndarray) -> np.ndarray:
+        k = self.gains
+        v = self.vehicle
+        px, py, theta, vx, vy, omega = error[:6]
+        fx_des = -(k.k_px * px + k.k_dx * vx)  # 3.15
+        fy_des = v.total_mass * v.g - (k.k_py * py + k.k_dy * vy)  # 3.16, total mass
+        # 3.17; beyond ~84 deg the projection is meaningless: hold the divisor at 0.1.
+        f = fy_des / max(math.cos(theta), 0.1)
+        sign = 1.0 if k.printed_eq_3_18 else -1.0
+        theta_des = min(max(math.atan2(sign * fx_des, fy_des), -k.theta_max), k.theta_max)  # 3.18 (erratum)
+        tau = k.k_ptheta * (theta_des - theta) - k.k_dtheta * omega  # 3.20
+        half_span = v.half_span
+        out = [f / 2 - tau / (2 * half_span), f / 2 + tau / (2 * half_span)]  # 3.14: [f_l, f_r]
+        if v.tail:
+            phi, phi_dot = error[6], error[7]
+            tau_tail1 = -(k.k_ptheta_tail * (theta_des - theta) - k.k_dtheta_tail * omega)  # 5.4
+            tau_tail2 = k.k_pphi * (-theta_des - phi) - k.k_dphi * phi_dot  # 5.5
+            out.append(tau_tail1 + tau_tail2)  # 5.6
+        # Actuator limits are known to the controller: saturate rather than ask the
+        # simulator for the impossible (which it would clip and count).
+        return np.clip(np.array(out), self._lo, self._hi)
+
+    def describe(self) -> dict[str, Any]:
+        return {"type": "pd", "gains": asdict(self.gains)}

@@ -1,0 +1,1 @@
+"""Vehicle parameters, motor model, the pymunk world and the analytic reference model."""
