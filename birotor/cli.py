@@ -1,0 +1,66 @@
+"""``birotor``: one entry point, one module per subcommand under :mod:`birotor.commands`.
+
+Each command module defines ``HELP`` (one line), ``configure(parser)`` and
+``run(args) -> int``. Modules are imported only when their subcommand runs, so that
+``birotor eval`` does not pay for torch and ``birotor --help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from birotor import __version__
+
+# name -> (module, one-line help). Order is the order of ``birotor --help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "rollout": ("birotor.commands.rollout", "a run in one process, no ROS graph; writes a run file"),
+    "fly": ("birotor.commands.fly", "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"),
+    "eval": ("birotor.commands.evaluate", "metrics, tables and plots from run files alone"),
+    "recover": ("birotor.commands.recover", "recover a run file whose recorder was killed"),
+    "cases": ("birotor.commands.cases", "the thesis's experiments side by side with its numbers"),
+    "tune-pd": ("birotor.commands.tune_pd", "PSO then Nelder-Mead tuning of the PD gains"),
+    "train": ("birotor.commands.train", "PPO training (vanilla, curriculum, point-to-point)"),
+    "bench": ("birotor.commands.bench", "the benchmarks"),
+    "node": ("birotor.commands.node", "run one ROS node (sim, controller, mux, recorder) in this process"),
+}
+
+
+def _available() -> dict[str, tuple[str, str]]:
+    return {n: c for n, c in COMMANDS.items() if importlib.util.find_spec(c[0]) is not None}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = _available()
+    top = argparse.ArgumentParser(
+        prog="birotor",
+        description="Planar bi-rotor (optionally tailed): simulation, control, ROS 2 graph, evaluation.",
+    )
+    top.add_argument("--version", action="version", version=f"birotor {__version__}")
+    sub = top.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_text) in commands.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    if not argv or argv[0] not in commands:
+        top.parse_args(argv)  # prints help / version / an error naming the valid commands
+        top.print_help()
+        return 2
+    name = argv[0]
+    module = importlib.import_module(commands[name][0])
+    parser = argparse.ArgumentParser(prog=f"birotor {name}", description=commands[name][1])
+    module.configure(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as exc:
+        # User-facing errors (bad file, bad parameter) end with a message, not a traceback.
+        print(f"birotor {name}: error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
