@@ -12,6 +12,8 @@ is held over the physics sub-steps of that control step.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from sim_node.params import VehicleParams
@@ -28,7 +30,11 @@ def action_to_thrust(action: np.ndarray | float, f_max: float) -> np.ndarray:
 
 
 class MotorModel:
-    """Two rotor motors with the thesis's low-pass speed dynamics."""
+    """Two rotor motors with the thesis's low-pass speed dynamics.
+
+    The speeds are kept as two Python floats: with two rotors, numpy's per-call overhead
+    would be most of the cost of a control step. ``speed`` and ``thrust`` return arrays.
+    """
 
     def __init__(self, vehicle: VehicleParams, dt: float) -> None:
         self.f_max = vehicle.f_max
@@ -38,25 +44,55 @@ class MotorModel:
                 f"motor filter gain 4 dt / t_s = {self.gain:.3f} must be in (0, 1]: "
                 f"dt={dt} is too large for t_s={vehicle.motor_settling_time}"
             )
-        self.hover_speed = float(np.sqrt(vehicle.hover_thrust / self.f_max))
-        self.speed = np.full(2, self.hover_speed)
+        self._inv_f_max = 1.0 / self.f_max
+        self.hover_speed = math.sqrt(vehicle.hover_thrust / self.f_max)
+        self._w_l = self._w_r = self.hover_speed
 
     def reset(self, speed: np.ndarray | None = None) -> None:
         """Set normalized rotor speeds; default: the hover speed (the vehicle starts hovering)."""
         if speed is None:
-            self.speed[:] = self.hover_speed
-        else:
-            s = np.asarray(speed, dtype=float)
-            if s.shape != (2,) or not np.all(np.isfinite(s)) or np.any(s < 0) or np.any(s > 1):
-                raise ValueError(f"rotor speeds must be two finite values in [0, 1], got {speed!r}")
-            self.speed[:] = s
+            self._w_l = self._w_r = self.hover_speed
+            return
+        s = check_speeds(speed)
+        self._w_l, self._w_r = float(s[0]), float(s[1])
 
     def step(self, thrust_cmd: np.ndarray) -> np.ndarray:
         """Advance one control step with thrust commands in [0, f_max] N; return actual thrusts, N."""
-        speed_cmd = np.sqrt(thrust_cmd / self.f_max)  # 4.25/4.26 with a = 2F/f_max - 1
-        self.speed += self.gain * (speed_cmd - self.speed)  # 4.27
-        return self.thrust
+        try:
+            cmd = np.asarray(thrust_cmd, dtype=float)
+        except (TypeError, ValueError):
+            cmd = np.zeros(0)  # reported below
+        if cmd.shape != (2,) or not np.all(np.isfinite(cmd)) or np.any(cmd < 0) or np.any(cmd > self.f_max):
+            raise ValueError(
+                f"thrust commands must be two finite values in [0, {self.f_max:.4g}] N, got {thrust_cmd!r}"
+            )
+        return np.array(self.step_pair(float(cmd[0]), float(cmd[1])))
+
+    def step_pair(self, f_l: float, f_r: float) -> tuple[float, float]:
+        """:meth:`step` for two floats already known to be in [0, f_max]: the world's fast path."""
+        k, inv = self.gain, self._inv_f_max
+        # 4.25/4.26 (a = 2F/f_max - 1 gives w' = sqrt(F / f_max)), then the low pass 4.27.
+        self._w_l += k * (math.sqrt(f_l * inv) - self._w_l)
+        self._w_r += k * (math.sqrt(f_r * inv) - self._w_r)
+        return self.f_max * self._w_l * self._w_l, self.f_max * self._w_r * self._w_r  # 4.23/4.24
+
+    @property
+    def speed(self) -> np.ndarray:
+        """Normalized rotor speeds [w_l, w_r] in [0, 1] (a copy)."""
+        return np.array([self._w_l, self._w_r])
 
     @property
     def thrust(self) -> np.ndarray:
-        return self.f_max * self.speed**2  # 4.23/4.24
+        """Actual rotor thrusts [f_l, f_r], N (4.23/4.24)."""
+        return np.array([self.f_max * self._w_l * self._w_l, self.f_max * self._w_r * self._w_r])
+
+
+def check_speeds(speed: object) -> np.ndarray:
+    """Validate normalized rotor speeds (two finite values in [0, 1]); return them as an array."""
+    try:
+        s = np.asarray(speed, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"rotor speeds must be two numbers in [0, 1], got {speed!r}") from None
+    if s.shape != (2,) or not np.all(np.isfinite(s)) or np.any(s < 0) or np.any(s > 1):
+        raise ValueError(f"rotor speeds must be two finite values in [0, 1], got {speed!r}")
+    return s

@@ -8,17 +8,27 @@ quantities are properties, and variants are built with :func:`dataclasses.replac
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 # Names of the state vector's entries, in SPEC section 1 order (thesis 3.5 / 4.1).
 STATE_NAMES_NO_TAIL: tuple[str, ...] = ("p_x", "p_y", "theta", "v_x", "v_y", "omega")
-STATE_NAMES_TAIL: tuple[str, ...] = STATE_NAMES_NO_TAIL + ("phi", "phi_dot")
+STATE_NAMES_TAIL: tuple[str, ...] = (*STATE_NAMES_NO_TAIL, "phi", "phi_dot")
 
 
 def _require(condition: bool, message: str) -> None:
     if not condition:
         raise ValueError(message)
+
+
+def _is_number(value: object) -> bool:
+    """A real, finite number (YAML may give ints); bools and strings are not numbers here."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_count(value: object) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and int(value) >= 1
 
 
 @dataclass(frozen=True)
@@ -40,23 +50,20 @@ class VehicleParams:
     tail_torque_max: float = 2.0  # N m; SPEC's choice (tail gravity torque peaks at m g d' = 0.98)
 
     def __post_init__(self) -> None:
+        _require(isinstance(self.tail, bool), f"tail must be true or false, got {self.tail!r}")
         for name in ("g", "body_mass", "half_span", "thrust_to_weight", "motor_settling_time"):
             value = getattr(self, name)
-            _require(math.isfinite(value) and value > 0, f"{name} must be a positive finite number, got {value!r}")
+            _require(_is_number(value) and value > 0, f"{name} must be a positive finite number, got {value!r}")
         _require(
-            math.isfinite(self.tail_mass) and self.tail_mass >= 0,
-            f"tail_mass must be >= 0, got {self.tail_mass!r}",
+            _is_number(self.tail_mass) and self.tail_mass >= 0,
+            f"tail_mass must be a finite number >= 0, got {self.tail_mass!r}",
         )
+        for name in ("tail_com", "tail_torque_max"):
+            value = getattr(self, name)
+            # Checked even without tail: they are recorded in run metadata and reused by with-tail variants.
+            _require(_is_number(value) and value > 0, f"{name} must be a positive finite number, got {value!r}")
         if self.tail:
             _require(self.tail_mass > 0, f"a tailed vehicle needs tail_mass > 0, got {self.tail_mass!r}")
-            _require(
-                math.isfinite(self.tail_com) and self.tail_com > 0,
-                f"tail_com must be a positive finite number, got {self.tail_com!r}",
-            )
-            _require(
-                math.isfinite(self.tail_torque_max) and self.tail_torque_max > 0,
-                f"tail_torque_max must be a positive finite number, got {self.tail_torque_max!r}",
-            )
         else:
             _require(self.tail_mass == 0, f"a vehicle without tail must have tail_mass 0, got {self.tail_mass!r}")
         _require(
@@ -86,7 +93,10 @@ class VehicleParams:
         unknown = set(values) - known
         if unknown:
             raise ValueError(f"unknown vehicle parameter(s): {sorted(unknown)}; known: {sorted(known)}")
-        base = cls.for_tail(bool(values.get("tail", False)))
+        tail = values.get("tail", False)
+        if not isinstance(tail, bool):
+            raise ValueError(f"tail must be true or false, got {tail!r}")
+        base = cls.for_tail(tail)
         return replace(base, **values)
 
     def to_dict(self) -> dict[str, Any]:
@@ -141,10 +151,19 @@ class SimConfig:
     """Integration settings of the pymunk world.
 
     ``dt`` is the control step (thesis: 0.01 s). Each control step is split into
-    ``substeps`` pymunk steps; the default comes from the convergence study in
-    ``tests/test_reference.py`` and ``birotor bench converge`` (see README).
-    ``iterations`` is pymunk's constraint-solver iteration count (matters only for the
-    tail's pivot joint).
+    ``substeps`` pymunk steps. Chipmunk's step is explicit Euler, so the world converges
+    to the analytic model at order 1 (``birotor bench converge``, asserted in
+    ``tests/test_reference.py``): after 1 s of aggressive random inputs (thrust +-50 %
+    around hover, tail torque +-1 N m) the final position error is 2.5 cm / 5.7 cm
+    (no tail / tail) at 1 sub-step and 2.5 mm / 5.8 mm at the default 10. Ten is the
+    smallest count that keeps both below 1 cm (a quarter of the 2 % settling band of
+    the thesis's 2 m step; 5 sub-steps leave 1.2 cm with tail); it costs about twice
+    the time of one sub-step per control step (``birotor bench sim``).
+
+    ``iterations`` is pymunk's constraint-solver iteration count. It does not matter
+    here: the only constraint, the tail's pivot, is one 2x2 block that Chipmunk solves
+    exactly in one iteration (1 and 10 agree to 1e-14); 10 is pymunk's default and
+    keeps the world right if more constraints are ever added.
     """
 
     dt: float = 0.01
@@ -152,15 +171,13 @@ class SimConfig:
     iterations: int = 10
 
     def __post_init__(self) -> None:
-        _require(math.isfinite(self.dt) and self.dt > 0, f"dt must be a positive finite number, got {self.dt!r}")
-        _require(
-            isinstance(self.substeps, int) and self.substeps >= 1,
-            f"substeps must be an integer >= 1, got {self.substeps!r}",
-        )
-        _require(
-            isinstance(self.iterations, int) and self.iterations >= 1,
-            f"iterations must be an integer >= 1, got {self.iterations!r}",
-        )
+        _require(_is_number(self.dt) and self.dt > 0, f"dt must be a positive finite number, got {self.dt!r}")
+        _require(_is_count(self.substeps), f"substeps must be an integer >= 1, got {self.substeps!r}")
+        _require(_is_count(self.iterations), f"iterations must be an integer >= 1, got {self.iterations!r}")
+        # numpy integers are accepted but stored as int, so that to_dict() serializes anywhere.
+        object.__setattr__(self, "substeps", int(self.substeps))
+        object.__setattr__(self, "iterations", int(self.iterations))
+        object.__setattr__(self, "dt", float(self.dt))
 
     @property
     def physics_dt(self) -> float:

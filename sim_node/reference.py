@@ -5,6 +5,9 @@ Without tail: Newton's equations 3.8-3.10. With tail: the Euler-Lagrange model
 4.13 (the printed row omits gravity; the potential 4.9 gives ``-(M + m) g``).
 
 All functions are plain numpy and take *actual* rotor thrusts (after the motor lag).
+:func:`integrate` solves the model tightly (scipy) under piecewise-constant inputs: the
+reference the pymunk world is checked against (``tests/test_reference.py``,
+``birotor bench converge``).
 """
 
 from __future__ import annotations
@@ -76,3 +79,54 @@ def state_derivative(state: np.ndarray, thrust: np.ndarray, tail_torque: float, 
 def body_angular_acceleration(thrust: np.ndarray, tail_torque: float, vehicle: VehicleParams) -> float:
     """Eq. 4.15: theta_ddot = (d (f_r - f_l) - tau_tail) / I, exact (row 3 minus row 4 of 4.13)."""
     return (vehicle.half_span * (thrust[1] - thrust[0]) - tail_torque) / vehicle.body_inertia
+
+
+def integrate(
+    start: np.ndarray,
+    thrusts: np.ndarray,
+    tail_torques: np.ndarray | None,
+    dt: float,
+    vehicle: VehicleParams,
+    rtol: float = 1e-10,
+    atol: float = 1e-12,
+) -> np.ndarray:
+    """Integrate the analytic model under piecewise-constant inputs; return the states, shape (N+1, state_dim).
+
+    ``thrusts`` (N, 2) are *actual* rotor thrusts in N, held over control step k (as the
+    world holds the motor model's output over its sub-steps); ``tail_torques`` (N,) in
+    N m (ignored without tail; ``None`` = zero). Each control interval is integrated
+    separately (scipy ``solve_ivp``, DOP853) so that the input jumps fall on interval
+    boundaries and the tolerance holds on each smooth piece.
+    """
+    from scipy.integrate import solve_ivp  # scipy only where the reference solution is needed
+
+    x0 = np.asarray(start, dtype=float)
+    f = np.asarray(thrusts, dtype=float)
+    if x0.shape != (vehicle.state_dim,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"start must be {vehicle.state_dim} finite values {vehicle.state_names}, got {start!r}")
+    if f.ndim != 2 or f.shape[1] != 2 or not np.all(np.isfinite(f)):
+        raise ValueError(f"thrusts must be a finite (N, 2) array of [f_l, f_r], got shape {f.shape}")
+    n = f.shape[0]
+    tau = np.zeros(n) if tail_torques is None else np.asarray(tail_torques, dtype=float)
+    if tau.shape != (n,) or not np.all(np.isfinite(tau)):
+        raise ValueError(f"tail_torques must be {n} finite values (one per thrust row), got shape {tau.shape}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive finite number, got {dt!r}")
+    out = np.empty((n + 1, vehicle.state_dim))
+    out[0] = x0
+    x = x0
+    for k in range(n):
+        thrust_k, tau_k = f[k], float(tau[k])
+        sol = solve_ivp(
+            lambda _t, s, fk=thrust_k, tk=tau_k: state_derivative(s, fk, tk, vehicle),
+            (0.0, dt),
+            x,
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+        )
+        if not sol.success:
+            raise RuntimeError(f"reference integration failed in control step {k}: {sol.message}")
+        x = sol.y[:, -1]
+        out[k + 1] = x
+    return out

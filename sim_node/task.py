@@ -53,7 +53,9 @@ def hover_action(vehicle: VehicleParams) -> np.ndarray:
     return np.array([a_h, a_h] + ([0.0] if vehicle.tail else []))
 
 
-def reward(error: np.ndarray, action: np.ndarray, vehicle: VehicleParams, weights: RewardWeights | None = None) -> np.ndarray:
+def reward(
+    error: np.ndarray, action: np.ndarray, vehicle: VehicleParams, weights: RewardWeights | None = None
+) -> np.ndarray:
     """Eq. 4.21 / 4.22 with L1 norms; ``error`` (..., state_dim), ``action`` normalized (..., action_dim).
 
     Vectorized over leading axes. The tail's action enters ``|a - a_h|_1`` with a

@@ -16,7 +16,15 @@ Chipmunk integrates positions with the velocity at the start of a step and then
 velocities with the forces (the explicit scheme of thesis 4.16/4.17); the joint is
 solved at velocity level with position-error feedback. ``SimConfig.substeps`` splits
 each control step into that many physics steps; the motor model (4.27) runs once per
-control step and its thrust is held over the sub-steps.
+control step and its thrust is held over the sub-steps. The world converges to the
+analytic model (:mod:`sim_node.reference`) at order 1 in the sub-step; see
+:class:`~sim_node.params.SimConfig` for the measured errors and the default.
+
+``reset`` leaves no history behind (the joint's warm-start impulse included): a reset
+world flies bit for bit like a fresh one.
+
+Speed: the per-step bookkeeping (checks, clip, motor filter) is done on Python floats,
+not 2-element numpy arrays, whose per-call overhead would be most of a step's cost.
 
 Every command is checked before it reaches pymunk (pymunk propagates NaN silently):
 a wrong shape or a non-finite value raises :class:`CommandError` and leaves the world
@@ -33,9 +41,10 @@ import pymunk
 # Chipmunk's C functions through pymunk's cffi binding: the public wrappers cost
 # about 1 us per attribute access, which at 10 sub-steps per control step would be
 # most of the step's time. Only plain getters/setters and cpSpaceStep are used.
+from pymunk._chipmunk_cffi import ffi as _ffi
 from pymunk._chipmunk_cffi import lib as _cp
 
-from sim_node.motor import MotorModel
+from sim_node.motor import MotorModel, check_speeds
 from sim_node.params import SimConfig, VehicleParams
 
 
@@ -53,17 +62,29 @@ def validate_command(command: object, vehicle: VehicleParams) -> np.ndarray:
     if cmd.shape != (expected,):
         layout = "[f_l, f_r, tau_tail]" if vehicle.tail else "[f_l, f_r]"
         raise CommandError(f"command must have shape ({expected},) = {layout}, got shape {cmd.shape}")
-    if not np.all(np.isfinite(cmd)):
+    # math.isfinite on a 2- or 3-element list is ~10x cheaper than np.all(np.isfinite(...)).
+    if not all(map(math.isfinite, cmd.tolist())):
         raise CommandError(f"command has a non-finite value: {cmd.tolist()}")
     return cmd
 
 
+def command_bounds(vehicle: VehicleParams) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Valid command range: ([0, 0 (, -tau_max)], [f_max, f_max (, tau_max)])."""
+    if vehicle.tail:
+        return (0.0, 0.0, -vehicle.tail_torque_max), (vehicle.f_max, vehicle.f_max, vehicle.tail_torque_max)
+    return (0.0, 0.0), (vehicle.f_max, vehicle.f_max)
+
+
 def clip_command(cmd: np.ndarray, vehicle: VehicleParams) -> tuple[np.ndarray, bool]:
     """Clip a finite command to [0, f_max] per rotor and [-tau_max, tau_max]; say whether it changed."""
-    lo = [0.0, 0.0] + ([-vehicle.tail_torque_max] if vehicle.tail else [])
-    hi = [vehicle.f_max, vehicle.f_max] + ([vehicle.tail_torque_max] if vehicle.tail else [])
-    clipped = np.clip(cmd, lo, hi)
-    return clipped, bool(np.any(clipped != cmd))
+    values = np.asarray(cmd, dtype=float).tolist()
+    clipped = _clip(values, *command_bounds(vehicle))
+    return np.array(clipped), clipped != values
+
+
+def _clip(values: list[float], lo: tuple[float, ...], hi: tuple[float, ...]) -> list[float]:
+    # Plain floats: np.clip costs ~9 us per call on three elements.
+    return [min(max(v, a), b) for v, a, b in zip(values, lo, hi, strict=True)]
 
 
 class World:
@@ -81,13 +102,17 @@ class World:
         self.tail_body: pymunk.Body | None = None
         if vehicle.tail:
             self.tail_body = pymunk.Body(vehicle.tail_mass, vehicle.tail_inertia)
-            # The joint sits at the body's centre and d' above the tail's centre in the
-            # tail's frame: tail angle 0 = hanging straight down (4.4/4.5).
-            joint = pymunk.PivotJoint(self.body, self.tail_body, (0.0, 0.0), (0.0, vehicle.tail_com))
-            self.space.add(self.tail_body, joint)
+            self.joint: pymunk.PivotJoint | None = self._new_joint()
+            self.space.add(self.tail_body, self.joint)
+        else:
+            self.joint = None
         self._b = self.body._body
         self._t = self.tail_body._body if self.tail_body is not None else None
         self._s = self.space._space
+        self._lo, self._hi = command_bounds(vehicle)
+        # Reused cpVect structs: converting a Python tuple on every call costs twice the call.
+        self._thrust_vec = _ffi.new("cpVect *")[0]
+        self._centre = _ffi.new("cpVect *")[0]
         self.time = 0.0
         self.steps = 0
         self.clipped_commands = 0
@@ -98,11 +123,16 @@ class World:
     # --- state ------------------------------------------------------------------------
     def reset(self, state: np.ndarray | list[float], rotor_speeds: np.ndarray | None = None) -> np.ndarray:
         """Place the vehicle in ``state`` (SPEC order); rotors at ``rotor_speeds`` (default: hover)."""
-        x = np.asarray(state, dtype=float)
+        try:
+            x = np.asarray(state, dtype=float)
+        except (TypeError, ValueError):
+            x = np.zeros(0)
         if x.shape != (self.vehicle.state_dim,) or not np.all(np.isfinite(x)):
             raise ValueError(
                 f"state must be {self.vehicle.state_dim} finite values {self.vehicle.state_names}, got {state!r}"
             )
+        if rotor_speeds is not None:
+            check_speeds(rotor_speeds)  # before anything moves: a bad reset leaves the world as it was
         px, py, theta, vx, vy, omega = (float(v) for v in x[:6])
         self.body.position = (px, py)
         self.body.angle = theta
@@ -116,12 +146,27 @@ class World:
             self.tail_body.angle = psi
             self.tail_body.velocity = (vx + dp * psi_dot * math.cos(psi), vy + dp * psi_dot * math.sin(psi))  # 4.6/4.7
             self.tail_body.angular_velocity = psi_dot
+            # Chipmunk warm-starts the joint with the impulse cached from the last step: a
+            # fresh joint (same settings) makes a reset world bit-identical to a new one.
+            old = self.joint
+            assert old is not None
+            self.joint = self._new_joint()
+            self.joint.error_bias, self.joint.max_bias = old.error_bias, old.max_bias
+            self.joint.max_force = old.max_force
+            self.space.remove(old)
+            self.space.add(self.joint)
         self.motors.reset(rotor_speeds)
         self.time = 0.0
         self.steps = 0
         self.last_command = np.zeros(self.vehicle.command_dim)
         self.last_forces = np.zeros(len(self.vehicle.coordinate_names))
         return self.state
+
+    def _new_joint(self) -> pymunk.PivotJoint:
+        # The joint sits at the body's centre and d' above the tail's centre in the
+        # tail's frame: tail angle 0 = hanging straight down (4.4/4.5).
+        assert self.tail_body is not None
+        return pymunk.PivotJoint(self.body, self.tail_body, (0.0, 0.0), (0.0, self.vehicle.tail_com))
 
     @property
     def state(self) -> np.ndarray:
@@ -158,26 +203,26 @@ class World:
         Returns the new state. Raises :class:`CommandError` (world untouched) for a
         wrong-shaped or non-finite command; clips and counts an out-of-range one.
         """
-        cmd = validate_command(command, self.vehicle)
-        cmd, was_clipped = clip_command(cmd, self.vehicle)
-        if was_clipped:
+        values = validate_command(command, self.vehicle).tolist()
+        clipped = _clip(values, self._lo, self._hi)
+        if clipped != values:
             self.clipped_commands += 1
-        self.last_command = cmd
-        thrust = self.motors.step(cmd[:2])
-        f_l, f_r = float(thrust[0]), float(thrust[1])
+        self.last_command = np.array(clipped)
+        f_l, f_r = self.motors.step_pair(clipped[0], clipped[1])
         total = f_l + f_r
         couple = (f_r - f_l) * self.vehicle.half_span  # 3.7
-        tau_tail = float(cmd[2]) if self.vehicle.tail else 0.0
         theta0 = _cp.cpBodyGetAngle(self._b)
-        forces = [-total * math.sin(theta0), total * math.cos(theta0), couple]  # 4.12
-        if self.vehicle.tail:
-            forces.append(tau_tail)
-        self.last_forces = np.array(forces)
+        if self._t is not None:
+            tau_tail = clipped[2]
+            self.last_forces = np.array([-total * math.sin(theta0), total * math.cos(theta0), couple, tau_tail])  # 4.12
+        else:
+            tau_tail = 0.0
+            self.last_forces = np.array([-total * math.sin(theta0), total * math.cos(theta0), couple])  # 4.12
 
         b, t, s = self._b, self._t, self._s
         h = self.config.physics_dt
-        local_thrust = (0.0, total)
-        centre = (0.0, 0.0)
+        local_thrust, centre = self._thrust_vec, self._centre
+        local_thrust.y = total  # along the body's normal, in the body frame
         body_torque = couple - tau_tail  # the joint torque's reaction on the body (4.15)
         for _ in range(self.config.substeps):
             # Chipmunk clears forces after every step: apply them for each sub-step,
