@@ -31,7 +31,7 @@ def _digest() -> str:
 
 def setup() -> None:
     if sys.version_info[:2] != (3, 11):
-        sys.exit(f"dev.py needs Python 3.11 (the ROS 2 Jazzy wheels are built for it); this is {sys.version.split()[0]}")
+        sys.exit(f"dev.py needs Python 3.11 (the ROS 2 Jazzy wheels are built for it), not {sys.version.split()[0]}")
     if STAMP.exists() and STAMP.read_text() == _digest() and PY.exists():
         return
     if not PY.exists():

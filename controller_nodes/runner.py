@@ -53,7 +53,7 @@ def run(
     """Fly ``controller`` from ``start`` for ``duration`` seconds (or until it leaves the box)."""
     vehicle = controller.vehicle
     world = world or World(vehicle, config)
-    n = int(round(duration / world.config.dt))
+    n = round(duration / world.config.dt)
     states = np.zeros((n + 1, vehicle.state_dim))
     commands = np.zeros((n + 1, vehicle.command_dim))
     thrust = np.zeros((n + 1, 2))
