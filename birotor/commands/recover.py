@@ -1,0 +1,39 @@
+"""``birotor recover``: rewrite a run file whose recorder was killed as a complete, indexed one.
+
+Every intact message is kept (all complete chunks; a recorder closes a chunk every second
+of sim time, so at most about the last second is lost). The source file is never modified;
+the output defaults to ``<name>.recovered.mcap`` beside it and is not overwritten without
+``--force``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "recover a run file whose recorder was killed"
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("broken", type=Path, metavar="BROKEN.mcap", help="the damaged run file")
+    parser.add_argument("-o", "--output", type=Path, metavar="FIXED.mcap",
+                        help="where to write (default <name>.recovered.mcap beside the input)")
+    parser.add_argument("--force", action="store_true", help="overwrite the output if it exists")
+
+
+def default_output(path: Path) -> Path:
+    return path.with_name(f"{path.stem}.recovered{path.suffix or '.mcap'}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from runlog.recover import recover
+
+    out = args.output or default_output(args.broken)
+    if out.exists() and not args.force:
+        raise ValueError(f"{out} exists; pass --force to overwrite it, or -o another file")
+    report = recover(args.broken, out, overwrite=args.force)
+    last = "-" if report.last_log_time_ns is None else f"{report.last_log_time_ns / 1e9:.2f} s"
+    state = "the source was complete" if report.complete_source else f"the source is damaged: {report.damage}"
+    print(f"recovered {report.messages} messages from {report.chunks} intact chunk(s), up to t = {last} "
+          f"({state}) -> {out}")
+    return 0

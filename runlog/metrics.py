@@ -1,0 +1,199 @@
+"""Offline metrics of a run (INTERFACES.md ``birotor eval --json``; thesis ch. 6).
+
+Pure functions on arrays (the PD tuner and ``birotor cases`` use them on in-process
+trajectories) and :func:`evaluate` on a :class:`~runlog.reader.Run` read from a file.
+
+Definitions (SPEC.md section 5):
+
+* **settling time** of a signal within a band: the time, from the first sample, of the
+  first sample after which ``|signal|`` stays ``<= band`` until the end; ``None`` if the last
+  sample is outside the band (it never settles within the run);
+* ``settling_time_x``: band 2 % of the initial offset ``|p_x(0) - g_x|`` on ``p_x - g_x``
+  (thesis Case 1); ``None`` if the initial offset is 0;
+* ``settling_time``: band 0.02 on the normalized position error
+  ``|p(t) - g| / |p(0) - g|`` (Euclidean; thesis Case 2); ``None`` if ``p(0) = g``;
+* ``steady_state_error``: per state name, the mean of the error state over the last 0.5 s;
+* ``total_reward``: Eq. 4.21/4.22 summed over steps; step k's reward uses the error state at
+  ``t_k`` and the command the simulator applied in the step ``t_{k-1} -> t_k``: the latest
+  command logged before ``t_k`` (zero-order hold, as the simulator does), clipped to the
+  actuator range as the simulator clips it, normalized with ``normalized_action``;
+* ``terminated``: some state left the 10 m box around the goal (4.20).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from sim_node.params import VehicleParams
+from sim_node.task import normalized_action, out_of_box, reward
+
+if TYPE_CHECKING:
+    from runlog.reader import Run
+
+SETTLING_FRACTION = 0.02
+STEADY_STATE_WINDOW = 0.5  # s
+
+
+def settling_time(times: np.ndarray, signal: np.ndarray, band: float) -> float | None:
+    """Time (from ``times[0]``) after which ``|signal| <= band`` holds to the end; ``None`` if never."""
+    t = np.asarray(times, dtype=float)
+    s = np.abs(np.asarray(signal, dtype=float))
+    if t.shape != s.shape or t.ndim != 1:
+        raise ValueError(f"times and signal must be 1-D of equal length, got {t.shape} and {s.shape}")
+    if not band > 0:
+        raise ValueError(f"band must be > 0, got {band!r}")
+    if t.size == 0:
+        return None
+    outside = np.flatnonzero(~(s <= band))  # NaN counts as outside
+    if outside.size == 0:
+        return 0.0
+    last = int(outside[-1])
+    if last == t.size - 1:
+        return None
+    return float(t[last + 1] - t[0])
+
+
+def settling_time_x(
+    times: np.ndarray, p_x: np.ndarray, goal_x: float = 0.0, fraction: float = SETTLING_FRACTION
+) -> float | None:
+    """2 % settling time of ``p_x`` relative to its initial offset from the goal (thesis Case 1)."""
+    e = np.asarray(p_x, dtype=float) - goal_x
+    if e.size == 0 or e[0] == 0.0:
+        return None
+    return settling_time(times, e, fraction * abs(float(e[0])))
+
+
+def normalized_position_error(positions: np.ndarray, goal: Sequence[float] = (0.0, 0.0)) -> np.ndarray | None:
+    """``|p(t) - g| / |p(0) - g|`` for positions (N, 2); ``None`` if the run starts at the goal."""
+    p = np.asarray(positions, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] == 0:
+        raise ValueError(f"positions must have shape (N, 2), got {p.shape}")
+    d = np.linalg.norm(p - np.asarray(goal, dtype=float), axis=1)
+    if d[0] == 0.0:
+        return None
+    return d / d[0]
+
+
+def settling_time_normalized(
+    times: np.ndarray, positions: np.ndarray, goal: Sequence[float] = (0.0, 0.0), fraction: float = SETTLING_FRACTION
+) -> float | None:
+    """2 % settling time of the normalized position error (thesis Case 2)."""
+    if len(positions) == 0:
+        return None
+    e = normalized_position_error(positions, goal)
+    if e is None:
+        return None
+    return settling_time(times, e, fraction)
+
+
+def steady_state_error(
+    times: np.ndarray, errors: np.ndarray, names: Sequence[str], window: float = STEADY_STATE_WINDOW
+) -> dict[str, float] | None:
+    """Mean of each error-state component over the last ``window`` seconds (``None`` if no samples)."""
+    t = np.asarray(times, dtype=float)
+    e = np.asarray(errors, dtype=float)
+    if t.size == 0:
+        return None
+    if e.shape != (t.size, len(names)):
+        raise ValueError(f"errors must have shape ({t.size}, {len(names)}), got {e.shape}")
+    mask = t >= t[-1] - window - 1e-9
+    mean = e[mask].mean(axis=0)
+    return {name: float(v) for name, v in zip(names, mean, strict=True)}
+
+
+def error_states(states: np.ndarray, goal: Sequence[float]) -> np.ndarray:
+    e = np.array(states, dtype=float, copy=True)
+    if e.size:
+        e[:, 0] -= goal[0]
+        e[:, 1] -= goal[1]
+    return e
+
+
+def applied_commands(
+    vehicle: VehicleParams,
+    state_t_ns: np.ndarray,
+    cmd_t_ns: np.ndarray,
+    cmd_thrust: np.ndarray,
+    tail_t_ns: np.ndarray | None = None,
+    cmd_tail: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The SI command applied in each step ``t_{k-1} -> t_k`` (k >= 1), and which steps had one.
+
+    Zero-order hold of the latest command logged strictly before ``t_k``, clipped to the
+    actuator range. A tailed vehicle without any tail command gets tau_tail = 0.
+    """
+    st = np.asarray(state_t_ns, dtype=np.int64)[1:]
+    n = st.size
+    out = np.zeros((n, vehicle.command_dim))
+    have = np.zeros(n, dtype=bool)
+    ct = np.asarray(cmd_t_ns, dtype=np.int64)
+    if ct.size:
+        idx = np.searchsorted(ct, st, side="left") - 1
+        have = idx >= 0
+        out[have, :2] = np.clip(np.asarray(cmd_thrust, dtype=float)[idx[have]], 0.0, vehicle.f_max)
+    if vehicle.tail and tail_t_ns is not None and cmd_tail is not None and len(tail_t_ns):
+        tt = np.asarray(tail_t_ns, dtype=np.int64)
+        j = np.searchsorted(tt, st, side="left") - 1
+        ok = j >= 0
+        tau = np.asarray(cmd_tail, dtype=float)
+        out[ok, 2] = np.clip(tau[j[ok]], -vehicle.tail_torque_max, vehicle.tail_torque_max)
+    return out, have
+
+
+def step_rewards(vehicle: VehicleParams, errors: np.ndarray, commands: np.ndarray) -> np.ndarray:
+    """Eq. 4.21/4.22 for steps k >= 1: ``errors`` rows 1..N with the SI commands of those steps."""
+    return reward(errors, normalized_action(commands, vehicle), vehicle)
+
+
+def evaluate(run: Run) -> dict[str, Any]:
+    """The ``birotor eval --json`` object of one run (see the module docstring)."""
+    problems = list(run.problems)
+    vehicle = run.vehicle
+    goal = run.goal
+    out: dict[str, Any] = {
+        "file": str(run.path),
+        "controller": run.controller,
+        "vehicle": None if vehicle is None else ("tail" if vehicle.tail else "no_tail"),
+        "partial": run.partial,
+        "settling_time_x": None,
+        "settling_time": None,
+        "steady_state_error": None,
+        "total_reward": None,
+        "terminated": None,
+        "duration": 0.0,
+        "steps": 0,
+        "goal": list(goal),
+        "start": None,
+        "messages": run.messages_read,
+        "problems": problems,
+    }
+    if vehicle is None or len(run.state) == 0:
+        problems.append("no state samples: nothing to evaluate")
+        return out
+    t = run.state.t
+    states = run.state.values
+    errors = error_states(states, goal)
+    out["duration"] = float(t[-1] - t[0])
+    out["steps"] = int(len(t) - 1)
+    out["start"] = [float(v) for v in states[0]]
+    out["settling_time_x"] = settling_time_x(t, states[:, 0], goal[0])
+    out["settling_time"] = settling_time_normalized(t, states[:, :2], goal)
+    out["steady_state_error"] = steady_state_error(t, errors, vehicle.state_names)
+    out["terminated"] = bool(np.any(out_of_box(errors)))
+    if len(run.cmd_thrust) == 0:
+        problems.append("no thrust commands: total_reward not computed")
+    elif len(t) > 1:
+        commands, have = applied_commands(
+            vehicle, run.state.t_ns, run.cmd_thrust.t_ns, run.cmd_thrust.values, run.cmd_tail.t_ns, run.cmd_tail.values
+        )
+        if vehicle.tail and len(run.cmd_tail) == 0:
+            problems.append("no tail torque commands: tau_tail taken as 0 in total_reward")
+        missing = int(np.count_nonzero(~have))
+        if missing:
+            problems.append(f"{missing} step(s) before the first command left out of total_reward")
+        rewards = step_rewards(vehicle, errors[1:][have], commands[have])
+        out["total_reward"] = float(np.sum(rewards))
+    return out

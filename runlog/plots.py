@@ -1,0 +1,96 @@
+"""PNG figures of one run, like the thesis's per-run plots (Figs. 6.2-6.4), from the run file alone.
+
+Three figures per run: positions and velocities; body (and tail) angle and angular
+velocity; rotor thrust commands (and the actual thrusts), their sum, the equivalent body
+torque ``(f_r - f_l) d`` and the tail torque command. matplotlib's Agg backend: no display.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from runlog.reader import Run
+
+
+def plot_run(run: Run, out_dir: str | Path) -> list[Path]:
+    """Write ``<stem>_states.png``, ``<stem>_angles.png``, ``<stem>_commands.png``; return their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = run.path.stem
+    written: list[Path] = []
+    vehicle = run.vehicle
+    if vehicle is None or len(run.state) == 0:
+        return written
+    t = run.state.t
+    x = run.state.values
+    gx, gy = run.goal
+    note = " (partial)" if run.partial else ""
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5))
+    ax1.plot(t, x[:, 0] - gx, label="$p_x - g_x$")
+    ax1.plot(t, x[:, 1] - gy, label="$p_y - g_y$")
+    ax1.set_ylabel("position error [m]")
+    ax2.plot(t, x[:, 3], label="$v_x$")
+    ax2.plot(t, x[:, 4], label="$v_y$")
+    ax2.set_ylabel("velocity [m/s]")
+    ax2.set_xlabel("time [s]")
+    fig.suptitle(f"{stem}: positions and velocities{note}")
+    written.append(_save(fig, (ax1, ax2), out / f"{stem}_states.png"))
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5))
+    ax1.plot(t, x[:, 2], label=r"$\theta$")
+    ax2.plot(t, x[:, 5], label=r"$\omega$")
+    if vehicle.tail:
+        ax1.plot(t, x[:, 6], label=r"$\phi$ (tail, relative)")
+        ax2.plot(t, x[:, 7], label=r"$\dot\phi$")
+    ax1.set_ylabel("angle [rad]")
+    ax2.set_ylabel("angular velocity [rad/s]")
+    ax2.set_xlabel("time [s]")
+    fig.suptitle(f"{stem}: body{' and tail' if vehicle.tail else ''} angles{note}")
+    written.append(_save(fig, (ax1, ax2), out / f"{stem}_angles.png"))
+
+    n_axes = 3 if vehicle.tail else 2
+    fig, axes = plt.subplots(n_axes, 1, sharex=True, figsize=(7, 2.4 * n_axes + 0.8))
+    c = run.cmd_thrust
+    if len(c):
+        axes[0].step(c.t, c.values[:, 0], where="post", label="$f_l$ command")
+        axes[0].step(c.t, c.values[:, 1], where="post", label="$f_r$ command")
+        axes[0].step(c.t, c.values.sum(axis=1), where="post", label="sum")
+        axes[1].step(c.t, (c.values[:, 1] - c.values[:, 0]) * vehicle.half_span, where="post",
+                     label="$(f_r - f_l) d$ command")
+    a = run.rotor_thrust
+    if len(a):
+        axes[0].plot(a.t, a.values[:, 0], "--", lw=0.8, label="$f_l$ actual")
+        axes[0].plot(a.t, a.values[:, 1], "--", lw=0.8, label="$f_r$ actual")
+    axes[0].set_ylabel("thrust [N]")
+    axes[1].set_ylabel("torque [N m]")
+    if vehicle.tail:
+        if len(run.cmd_tail):
+            axes[2].step(run.cmd_tail.t, run.cmd_tail.values, where="post", label=r"$\tau_{tail}$ command")
+        axes[2].set_ylabel("tail torque [N m]")
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"{stem}: commands{note}")
+    written.append(_save(fig, axes, out / f"{stem}_commands.png"))
+    return written
+
+
+def _save(fig, axes, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    for ax in np.atleast_1d(axes):
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
