@@ -38,6 +38,17 @@ def plot_run(run: Run, out_dir: str | Path) -> list[Path]:
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5))
     ax1.plot(t, x[:, 0] - gx, label="$p_x - g_x$")
     ax1.plot(t, x[:, 1] - gy, label="$p_y - g_y$")
+    # The 2 % band of the initial p_x offset and the settling instant (SPEC section 5).
+    from runlog.metrics import settling_time_x
+
+    offset = float(x[0, 0] - gx)
+    if offset != 0.0:
+        band = 0.02 * abs(offset)
+        ax1.axhspan(-band, band, color="tab:green", alpha=0.15, label=f"2 % band (±{band:.3g} m)")
+        t_s = settling_time_x(t, x[:, 0], gx)
+        if t_s is not None:
+            ax1.axvline(t_s, color="tab:green", ls=":", label=f"$p_x$ settled {t_s:.2f} s")
+            ax2.axvline(t_s, color="tab:green", ls=":")
     ax1.set_ylabel("position error [m]")
     ax2.plot(t, x[:, 3], label="$v_x$")
     ax2.plot(t, x[:, 4], label="$v_y$")
