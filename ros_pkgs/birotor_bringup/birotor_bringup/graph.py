@@ -1,0 +1,347 @@
+"""The bi-rotor graph the launch files start, described without ``launch`` (so it is testable here).
+
+A launch file only turns its arguments (strings) into :class:`LaunchOptions` and each
+:class:`NodeSpec` of :func:`full_graph` / :func:`sim_graph` / :func:`controller_graph` into a
+``launch_ros.actions.Node``. The same specs can be run by hand (``<prefix>/lib/<pkg>/<exe>
+--ros-args -r __node:=NAME -r __ns:=NS --params-file ...``), which is what the test does, since
+``launch`` is not on PyPI.
+
+The graph is the one ``birotor fly`` starts (INTERFACES.md): the simulator, one controller node
+per source, the command mux (twist_mux conventions: every controller publishes on
+``controllers/<name>/cmd/*``, the mux forwards the selected one to ``cmd/*``), and the recorder.
+The nodes' parameters come from ``birotor fly``'s own mapping (:func:`fly_plan`), so the two
+cannot drift apart. Parameter defaults for every node are in ``config/birotor.yaml`` (for
+``ros2 run`` too); the values here override them (later parameter files win, as in rcl).
+
+PD gains: ``gains_file`` "" means the gains shipped with the project,
+``controller_nodes/config/pd_gains_no_tail.yaml`` / ``pd_gains_tail.yaml`` (what
+``birotor tune-pd`` writes), read by the controller node itself; they are referenced, not copied,
+so a new tuning is picked up without rebuilding this package.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+NAMESPACE = "/birotor"
+CONTROLLER_KINDS = ("pd", "policy")
+MODES = ("lockstep", "realtime")
+
+
+def _bool(text: str, name: str) -> bool:
+    value = text.strip().lower()
+    if value in ("true", "1", "yes", "on"):
+        return True
+    if value in ("false", "0", "no", "off"):
+        return False
+    raise ValueError(f"launch argument {name} must be true or false, got {text!r}")
+
+
+def _float(text: str, name: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"launch argument {name} must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"launch argument {name} must be finite, got {text!r}")
+    return value
+
+
+def _floats(text: str, name: str) -> tuple[float, ...]:
+    """``[2.0, 0.0]`` (YAML list, as ``-p start:=[2.0,0.0]``) or ``2.0 0.0`` / ``2.0,0.0``."""
+    try:
+        value = yaml.safe_load(text)
+    except yaml.YAMLError:
+        value = None
+    if not isinstance(value, list):
+        value = text.replace(",", " ").split()
+    try:
+        out = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"launch argument {name} must be a list of numbers such as [2.0, 0.0], got {text!r}") from None
+    if not out or not all(math.isfinite(v) for v in out):
+        raise ValueError(f"launch argument {name} must be a non-empty list of finite numbers, got {text!r}")
+    return out
+
+
+@dataclass(frozen=True)
+class LaunchOptions:
+    """The launch arguments, parsed and checked. Field names are the argument names.
+
+    ``controllers``: the mux's sources in priority order, each ``pd`` or ``policy``; the first
+    is selected at start (``/birotor/mux/select`` swaps live). ``duration`` in sim seconds,
+    0 = until Ctrl-C; with a duration the launch ends when the simulator has finished.
+    ``out``: the run file (relative to the launch's working directory).
+    """
+
+    namespace: str = NAMESPACE
+    tail: bool = False
+    controllers: tuple[str, ...] = ("pd",)
+    gains_file: str = ""
+    policy_file: str = ""
+    start: tuple[float, ...] = (2.0, 0.0)
+    goal: tuple[float, ...] = (0.0, 0.0)
+    duration: float = 4.0
+    mode: str = "lockstep"
+    record: bool = True
+    out: str = "birotor_run.mcap"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.namespace.startswith("/") or (self.namespace.endswith("/") and self.namespace != "/"):
+            raise ValueError(f"namespace must be absolute without a trailing '/' (/birotor), got {self.namespace!r}")
+        if not self.controllers:
+            raise ValueError("controllers must name at least one controller (pd, policy)")
+        for kind in self.controllers:
+            if kind not in CONTROLLER_KINDS:
+                raise ValueError(f"controllers: unknown controller {kind!r}; choose from {CONTROLLER_KINDS}")
+        if len(set(self.controllers)) != len(self.controllers):
+            raise ValueError(f"controllers must not repeat a controller, got {list(self.controllers)}")
+        if "policy" in self.controllers and not self.policy_file:
+            raise ValueError("controller policy needs the launch argument policy_file (a .npz file or a shipped name)")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.duration < 0:
+            raise ValueError(f"duration must be >= 0 s (0 = until Ctrl-C), got {self.duration}")
+        if len(self.goal) != 2:
+            raise ValueError(f"goal must be [g_x, g_y], got {list(self.goal)}")
+        if self.record and not self.out:
+            raise ValueError("record:=true needs the launch argument out (the run file)")
+
+    @classmethod
+    def from_strings(cls, values: dict[str, str]) -> LaunchOptions:
+        """Parse launch arguments (all strings); an unknown or malformed one is a ValueError naming it."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown launch argument(s) {sorted(unknown)}; known: {sorted(known)}")
+        parsed: dict[str, Any] = {}
+        for name, text in values.items():
+            if name in ("tail", "record"):
+                parsed[name] = _bool(text, name)
+            elif name in ("start", "goal"):
+                parsed[name] = _floats(text, name)
+            elif name == "duration":
+                parsed[name] = _float(text, name)
+            elif name == "seed":
+                try:
+                    parsed[name] = int(text)
+                except ValueError:
+                    raise ValueError(f"launch argument seed must be an integer, got {text!r}") from None
+            elif name == "controllers":
+                parsed[name] = tuple(c.strip() for c in text.replace(",", " ").split())
+            else:
+                parsed[name] = text.strip()
+        return cls(**parsed)
+
+    @classmethod
+    def defaults_as_strings(cls) -> dict[str, str]:
+        """Each argument's default as a launch argument string (for ``DeclareLaunchArgument``)."""
+        out = {}
+        for f in fields(cls):
+            value = getattr(cls(), f.name)
+            if isinstance(value, bool):
+                out[f.name] = str(value).lower()
+            elif isinstance(value, tuple) and f.name == "controllers":
+                out[f.name] = ",".join(value)
+            elif isinstance(value, tuple):
+                out[f.name] = "[" + ", ".join(repr(v) for v in value) + "]"
+            else:
+                out[f.name] = str(value)
+        return out
+
+
+DESCRIPTIONS = {
+    "namespace": "namespace of the graph (INTERFACES.md: every topic relative to it)",
+    "tail": "true: the vehicle with the torque-actuated tail",
+    "controllers": "mux sources in priority order, comma separated: pd, policy (the first is selected)",
+    "gains_file": "PD gains YAML (ros__parameters layout); empty: the shipped gains of controller_nodes/config",
+    "policy_file": "policy file (.npz) or the name of a shipped policy, for the policy controller",
+    "start": "start [p_x, p_y] (m) or the full state vector",
+    "goal": "goal point [g_x, g_y] (m)",
+    "duration": "run length in sim seconds; 0: until Ctrl-C",
+    "mode": "lockstep (deterministic, as fast as possible) or realtime (wall clock at 1/dt)",
+    "record": "true: record the run into out (MCAP, rosbag2-compatible)",
+    "out": "the run file the recorder writes",
+    "seed": "seed stored in the run metadata (the graph itself is deterministic in lockstep)",
+}
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of the graph: what ``launch_ros.actions.Node`` gets."""
+
+    package: str
+    executable: str
+    name: str
+    namespace: str
+    parameters: dict[str, Any] = field(default_factory=dict)
+    ends_launch: bool = False  # its exit ends the launch (the simulator of a finite run)
+
+    def ros_args(self, params_files: list[str]) -> list[str]:
+        """The ``--ros-args`` tail that runs this node by hand, with its parameters in ``params_files``."""
+        argv = ["--ros-args", "-r", f"__node:={self.name}", "-r", f"__ns:={self.namespace}"]
+        for path in params_files:
+            argv += ["--params-file", path]
+        return argv
+
+
+def ros_params_yaml(params: dict[str, Any]) -> str:
+    """A parameters file applying ``params`` to whichever node loads it (as launch_ros writes them)."""
+    return yaml.safe_dump({"/**": {"ros__parameters": params}}, sort_keys=False)
+
+
+def _file(path: str, what: str) -> str:
+    if not path:
+        return ""
+    resolved = Path(path).expanduser().resolve()
+    if not resolved.is_file():
+        raise ValueError(f"{what} {path}: no such file")
+    return str(resolved)
+
+
+def fly_plan(opts: LaunchOptions, record: bool | None = None) -> Any:
+    """The flight as ``birotor fly`` plans it (:class:`birotor.commands.fly.FlyPlan`).
+
+    Its ``sim_params`` / ``mux_params`` / ``ControllerSpec.params`` are the one mapping of a flight
+    onto the nodes' parameters: a launched graph is the graph ``birotor fly`` starts.
+    """
+    from birotor.commands.fly import ControllerSpec, FlyPlan
+    from sim_node.node import SimNodeConfig
+    from sim_node.params import VehicleParams
+
+    vehicle = VehicleParams.for_tail(opts.tail)
+    goal = (opts.goal[0], opts.goal[1])
+    # Checks start/goal/duration/mode for this vehicle before any process starts.
+    sim = SimNodeConfig(vehicle=vehicle, start=opts.start, goal=goal, mode=opts.mode, duration=opts.duration)
+    policy = opts.policy_file
+    if policy and Path(policy).expanduser().exists():
+        policy = str(Path(policy).expanduser().resolve())  # else the name of a shipped policy
+    controllers = tuple(
+        ControllerSpec(kind, kind, gains_file=_file(opts.gains_file, "gains_file") if kind == "pd" else "",
+                       policy_file=policy if kind == "policy" else "")
+        for kind in opts.controllers
+    )
+    out = Path(opts.out).expanduser().resolve()
+    if (opts.record if record is None else record) and out.is_dir():
+        raise ValueError(f"out {opts.out} is a directory")
+    return FlyPlan(vehicle=vehicle, start=tuple(float(v) for v in sim.start_state), controllers=controllers, out=out,
+                   goal=goal, duration=opts.duration, mode=opts.mode, seed=opts.seed)
+
+
+def run_metadata(opts: LaunchOptions) -> dict[str, Any]:
+    """The run description the recorder stores, as ``birotor fly`` writes it (controller: the selected one)."""
+    from birotor.commands.fly import describe_controller
+    from runlog.metadata import run_metadata as standard_metadata
+
+    plan = fly_plan(opts)
+    first = plan.controllers[0]
+    extra = {
+        "sim_mode": plan.mode,
+        "graph": {"controllers": [asdict(c) for c in plan.controllers], "mux_select": first.name,
+                  "launched_by": "birotor_bringup"},
+    }
+    return standard_metadata(plan.vehicle, describe_controller(first, plan.vehicle, plan.config), plan.start,
+                             plan.goal, seed=opts.seed, mode="ros_graph", config=plan.config,
+                             duration=opts.duration or None, namespace=opts.namespace, extra=extra)
+
+
+def _sim(opts: LaunchOptions, plan: Any, controllers: int) -> NodeSpec:
+    params = plan.sim_params()
+    params.update({
+        "use_sim_time": True,
+        # Lockstep starts when every state subscriber (controllers, recorder) is matched: no step
+        # is flown unanswered or unrecorded.
+        "wait_for_subscribers": controllers + int(opts.record),
+        "wait_for_recorder": opts.record,
+        "exit_when_done": opts.duration > 0,
+    })
+    return NodeSpec("birotor_sim", "sim_node", "sim", opts.namespace, params, ends_launch=opts.duration > 0)
+
+
+def _recorder(opts: LaunchOptions, plan: Any) -> NodeSpec:
+    return NodeSpec("birotor_recorder", "recorder", "recorder", opts.namespace, {
+        "use_sim_time": True, "out": str(plan.out), "tail": opts.tail, "metadata_json": json.dumps(run_metadata(opts)),
+    })
+
+
+def full_graph(opts: LaunchOptions) -> list[NodeSpec]:
+    """Simulator, one controller per source, command mux and (``record``) recorder: ``birotor.launch.py``."""
+    plan = fly_plan(opts)
+    ns = opts.namespace
+    specs = [_sim(opts, plan, len(plan.controllers))]
+    specs += [NodeSpec("birotor_control", "controller_node", c.name, ns, c.params(plan.vehicle, plan.goal, plan.config))
+              for c in plan.controllers]
+    specs.append(NodeSpec("birotor_control", "cmd_mux", "mux", ns, plan.mux_params()))
+    if opts.record:
+        specs.append(_recorder(opts, plan))
+    return specs
+
+
+def sim_graph(opts: LaunchOptions) -> list[NodeSpec]:
+    """Simulator and (``record``) recorder only, for a controller started elsewhere: ``sim.launch.py``.
+
+    The simulator waits for one controller publishing on ``cmd/*`` (``controller.launch.py``, e.g.
+    on another machine of the same ROS_DOMAIN_ID); the run metadata names the controller of
+    ``controllers`` (the one that machine runs).
+    """
+    plan = fly_plan(opts)
+    specs = [_sim(opts, plan, 1)]
+    if opts.record:
+        specs.append(_recorder(opts, plan))
+    return specs
+
+
+def controller_graph(opts: LaunchOptions) -> list[NodeSpec]:
+    """One controller publishing straight on ``cmd/*`` (no mux): ``controller.launch.py``."""
+    if len(opts.controllers) != 1:
+        raise ValueError(f"controller.launch.py runs one controller, got controllers={','.join(opts.controllers)}")
+    plan = fly_plan(opts, record=False)
+    (c,) = plan.controllers
+    params = c.params(plan.vehicle, plan.goal, plan.config)
+    params["output"] = "cmd"
+    return [NodeSpec("birotor_control", "controller_node", c.name, opts.namespace, params)]
+
+
+GRAPHS = {"full": full_graph, "sim": sim_graph, "controller": controller_graph}
+
+
+def launch_description(graph: str) -> Any:
+    """The ``LaunchDescription`` of a launch file: its arguments, then one ``Node`` per :class:`NodeSpec`.
+
+    ``launch``/``launch_ros`` are imported here, not at module level, so that the graph above is
+    importable (and tested) where they are not installed.
+    """
+    from ament_index_python.packages import get_package_share_directory
+    from launch import LaunchDescription
+    from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
+    from launch.substitutions import LaunchConfiguration
+    from launch_ros.actions import Node
+
+    build = GRAPHS[graph]
+    defaults = LaunchOptions.defaults_as_strings()
+    arguments = [DeclareLaunchArgument(name, default_value=value, description=DESCRIPTIONS[name])
+                 for name, value in defaults.items()]
+    default_params = os.path.join(get_package_share_directory("birotor_bringup"), "config", "birotor.yaml")
+    arguments.append(DeclareLaunchArgument(
+        "params_file", default_value=default_params,
+        description="parameter defaults of every node (ros__parameters layout); the arguments above override them"))
+
+    def nodes(context: Any) -> list[Any]:
+        opts = LaunchOptions.from_strings({name: LaunchConfiguration(name).perform(context) for name in defaults})
+        params_file = LaunchConfiguration("params_file").perform(context)
+        return [
+            Node(package=spec.package, executable=spec.executable, name=spec.name, namespace=spec.namespace,
+                 parameters=[params_file, spec.parameters], output="screen",
+                 on_exit=[Shutdown(reason=f"{spec.name} finished the run")] if spec.ends_launch else None)
+            for spec in build(opts)
+        ]
+
+    return LaunchDescription([*arguments, OpaqueFunction(function=nodes)])

@@ -1,0 +1,80 @@
+# Parameter defaults of the bi-rotor graph (ros__parameters layout), for every node the launch
+# files start. The launch arguments override the run-specific ones (tail, start, goal, duration,
+# mode, out, ...); edit this file for the rest, or pass your own with params_file:=...
+# Node names as the launch files name them, in any namespace (/** wildcard).
+# SI units; "sim seconds" run on the simulator's /clock, "wall seconds" on the steady clock.
+
+/**/sim:
+  ros__parameters:
+    use_sim_time: true
+    tail: false                # the vehicle with the torque-actuated tail (Table 4.2)
+    vehicle_json: ""           # JSON object of VehicleParams fields overriding Table 4.2; "" = as specified
+    dt: 0.01                   # s, control and physics step (thesis)
+    substeps: 10               # pymunk sub-steps per control step
+    iterations: 10             # pymunk solver iterations
+    mode: lockstep             # lockstep | realtime
+    start: [2.0, 0.0]          # [p_x, p_y] m, or the full state vector
+    goal: [0.0, 0.0]           # [g_x, g_y] m (terminates when 5 m away from it, Eq. 4.20)
+    duration: 4.0              # sim seconds, 0 = forever
+    lockstep_timeout: 1.0      # wall seconds to wait for a controller's answer (then: zero-order hold, late step)
+    command_timeout: 0.1       # sim seconds: an older command cuts the motors (ESC signal loss)
+    wait_for_subscribers: 1    # state subscribers (controllers + recorder) to wait for before the first step
+    wait_for_recorder: false   # also wait for subscribers of rotor_thrust, odom, /clock, /diagnostics
+    settle_time: 0.0           # wall seconds the graph must stay matched before the first step
+    exit_when_done: false      # exit after duration (the launch files end the launch with it)
+    stop_on_exit: true         # end the run when the vehicle leaves the 10 m box (Eq. 4.20)
+    diagnostics_period: 0.1    # sim seconds between /diagnostics reports
+
+# One controller node per mux source, named after its controller (pd, policy).
+/**/pd:
+  ros__parameters:
+    use_sim_time: true
+    controller: pd
+    tail: false
+    vehicle_json: ""
+    # "" = the shipped gains, controller_nodes/config/pd_gains_no_tail.yaml or pd_gains_tail.yaml
+    # (node pd_controller, ros__parameters layout; written by `birotor tune-pd`).
+    gains_file: ""
+    policy_file: ""
+    goal: [0.0, 0.0]
+    output: controllers/pd/cmd  # topic prefix: <output>/thrust, <output>/tail_torque
+
+/**/policy:
+  ros__parameters:
+    use_sim_time: true
+    controller: policy
+    tail: false
+    vehicle_json: ""
+    gains_file: ""
+    policy_file: ""            # required: a policy .npz (or its .json), or a shipped policy's name
+    goal: [0.0, 0.0]
+    dt: 0.01
+    output: controllers/policy/cmd
+
+/**/mux:
+  ros__parameters:
+    use_sim_time: true
+    sources: [pd]              # controller names, highest priority first
+    tail: false
+    select: ""                 # "" = by priority; live: topic mux/select (std_msgs/String) or this parameter
+    swap_at: -1.0              # sim seconds of a scheduled swap to swap_to; < 0 = none
+    swap_to: ""
+    output: cmd                # forwards to cmd/thrust, cmd/tail_torque (the simulator's input)
+    wait_for_sources: true
+    pd:
+      topic: controllers/pd/cmd
+      priority: 2              # the higher, the earlier it is chosen when the selected source is dead
+      timeout: 0.5             # wall seconds without a message: the source is dead, fall back
+    policy:
+      topic: controllers/policy/cmd
+      priority: 1
+      timeout: 0.5
+
+/**/recorder:
+  ros__parameters:
+    use_sim_time: true
+    out: birotor_run.mcap      # the run file (MCAP, rosbag2-compatible)
+    tail: false
+    metadata_file: ""          # JSON run description (runlog.metadata.run_metadata); the launch files pass metadata_json
+    metadata_json: ""
+    wait_for_publishers: true

@@ -1,0 +1,12 @@
+"""One controller publishing straight on cmd/* (no mux), e.g. on another machine than the simulator.
+
+    ros2 launch birotor_bringup controller.launch.py [controllers:=pd|policy] [tail:=true] [gains_file:=G.yaml]
+
+The nodes and their parameters are described in :mod:`birotor_bringup.graph` (function controller_graph).
+"""
+
+from birotor_bringup.graph import launch_description
+
+
+def generate_launch_description():
+    return launch_description("controller")

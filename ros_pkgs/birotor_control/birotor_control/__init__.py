@@ -1,0 +1,1 @@
+"""ROS 2 package ``birotor_control``: thin executables around the ``birotor`` distribution's nodes."""

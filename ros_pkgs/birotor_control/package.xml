@@ -1,0 +1,21 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>birotor_control</name>
+  <version>0.1.0</version>
+  <description>Controller node (cascaded PD or PPO policy) and command mux for the planar bi-rotor. The nodes are the birotor Python distribution's controller_nodes.node and controller_nodes.mux.</description>
+  <maintainer email="birotor@example.com">birotor maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <!-- The nodes themselves come from the birotor Python distribution (pip install -e the repository);
+       it has no rosdep key, see ros_pkgs/README.md. -->
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
