@@ -1,0 +1,346 @@
+"""``birotor fly``: the ROS 2 graph: sim node, controller node(s), command mux and recorder, each
+its own process, on an isolated DDS domain; then the run is evaluated like ``birotor eval``.
+
+Sequence: pick a free random ROS_DOMAIN_ID (or ``--domain-id``), discovery limited to this host
+(``--network``: the subnet); start the controllers (each on ``controllers/<name>/cmd``), the
+mux, the recorder and the simulator. They wait for one another by matching (the mux opens its
+outputs when it hears every controller, the recorder subscribes ``state`` when it hears every
+other topic, the sim steps when it has all its state subscribers and a command publisher),
+so the first step is never lost. The sim exits at the end of the run (``--duration`` or on
+leaving the 10 m box, as ``birotor rollout`` does); the recorder is then stopped (SIGINT:
+it drains and closes the file), then the others (SIGINT, SIGTERM, SIGKILL after timeouts;
+nothing is left behind on an error or Ctrl-C either).
+
+``--swap-at T --swap-to KIND`` starts a second controller (``pd`` with ``--swap-gains YAML``, or
+``policy`` with ``--swap-policy FILE``) and the mux switches to it with the answer to the first
+state at or after T (deterministic in lockstep). ``--mode realtime`` flies in wall-clock time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim_node.params import SimConfig, VehicleParams
+from sim_node.task import BOX_HALF_WIDTH
+
+HELP = "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"
+DEFAULT_START = (2.0, 0.0)
+STARTUP_TIMEOUT = 90.0  # s of wall time for the processes to start and match (a loaded 2-core machine)
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    name: str  # the mux source name
+    kind: str  # pd | policy
+    gains_file: str = ""
+    policy_file: str = ""
+
+    def params(self, vehicle: VehicleParams, goal: tuple[float, float], config: SimConfig) -> dict[str, Any]:
+        return {
+            "use_sim_time": True, "controller": self.kind, "gains_file": self.gains_file,
+            "policy_file": self.policy_file, "tail": vehicle.tail, "vehicle_json": json.dumps(vehicle.to_dict()),
+            "goal": [float(goal[0]), float(goal[1])], "output": f"controllers/{self.name}/cmd", "dt": config.dt,
+        }
+
+
+@dataclass(frozen=True)
+class FlyPlan:
+    """Everything one flight needs (built from the command line by :func:`plan_from_args`)."""
+
+    vehicle: VehicleParams
+    start: tuple[float, ...]
+    controllers: tuple[ControllerSpec, ...]
+    out: Path
+    goal: tuple[float, float] = (0.0, 0.0)
+    duration: float = 4.0
+    mode: str = "lockstep"
+    swap_at: float = -1.0
+    swap_to: str = ""
+    domain_id: int | None = None
+    network: bool = False
+    seed: int | None = None
+    config: SimConfig = field(default_factory=SimConfig)
+    lockstep_timeout: float = 1.0
+    command_timeout: float = 0.1
+
+    @property
+    def source_timeout(self) -> float:
+        # lockstep: generous (a busy machine must not fake a dead controller); realtime: 5 steps.
+        return 0.5 if self.mode == "lockstep" else 5 * self.config.dt
+
+    def sim_params(self) -> dict[str, Any]:
+        return {
+            "tail": self.vehicle.tail, "vehicle_json": json.dumps(self.vehicle.to_dict()),
+            "dt": self.config.dt, "substeps": self.config.substeps, "iterations": self.config.iterations,
+            "start": [float(v) for v in self.start], "goal": [float(v) for v in self.goal], "mode": self.mode,
+            "duration": float(self.duration), "lockstep_timeout": self.lockstep_timeout,
+            "command_timeout": self.command_timeout, "wait_for_subscribers": len(self.controllers) + 1,
+            "wait_for_recorder": True, "settle_time": 0.5, "exit_when_done": True, "stop_on_exit": True,
+            # realtime: SCHED_FIFO for the clock-keeping sim when permitted (a warning otherwise)
+            "realtime_priority": 10 if self.mode == "realtime" else 0,
+        }
+
+    def mux_params(self) -> dict[str, Any]:
+        # The mux (steady-clock timeouts) and the recorder (message stamps) never read the ROS
+        # clock: without use_sim_time they spare the loop two /clock deliveries per step.
+        params: dict[str, Any] = {
+            "use_sim_time": False, "sources": [c.name for c in self.controllers], "tail": self.vehicle.tail,
+            "select": self.controllers[0].name, "swap_at": float(self.swap_at), "swap_to": self.swap_to,
+        }
+        for i, c in enumerate(self.controllers):
+            params[f"{c.name}.topic"] = f"controllers/{c.name}/cmd"
+            params[f"{c.name}.priority"] = len(self.controllers) - i
+            params[f"{c.name}.timeout"] = self.source_timeout
+        return params
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--controller", choices=("pd", "policy"), default="pd", help="the controller that takes off")
+    parser.add_argument("--tail", action="store_true", help="the vehicle with the torque-actuated tail")
+    parser.add_argument("--start", nargs=2, type=float, metavar=("PX", "PY"), default=DEFAULT_START,
+                        help="start position, m (default 2 0)")
+    parser.add_argument("--goal", nargs=2, type=float, metavar=("GX", "GY"), default=(0.0, 0.0),
+                        help="goal position, m (default 0 0)")
+    parser.add_argument("--duration", type=float, default=4.0, help="seconds of sim time (default %(default)s)")
+    parser.add_argument("--out", type=Path, metavar="RUN.mcap",
+                        help="run file (default runs/fly_<controller>_<vehicle>.mcap)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep: deterministic, as fast as the loop goes; realtime: wall clock")
+    parser.add_argument("--gains", type=Path, metavar="YAML", help="PD gains of the first controller")
+    parser.add_argument("--policy", metavar="FILE", help="policy file (or shipped name) of the first controller")
+    parser.add_argument("--swap-at", type=float, metavar="T", help="swap controllers at sim time T, s")
+    parser.add_argument("--swap-to", choices=("pd", "policy"), metavar="KIND", help="the controller swapped to")
+    parser.add_argument("--swap-gains", type=Path, metavar="YAML", help="PD gains of the controller swapped to")
+    parser.add_argument("--swap-policy", metavar="FILE", help="policy of the controller swapped to")
+    parser.add_argument("--domain-id", type=int, metavar="N", help="ROS_DOMAIN_ID (default: a free random one)")
+    parser.add_argument("--network", action="store_true",
+                        help="open discovery to the subnet (default: this host only)")
+    parser.add_argument("--seed", type=int, help="recorded in the run")
+    parser.add_argument("--json", action="store_true", help="print the evaluation as one JSON object")
+    parser.add_argument("--logs", type=Path, metavar="DIR", help="keep the nodes' parameter files and logs here")
+
+
+def _check_file(path: Path | None, what: str) -> str:
+    if path is None:
+        return ""
+    if not Path(path).is_file():
+        raise ValueError(f"{what} {path}: no such file")
+    return str(Path(path).resolve())
+
+
+def _policy_path(value: str | None) -> str:
+    if value is None:
+        return ""
+    path = Path(value)
+    return str(path.resolve()) if path.exists() else value  # else a shipped policy's name
+
+
+def plan_from_args(args: argparse.Namespace) -> FlyPlan:
+    """Validate the command line into a :class:`FlyPlan` (ValueError names what is wrong)."""
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")
+    for name, pair in (("--start", args.start), ("--goal", args.goal)):
+        if not all(math.isfinite(v) for v in pair):
+            raise ValueError(f"{name} must be finite numbers, got {list(pair)}")
+    if max(abs(args.start[0] - args.goal[0]), abs(args.start[1] - args.goal[1])) > BOX_HALF_WIDTH:
+        raise ValueError(f"the start is more than {BOX_HALF_WIDTH} m from the goal: the run would end at once (4.20)")
+    if args.controller == "policy" and not args.policy:
+        raise ValueError("--controller policy needs --policy FILE")
+    if args.controller == "pd" and args.policy:
+        raise ValueError("--policy applies to --controller policy")
+    if (args.swap_at is None) != (args.swap_to is None):
+        raise ValueError("--swap-at and --swap-to go together")
+    if args.swap_at is not None and not (math.isfinite(args.swap_at) and 0 <= args.swap_at < args.duration):
+        raise ValueError(f"--swap-at must be within the flight [0, {args.duration}) s, got {args.swap_at}")
+    if args.swap_to is None and (args.swap_gains or args.swap_policy):
+        raise ValueError("--swap-gains / --swap-policy need --swap-at and --swap-to")
+    if args.swap_to == "policy" and not args.swap_policy:
+        raise ValueError("--swap-to policy needs --swap-policy FILE")
+    if args.swap_to == "pd" and args.swap_policy:
+        raise ValueError("--swap-policy applies to --swap-to policy")
+    if args.domain_id is not None and not 0 <= args.domain_id <= 232:
+        raise ValueError(f"--domain-id must be in 0..232, got {args.domain_id}")
+    vehicle = VehicleParams.for_tail(args.tail)
+    first = ControllerSpec(args.controller, args.controller, _check_file(args.gains, "--gains"),
+                           _policy_path(args.policy))
+    controllers = [first]
+    swap_to = ""
+    if args.swap_to is not None:
+        name = args.swap_to if args.swap_to != first.name else f"{args.swap_to}_2"
+        controllers.append(ControllerSpec(name, args.swap_to, _check_file(args.swap_gains, "--swap-gains"),
+                                          _policy_path(args.swap_policy)))
+        swap_to = name
+    out = args.out or Path("runs") / f"fly_{args.controller}_{'tail' if args.tail else 'no_tail'}.mcap"
+    if out.is_dir():
+        raise ValueError(f"{out} is a directory")
+    start = np.zeros(vehicle.state_dim)
+    start[:2] = args.start
+    return FlyPlan(
+        vehicle=vehicle, start=tuple(float(v) for v in start), controllers=tuple(controllers), out=out,
+        goal=(float(args.goal[0]), float(args.goal[1])), duration=float(args.duration), mode=args.mode,
+        swap_at=-1.0 if args.swap_at is None else float(args.swap_at), swap_to=swap_to,
+        domain_id=args.domain_id, network=args.network, seed=args.seed,
+    )
+
+
+def describe_controller(spec: ControllerSpec, vehicle: VehicleParams, config: SimConfig) -> dict[str, Any]:
+    """Build the control law here too: a bad gains/policy file fails before any process starts,
+    and its description (gains, or policy file and hash) goes into the run metadata."""
+    if spec.kind == "pd":
+        from controller_nodes.pd import PDController, PDGains
+
+        gains = PDGains.from_yaml(spec.gains_file) if spec.gains_file else PDGains.default(vehicle.tail)
+        return PDController(vehicle, gains).describe()
+    from controller_nodes import policy
+
+    path = Path(spec.policy_file)
+    if not path.exists() and path.suffix == "":
+        path = policy.shipped_policy(spec.policy_file)
+    return policy.load_policy_controller(path, vehicle, config).describe()
+
+
+@dataclass
+class FlyResult:
+    out: Path
+    domain_id: int
+    wall_time: float
+    exit_codes: dict[str, int]
+    rss_mb: dict[str, float]  # peak sampled resident memory per node
+    pids: dict[str, int]
+
+
+def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = None) -> FlyResult:
+    """Run one flight (see the module doc); ``monitor(graph)`` is called every 0.1 s while it flies."""
+    from birotor.graph import Graph, NodeFailed, free_domain_id, graph_env, rss_mb
+    from runlog.metadata import run_metadata
+
+    descriptions = [describe_controller(c, plan.vehicle, plan.config) for c in plan.controllers]
+    extra: dict[str, Any] = {
+        "sim_mode": plan.mode,
+        "graph": {"controllers": [asdict(c) for c in plan.controllers], "mux_select": plan.controllers[0].name},
+    }
+    if plan.swap_to:
+        extra["swap"] = {"at": plan.swap_at, "to": plan.swap_to, "controller": descriptions[1]}
+    metadata = run_metadata(
+        plan.vehicle, descriptions[0], plan.start, plan.goal, seed=plan.seed, mode="ros_graph", config=plan.config,
+        duration=plan.duration, extra=extra,
+    )
+    out = plan.out.resolve()
+    # Recorded next to the target and renamed once complete: a failed flight never eats an old
+    # run; its partial recording stays as RUN.mcap.part (``birotor recover`` reads it).
+    part = out.with_name(out.name + ".part")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    domain = plan.domain_id if plan.domain_id is not None else free_domain_id()
+    meta_file = workdir / "run_metadata.json"
+    workdir.mkdir(parents=True, exist_ok=True)
+    meta_file.write_text(json.dumps(metadata))
+    peak: dict[str, float] = {}
+    started = time.monotonic()
+    graph = Graph(graph_env(domain, plan.network), workdir)
+    try:
+        with graph:
+            for spec, desc in zip(plan.controllers, descriptions, strict=True):
+                if spec.kind == "pd":
+                    # The gains read once, here: the node flies exactly what the metadata records.
+                    from controller_nodes.pd import PDGains
+
+                    gains_file = workdir / f"{spec.name}_gains.yaml"
+                    source = spec.gains_file or "the shipped gains"
+                    PDGains.from_dict(desc["gains"]).to_yaml(gains_file, provenance=f"birotor fly: {source}")
+                    spec = replace(spec, gains_file=str(gains_file))
+                graph.start_node("controller", spec.name, spec.params(plan.vehicle, plan.goal, plan.config))
+            graph.start_node("mux", "mux", plan.mux_params())
+            graph.start_node("recorder", "recorder", {
+                "use_sim_time": False, "out": str(part), "metadata_file": str(meta_file), "tail": plan.vehicle.tail,
+            })
+            graph.start_node("sim", "sim", plan.sim_params())
+            others = [n for n in graph.procs if n != "sim"]
+            # Sim time runs at least 10x slower than the loop can in lockstep on a loaded machine;
+            # realtime takes the duration. Either way the startup budget comes on top.
+            budget = STARTUP_TIMEOUT + plan.duration * (10.0 if plan.mode == "lockstep" else 1.5)
+            deadline = time.monotonic() + budget
+            rc = None
+            while rc is None and time.monotonic() < deadline:
+                try:
+                    rc = graph.wait("sim", 0.1, watch=others)
+                except NodeFailed as exc:
+                    raise ValueError(f"the flight failed: {exc}") from None
+                for name, proc in graph.procs.items():
+                    value = rss_mb(proc.pid)
+                    if value == value:
+                        peak[name] = max(peak.get(name, 0.0), value)
+                if monitor is not None:
+                    monitor(graph)
+            if rc is None:
+                raise ValueError(f"the flight did not finish within {budget:.0f} s of wall time:\n{graph.log('sim')}")
+            if rc != 0:
+                raise ValueError(f"the sim node failed (exit code {rc}):\n{graph.log('sim')}")
+            codes = {"sim": rc}
+            codes.update(graph.stop(["recorder"], timeout=10.0))
+            codes.update(graph.stop())
+            pids = {n: p.pid for n, p in graph.procs.items()}
+            if codes.get("recorder") not in (0,):
+                raise ValueError(f"the recorder failed (exit code {codes.get('recorder')}), partial recording "
+                                 f"{part}:\n{graph.log('recorder')}")
+    except KeyboardInterrupt:
+        # Ctrl-C: the Graph has stopped every node; a recorder that closed its file cleanly
+        # leaves a shortened but complete run.
+        rec = graph.procs.get("recorder")
+        if rec is not None and rec.returncode == 0 and part.exists():
+            part.replace(out)
+            print(f"birotor fly: interrupted; the run so far is in {out}", file=sys.stderr)
+        raise
+    part.replace(out)
+    return FlyResult(out=out, domain_id=domain, wall_time=time.monotonic() - started, exit_codes=codes,
+                     rss_mb=peak, pids=pids)
+
+
+def run(args: argparse.Namespace) -> int:
+    from birotor.graph import sim_diagnostics
+    from runlog.metrics import evaluate
+    from runlog.reader import read_run
+
+    plan = plan_from_args(args)
+
+    def _terminate(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # the Graph context stops every node on the way out
+
+    signal.signal(signal.SIGTERM, _terminate)
+    if args.logs is not None:
+        result = fly(plan, args.logs)
+    else:
+        with tempfile.TemporaryDirectory(prefix="birotor-fly-") as tmp:
+            result = fly(plan, Path(tmp))
+    diags = sim_diagnostics(result.out)
+    final = diags[-1] if diags else {}
+    evaluation = evaluate(read_run(result.out))
+    evaluation["graph"] = {
+        "mode": plan.mode, "domain_id": result.domain_id, "steps": final.get("steps"),
+        "late_steps": final.get("late_steps"), "rejected_commands": final.get("rejected_commands"),
+        "steps_per_second": final.get("steps_per_second"), "wall_time": round(result.wall_time, 3),
+    }
+    if args.json:
+        from birotor.commands.evaluate import _json_safe
+
+        print(json.dumps(_json_safe(evaluation)))
+        return 0
+    from birotor.commands.evaluate import table
+
+    g = evaluation["graph"]
+    print(f"fly {plan.mode} on ROS_DOMAIN_ID {result.domain_id}: {g['steps']} steps, {g['late_steps']} late, "
+          f"{g['rejected_commands']} rejected commands, {g['steps_per_second']} steps/s; "
+          f"{result.wall_time:.1f} s wall -> {result.out}", file=sys.stderr)
+    print(table([evaluation]))
+    return 0

@@ -1,0 +1,220 @@
+"""Process supervision for the ROS 2 graph (``birotor fly``, ``birotor bench loop``, the tests).
+
+No ``rclpy`` here: nodes run in their own processes (``python -m birotor.cli node KIND``) with
+their parameters in a ``ros__parameters`` YAML file each, on an isolated DDS domain:
+:func:`graph_env` sets ``ROS_DOMAIN_ID`` and limits discovery to this host unless asked
+otherwise (``ROS_AUTOMATIC_DISCOVERY_RANGE`` = ``LOCALHOST`` / ``SUBNET``).
+
+:class:`Graph` never leaves a process behind: stopping is SIGINT, then SIGTERM, then SIGKILL
+after timeouts; it is a context manager (an exception or Ctrl-C in the caller stops every
+node); and every child gets ``PR_SET_PDEATHSIG`` = SIGTERM, so even a SIGKILLed supervisor
+takes its nodes with it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+# Fast DDS / RTPS well-known ports (PB 7400, DG 250, PG 2, d1 10, d3 11): participant p of
+# domain d listens for discovery unicast on 7410 + 250 d + 2 p and user traffic on 7411 + ...
+_PB, _DG, _PG = 7400, 250, 2
+MAX_DOMAIN_ID = 101  # the range ROS 2 recommends on Linux (ephemeral ports above)
+
+
+def domain_ports_free(domain_id: int, participants: int = 6) -> bool:
+    """True if nobody on this host uses the first ``participants`` participant ports of the domain."""
+    for p in range(participants):
+        for offset in (10, 11):
+            port = _PB + _DG * domain_id + _PG * p + offset
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                try:
+                    s.bind(("0.0.0.0", port))
+                except OSError:
+                    return False
+    return True
+
+
+def free_domain_id(rng: random.Random | None = None, avoid: Sequence[int] = ()) -> int:
+    """A random ROS_DOMAIN_ID in 1..101 that no DDS participant on this host is using."""
+    rng = rng or random.Random()
+    candidates = [d for d in range(1, MAX_DOMAIN_ID + 1) if d not in avoid]
+    rng.shuffle(candidates)
+    for d in candidates:
+        if domain_ports_free(d):
+            return d
+    raise OSError("no free ROS_DOMAIN_ID in 1..101 on this host")
+
+
+def graph_env(domain_id: int, network: bool = False, base: Mapping[str, str] | None = None) -> dict[str, str]:
+    """Environment for the graph's processes: the domain, discovery range, ament prefix."""
+    if not 0 <= domain_id <= 232:
+        raise ValueError(f"ROS_DOMAIN_ID must be in 0..232, got {domain_id}")
+    env = dict(os.environ if base is None else base)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET" if network else "LOCALHOST"
+    prefix = sys.prefix
+    parts = [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    if prefix not in parts:
+        env["AMENT_PREFIX_PATH"] = os.pathsep.join([prefix, *parts])
+    # Fast DDS's asynchronous publication (rmw_fastrtps's default here) hands every sample to a
+    # background thread: one more thread wake per hop. Synchronous writes in the caller's thread
+    # measured ~1.6x the lockstep rate (sim + PD + mux: ~1050 against ~650 steps/s).
+    env.setdefault("RMW_FASTRTPS_PUBLICATION_MODE", "SYNCHRONOUS")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def ros_params_yaml(params: Mapping[str, Any]) -> str:
+    """A parameters file (``ros__parameters`` layout) for whatever node loads it."""
+    return yaml.safe_dump({"/**": {"ros__parameters": dict(params)}}, sort_keys=False)
+
+
+def node_command(kind: str, name: str, params_file: Path, namespace: str | None = None) -> list[str]:
+    """argv that runs node ``kind`` named ``name`` with its parameters file."""
+    argv = [sys.executable, "-m", "birotor.cli", "node", kind, "--ros-args", "-r", f"__node:={name}"]
+    if namespace is not None:
+        argv += ["-r", f"__ns:={namespace}"]
+    return [*argv, "--params-file", str(params_file)]
+
+
+def _die_with_parent() -> None:
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class NodeFailed(RuntimeError):
+    """A node of the graph exited when it should not have."""
+
+
+class Graph:
+    """A set of node processes, their logs in ``workdir``; use as a context manager."""
+
+    def __init__(self, env: Mapping[str, str], workdir: Path) -> None:
+        self.env = dict(env)
+        self.workdir = Path(workdir)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: dict[str, Any] = {}
+
+    def params_file(self, name: str, params: Mapping[str, Any]) -> Path:
+        path = self.workdir / f"{name}.yaml"
+        path.write_text(ros_params_yaml(params))
+        return path
+
+    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
+        if name in self.procs:
+            raise ValueError(f"a node named {name} is already running")
+        log = open(self.workdir / f"{name}.log", "wb")
+        self._logs[name] = log
+        proc = subprocess.Popen(
+            list(argv), env=self.env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+            preexec_fn=_die_with_parent,
+        )
+        self.procs[name] = proc
+        return proc
+
+    def start_node(self, kind: str, name: str, params: Mapping[str, Any]) -> subprocess.Popen[bytes]:
+        return self.start(name, node_command(kind, name, self.params_file(name, params)))
+
+    def log(self, name: str, last: int = 2000) -> str:
+        try:
+            text = (self.workdir / f"{name}.log").read_text(errors="replace")
+        except OSError:
+            return ""
+        return text[-last:]
+
+    def exited(self) -> dict[str, int]:
+        """Nodes that have exited, with their return codes."""
+        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+
+    def wait(self, name: str, timeout: float, watch: Sequence[str] = ()) -> int | None:
+        """Wait for ``name`` to exit (its code, or None on timeout); a node of ``watch`` exiting first
+        raises :class:`NodeFailed` with its log."""
+        deadline = time.monotonic() + timeout
+        proc = self.procs[name]
+        while time.monotonic() < deadline:
+            rc = proc.poll()
+            if rc is not None:
+                return rc
+            for other in watch:
+                orc = self.procs[other].poll()
+                if orc is not None:
+                    raise NodeFailed(f"node {other} exited with code {orc}:\n{self.log(other)}")
+            time.sleep(0.02)
+        return None
+
+    def stop(self, names: Sequence[str] | None = None, timeout: float = 5.0) -> dict[str, int]:
+        """SIGINT, then SIGTERM, then SIGKILL: every process in ``names`` (default all) is gone after."""
+        targets = [n for n in (names if names is not None else list(self.procs)) if n in self.procs]
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+            alive = [n for n in targets if self.procs[n].poll() is None]
+            if not alive:
+                break
+            for n in alive:
+                try:
+                    self.procs[n].send_signal(sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + wait
+            while time.monotonic() < deadline and any(self.procs[n].poll() is None for n in alive):
+                time.sleep(0.02)
+        codes = {}
+        for n in targets:
+            try:
+                codes[n] = self.procs[n].wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
+                codes[n] = -9
+        return codes
+
+    def close(self) -> None:
+        self.stop()
+        for log in self._logs.values():
+            log.close()
+
+    def __enter__(self) -> Graph:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory (VmRSS) of a process, MB; NaN if it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def sim_diagnostics(path: str | Path) -> list[dict[str, str]]:
+    """Every ``birotor/sim`` status recorded on /diagnostics in a run file, as key -> value maps."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out: list[dict[str, str]] = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _schema, _channel, _message, msg in reader.iter_decoded_messages(topics=["/diagnostics"]):
+            for status in msg.status:
+                if status.name == "birotor/sim":
+                    out.append({kv.key: kv.value for kv in status.values})
+    return out

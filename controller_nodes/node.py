@@ -1,0 +1,167 @@
+"""The generic controller node: any :class:`~controller_nodes.base.Controller` on the ROS 2 graph.
+
+Subscribes ``state`` (sensor_msgs/JointState), answers every state message with one command:
+the tail torque on ``<output>/tail_torque`` (tailed vehicle) and then the thrust on
+``<output>/thrust``, tagged with the stamp of the state it answers (the lockstep protocol of
+:mod:`sim_node.node`). ``output`` defaults to ``cmd`` (straight to the simulator); under the
+command mux each controller gets its own, e.g. ``controllers/pd/cmd``.
+
+Parameters (one mapping, :func:`config_from_parameters`): ``controller`` (``pd`` | ``policy``),
+``gains_file`` (PD gains YAML, "" = the shipped gains), ``policy_file`` (``.npz``/``.json`` or a
+shipped policy's name), ``tail``, ``vehicle_json``, ``dt``, ``goal`` ([g_x, g_y]: the controller
+sees the error state, thesis ch. 3.1), ``output``. It runs on sim time (``use_sim_time``); its
+law needs no clock: it is the state's stamp that dates an answer. A state stamped 0 starts a
+run: the controller is ``reset()`` (a policy's rotor-speed estimate starts from hover again).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray
+
+from controller_nodes.base import Controller, error_state
+from sim_node import ros_messages as rm
+from sim_node.node import (
+    DEFAULT_NAMESPACE,
+    RELIABLE,
+    LeanExecutor,
+    Stop,
+    as_float,
+    as_floats,
+    node_main,
+    param,
+    stamp_ns,
+    tag_thrust,
+    vehicle_from_parameters,
+)
+from sim_node.params import SimConfig, VehicleParams
+
+KINDS = ("pd", "policy")
+
+
+@dataclass(frozen=True)
+class ControllerNodeConfig:
+    """What the controller node is told. ``gains_file``/``policy_file``: "" = none."""
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams.no_tail)
+    controller: str = "pd"
+    gains_file: str = ""
+    policy_file: str = ""
+    goal: tuple[float, float] = (0.0, 0.0)
+    output: str = "cmd"
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def __post_init__(self) -> None:
+        if self.controller not in KINDS:
+            raise ValueError(f"controller must be one of {KINDS}, got {self.controller!r}")
+        if self.controller == "policy" and not self.policy_file:
+            raise ValueError("controller 'policy' needs the parameter policy_file")
+        if self.controller == "pd" and self.policy_file:
+            raise ValueError("policy_file applies to controller 'policy'")
+        if self.controller == "policy" and self.gains_file:
+            raise ValueError("gains_file applies to controller 'pd'")
+        if len(self.goal) != 2 or not all(math.isfinite(v) for v in self.goal):
+            raise ValueError(f"goal must be 2 finite values [g_x, g_y], got {list(self.goal)}")
+        if not self.output or self.output.startswith("/") or self.output.endswith("/"):
+            raise ValueError(f"output must be a relative topic prefix such as 'cmd', got {self.output!r}")
+
+
+def config_from_parameters(node: Node) -> ControllerNodeConfig:
+    """The one mapping of the controller node's ROS parameters onto :class:`ControllerNodeConfig`."""
+    d = ControllerNodeConfig()
+    return ControllerNodeConfig(
+        vehicle=vehicle_from_parameters(node),
+        controller=str(param(node, "controller", d.controller)),
+        gains_file=str(param(node, "gains_file", d.gains_file)),
+        policy_file=str(param(node, "policy_file", d.policy_file)),
+        goal=as_floats(param(node, "goal", list(d.goal)), "goal"),  # type: ignore[arg-type]
+        output=str(param(node, "output", d.output)),
+        sim=SimConfig(dt=as_float(param(node, "dt", d.sim.dt), "dt")),
+    )
+
+
+def build_controller(cfg: ControllerNodeConfig) -> Controller:
+    """The control law the configuration names; a bad gains or policy file is a ValueError."""
+    if cfg.controller == "pd":
+        from controller_nodes.pd import PDController, PDGains
+
+        gains = PDGains.from_yaml(cfg.gains_file) if cfg.gains_file else PDGains.default(cfg.vehicle.tail)
+        return PDController(cfg.vehicle, gains)
+    try:
+        from controller_nodes import policy
+    except ImportError as exc:
+        raise ValueError(f"the policy controller is not available: {exc}") from exc
+    path = Path(cfg.policy_file)
+    if not path.exists() and path.suffix == "":
+        path = policy.shipped_policy(cfg.policy_file)
+    return policy.load_policy_controller(path, cfg.vehicle, cfg.sim)
+
+
+class ControllerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("controller", namespace=DEFAULT_NAMESPACE, start_parameter_services=False)
+        self.cfg = config_from_parameters(self)
+        self.vehicle = self.cfg.vehicle
+        self.controller = build_controller(self.cfg)
+        out = self.cfg.output
+        self.pub_tail = (
+            self.create_publisher(Float64, f"{out}/tail_torque", RELIABLE) if self.vehicle.tail else None
+        )
+        self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RELIABLE)
+        self.create_subscription(JointState, "state", self._on_state, RELIABLE)
+        self.executor_ = LeanExecutor(self)
+        self.answers = 0
+        self.bad_states = 0
+        self.get_logger().info(
+            f"{self.cfg.controller} controller ({'tail' if self.vehicle.tail else 'no tail'}) -> "
+            f"{self.pub_thrust.topic_name}"
+        )
+
+    def _on_state(self, msg: JointState) -> None:
+        t = stamp_ns(msg.header.stamp)
+        try:
+            state = rm.state_from_msg(self.vehicle, msg)
+        except ValueError as exc:
+            self.bad_states += 1
+            self.get_logger().error(f"ignoring state at t={t} ns: {exc}", throttle_duration_sec=1.0)
+            return
+        if t == 0:
+            self.controller.reset()
+        cmd = np.asarray(self.controller.compute(error_state(state, self.cfg.goal)), dtype=float)
+        if cmd.shape != (self.vehicle.command_dim,) or not np.all(np.isfinite(cmd)):
+            self.get_logger().error(f"controller gave an unusable command {cmd.tolist()}: not sent",
+                                    throttle_duration_sec=1.0)
+            return
+        if self.pub_tail is not None:
+            self.pub_tail.publish(rm.tail_cmd_msg(cmd[2]))  # before the thrust: sim_node.node's protocol
+        self.pub_thrust.publish(tag_thrust(rm.thrust_cmd_msg(cmd), t))
+        self.answers += 1
+
+    def run(self) -> int:
+        spin = self.executor_.spin_once
+        while not Stop.requested:
+            spin(0.1)
+        return 0
+
+    def close(self) -> None:
+        pass
+
+    def describe(self) -> dict[str, Any]:
+        return self.controller.describe()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of the controller node (``birotor node controller``, ros_pkgs' executable)."""
+    return node_main(ControllerNode, args, "controller node")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,218 @@
+"""The recorder node: the run's topics, as serialized messages, into a run file.
+
+Subscribes (``raw=True``: the CDR bytes are written as they came, nothing is decoded but a
+stamp) to ``/clock``, ``state``, ``rotor_thrust``, ``odom``, ``cmd/thrust``, ``cmd/tail_torque``
+(tail) and ``/diagnostics``, and writes them with :class:`runlog.writer.RunWriter`: the same
+format as ``birotor rollout`` (log and publish time = sim time, ns; see :mod:`runlog.rollout`):
+
+* ``/clock``, ``state``, ``odom``, ``/diagnostics``: their own stamp (read from the CDR bytes:
+  the stamp is the first field);
+* ``rotor_thrust``: the stamp of the latest state (the simulator publishes it right after);
+* ``cmd/thrust``: the stamp of the state it answers (its lockstep tag, :mod:`sim_node.node`;
+  an untagged command: the latest state's stamp);
+* ``cmd/tail_torque``: held until the thrust that follows it and logged with that thrust's
+  time (controllers publish the tail torque first).
+
+Memory stays flat: the writer closes a chunk every second of sim time, nothing else is kept.
+SIGINT or SIGTERM: serve what is already queued (until the graph has been quiet for 0.2 s,
+at most 2 s), then close the file properly. Parameters (:func:`config_from_parameters`):
+``out`` (the run file), ``metadata_file`` (a JSON file holding the run description,
+:func:`runlog.metadata.run_metadata`) or ``metadata_json`` (the same as a string), ``tail``,
+``wait_for_publishers`` (subscribe ``state`` only once every other topic has a publisher, so
+that the simulator, which waits for its state subscribers, starts when the recorder hears
+the whole graph).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from runlog.writer import RunWriter, qos_profile
+from sim_node import ros_messages as rm
+from sim_node.node import (
+    DEFAULT_NAMESPACE,
+    DIAGNOSTICS_TOPIC,
+    RECORDING,
+    RELIABLE,
+    LeanExecutor,
+    Stop,
+    as_bool,
+    node_main,
+    param,
+    thrust_tag_raw,
+)
+from sim_node.params import VehicleParams
+
+DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+_STAMP = struct.Struct("<iI")
+_STAMP_BE = struct.Struct(">iI")
+
+
+def cdr_stamp_ns(data: bytes) -> int:
+    """The leading builtin_interfaces/Time of a CDR message (Clock, or any message with a header)."""
+    if len(data) < 12:
+        raise ValueError(f"message of {len(data)} bytes is too short to hold a stamp")
+    sec, nanosec = (_STAMP if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    out: Path
+    metadata: dict[str, Any] = field(default_factory=dict)
+    vehicle: VehicleParams = field(default_factory=VehicleParams.no_tail)
+    wait_for_publishers: bool = True
+
+    def __post_init__(self) -> None:
+        if not str(self.out):
+            raise ValueError("parameter out (the run file) is required")
+        if self.out.is_dir():
+            raise ValueError(f"out {self.out} is a directory")
+        if not self.out.parent.is_dir():
+            raise ValueError(f"out {self.out}: directory {self.out.parent} does not exist")
+
+
+def config_from_parameters(node: Node) -> RecorderConfig:
+    """The one mapping of the recorder's ROS parameters onto :class:`RecorderConfig`."""
+    out = str(param(node, "out", ""))
+    meta_file = str(param(node, "metadata_file", ""))
+    meta_json = str(param(node, "metadata_json", ""))
+    tail = as_bool(param(node, "tail", False), "tail")
+    if meta_file and meta_json:
+        raise ValueError("give metadata_file or metadata_json, not both")
+    metadata: dict[str, Any] = {}
+    try:
+        if meta_file:
+            metadata = json.loads(Path(meta_file).read_text())
+        elif meta_json:
+            metadata = json.loads(meta_json)
+    except OSError as exc:
+        raise ValueError(f"metadata_file {meta_file}: {exc}") from exc
+    except ValueError as exc:
+        raise ValueError(f"run metadata is not valid JSON: {exc}") from exc
+    if not isinstance(metadata, dict):
+        raise ValueError("run metadata must be a JSON object")
+    vehicle = VehicleParams.for_tail(tail)
+    if isinstance(metadata.get("vehicle"), dict):
+        vehicle = VehicleParams.from_dict(metadata["vehicle"])
+        if vehicle.tail != tail:
+            raise ValueError(f"parameter tail={tail} contradicts the run metadata's vehicle (tail={vehicle.tail})")
+    return RecorderConfig(
+        out=Path(out), metadata=metadata, vehicle=vehicle,
+        wait_for_publishers=as_bool(param(node, "wait_for_publishers", True), "wait_for_publishers"),
+    )
+
+
+class RecorderNode(Node):
+    def __init__(self) -> None:
+        super().__init__("recorder", namespace=DEFAULT_NAMESPACE, start_parameter_services=False)
+        self.cfg = config_from_parameters(self)
+        self.writer = RunWriter(self.cfg.out, self.cfg.metadata)
+        self.last_state_ns = 0
+        self.pending_tail: bytes | None = None
+        self.counts: dict[str, int] = {}
+        self.executor_ = LeanExecutor(self)
+        self._topics: dict[str, str] = {}
+        v = self.cfg.vehicle
+        self.other_subs = [
+            self._subscribe(rm.CLOCK_TOPIC, rm.Clock, rm.CLOCK_TYPE, self._stamped),
+            self._subscribe("rotor_thrust", Float64MultiArray, rm.RELATIVE_TOPICS["rotor_thrust"], self._at_state),
+            self._subscribe("odom", rm.Odometry, rm.RELATIVE_TOPICS["odom"], self._stamped),
+            self._subscribe(DIAGNOSTICS_TOPIC, _diag_type(), DIAGNOSTICS_TYPE, self._stamped),
+        ]
+        if v.tail:
+            self.other_subs.append(
+                self._subscribe("cmd/tail_torque", rm.Float64, rm.RELATIVE_TOPICS["cmd/tail_torque"], self._tail))
+        self.other_subs.append(
+            self._subscribe("cmd/thrust", Float64MultiArray, rm.RELATIVE_TOPICS["cmd/thrust"], self._command))
+        self.state_sub: Any = None
+
+    def _subscribe(self, name: str, msg_type: Any, type_name: str, handler: Any) -> Any:
+        holder: dict[str, str] = {}
+        sub = self.create_subscription(msg_type, name, lambda data: handler(holder["topic"], data), RECORDING,
+                                       raw=True)
+        topic = sub.topic_name
+        holder["topic"] = topic
+        qos = qos_profile(depth=RELIABLE.depth)
+        self.writer.add_channel(topic, type_name, [qos])
+        self.counts[topic] = 0
+        return sub
+
+    # --- handlers (raw CDR bytes) ---------------------------------------------------------
+    def _write(self, topic: str, data: bytes, t_ns: int) -> None:
+        self.writer.write(topic, data, t_ns)
+        self.counts[topic] += 1
+
+    def _stamped(self, topic: str, data: bytes) -> None:
+        self._write(topic, data, cdr_stamp_ns(data))
+
+    def _state(self, topic: str, data: bytes) -> None:
+        self.last_state_ns = cdr_stamp_ns(data)
+        self._write(topic, data, self.last_state_ns)
+
+    def _at_state(self, topic: str, data: bytes) -> None:
+        self._write(topic, data, self.last_state_ns)
+
+    def _tail(self, topic: str, data: bytes) -> None:
+        if self.pending_tail is not None:  # two tail torques without a thrust between them
+            self._write(topic, self.pending_tail, self.last_state_ns)
+        self.pending_tail = data
+        self._tail_topic = topic
+
+    def _command(self, topic: str, data: bytes) -> None:
+        tag = thrust_tag_raw(data)
+        t = self.last_state_ns if tag is None else tag
+        if self.pending_tail is not None:
+            self._write(self._tail_topic, self.pending_tail, t)
+            self.pending_tail = None
+        self._write(topic, data, t)
+
+    # --- loop -----------------------------------------------------------------------------
+    def run(self) -> int:
+        spin = self.executor_.spin_once
+        if self.cfg.wait_for_publishers:
+            while not Stop.requested and not all(s.get_publisher_count() >= 1 for s in self.other_subs):
+                spin(0.02)
+        if not Stop.requested:
+            self.state_sub = self._subscribe("state", rm.JointState, rm.RELATIVE_TOPICS["state"], self._state)
+        while not Stop.requested:
+            spin(0.1)
+        # Drain what is already on its way, then close the file.
+        deadline = time.monotonic() + 2.0
+        quiet_since = time.monotonic()
+        while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.2:
+            if spin(0.05):
+                quiet_since = time.monotonic()
+        return 0
+
+    def close(self) -> None:
+        if self.pending_tail is not None:
+            self._write(self._tail_topic, self.pending_tail, self.last_state_ns)
+            self.pending_tail = None
+        self.writer.close()
+        summary = ", ".join(f"{t} {n}" for t, n in self.counts.items())
+        print(f"recorder: wrote {self.cfg.out}: {summary}", file=sys.stderr, flush=True)
+
+
+def _diag_type() -> Any:
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    return DiagnosticArray
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of the recorder (``birotor node recorder``, ros_pkgs' executable)."""
+    return node_main(RecorderNode, args, "recorder node")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

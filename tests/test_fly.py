@@ -1,0 +1,170 @@
+"""``birotor fly``: the ROS 2 graph in real processes, against the in-process loop.
+
+Each flight is ~2 s of sim time in lockstep on its own free ROS_DOMAIN_ID; the Graph context
+of :func:`birotor.commands.fly.fly` stops every process, and a fixture checks none is left.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from birotor.commands import fly as fly_cmd
+from controller_nodes.pd import PDController, PDGains
+from controller_nodes.runner import run as run_loop
+from runlog.reader import read_run
+from sim_node.params import VehicleParams
+
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
+DURATION = 2.0
+
+
+def _args(**overrides: object) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    fly_cmd.configure(parser)
+    args = parser.parse_args([])
+    for key, value in overrides.items():
+        setattr(args, key, value)
+    return args
+
+
+@pytest.fixture
+def no_orphans():
+    """Every node process a test starts is gone when it ends."""
+    yield
+    out = subprocess.run(["pgrep", "-f", "birotor.cli node"], capture_output=True, text=True).stdout.split()
+    mine = [p for p in out if _parent_is_us(int(p))]
+    assert not mine, f"node processes left behind: {mine}"
+
+
+def _parent_is_us(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid()
+
+
+@pytest.mark.parametrize("tail", [False, True], ids=["no_tail", "tail"])
+def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_orphans: None) -> None:
+    plan = fly_cmd.plan_from_args(_args(tail=tail, duration=DURATION, out=tmp_path / "fly.mcap"))
+    result = fly_cmd.fly(plan, tmp_path / "logs")
+    run = read_run(result.out)
+    assert not run.problems and not run.partial
+    vehicle = VehicleParams.for_tail(tail)
+    gains = PDGains.from_dict(run.metadata["controller"]["gains"])  # the shipped gains, as flown
+    traj = run_loop(PDController(vehicle, gains), np.array(plan.start), duration=DURATION)
+    assert run.state.values.shape == traj.states.shape == (201, vehicle.state_dim)
+    assert np.max(np.abs(run.state.values - traj.states)) <= 1e-9
+    np.testing.assert_array_equal(run.state.t_ns, np.arange(201) * 10_000_000)
+    # the recorder has every step of every topic, and the command of every step
+    for topic in ("/clock", "/birotor/state", "/birotor/rotor_thrust", "/birotor/odom"):
+        assert run.message_counts[topic] == 201, topic
+    assert run.message_counts["/birotor/cmd/thrust"] >= 200
+    np.testing.assert_allclose(run.cmd_thrust.values[:200], traj.commands[1:, :2], atol=1e-12)
+    if tail:
+        np.testing.assert_allclose(run.cmd_tail.values[:200], traj.commands[1:, 2], atol=1e-12)
+    assert run.metadata["mode"] == "ros_graph" and run.metadata["sim_mode"] == "lockstep"
+    assert result.exit_codes == {"sim": 0, "recorder": 0, "pd": 0, "mux": 0}
+
+
+class _Switching:
+    """In-process reference for a swap: controller a for states before ``at`` steps, then b."""
+
+    def __init__(self, a: PDController, b: PDController, at: int) -> None:
+        self.vehicle, self.a, self.b, self.at, self.k = a.vehicle, a, b, at, 0
+
+    def reset(self) -> None:
+        self.k = 0
+
+    def compute(self, error: np.ndarray) -> np.ndarray:
+        law = self.a if self.k < self.at else self.b
+        self.k += 1
+        return law.compute(error)
+
+    def describe(self) -> dict:
+        return {"type": "switching"}
+
+
+def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None:
+    vehicle = VehicleParams.no_tail()
+    gains_b = replace(PDGains.default(False), k_px=1.5, k_dx=1.8)
+    gains_b.to_yaml(tmp_path / "b.yaml")
+    out = tmp_path / "swap.mcap"
+    proc = subprocess.run(
+        [sys.executable, "-m", "birotor.cli", "fly", "--duration", str(DURATION), "--out", str(out),
+         "--swap-at", "1.0", "--swap-to", "pd", "--swap-gains", str(tmp_path / "b.yaml"), "--json"],
+        capture_output=True, text=True, timeout=110,
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["graph"]["late_steps"] == "0" and result["steps"] == 200
+    run = read_run(out)
+    assert run.metadata["swap"]["at"] == 1.0 and run.metadata["swap"]["controller"]["gains"]["k_px"] == 1.5
+    gains_a = PDGains.from_dict(run.metadata["controller"]["gains"])
+    ref = _Switching(PDController(vehicle, gains_a), PDController(vehicle, gains_b), at=100)
+    traj = run_loop(ref, np.array([2.0, 0, 0, 0, 0, 0]), duration=DURATION)
+    assert np.max(np.abs(run.state.values - traj.states)) <= 1e-9
+    # and it did swap: without it the flight would differ
+    plain = run_loop(PDController(vehicle, gains_a), np.array([2.0, 0, 0, 0, 0, 0]), duration=DURATION)
+    assert np.max(np.abs(run.state.values - plain.states)) > 1e-3
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"duration": -1.0}, "--duration"),
+        ({"swap_at": 1.0}, "--swap-at and --swap-to"),
+        ({"swap_at": 9.0, "swap_to": "pd"}, "--swap-at must be within"),
+        ({"controller": "policy"}, "--policy"),
+        ({"gains": Path("/nonexistent.yaml")}, "no such file"),
+        ({"start": (9.0, 0.0)}, "more than 5"),
+    ],
+)
+def test_bad_fly_options_are_one_line_errors(overrides: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        fly_cmd.plan_from_args(_args(**overrides))
+
+
+def test_bad_gains_file_fails_before_any_process(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("pd_controller:\n  ros__parameters:\n    k_px: .nan\n")
+    proc = subprocess.run([sys.executable, "-m", "birotor.cli", "fly", "--gains", str(bad), "--out",
+                           str(tmp_path / "x.mcap")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert "k_px" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_policy_flight_with_hidden_state_leaving_the_box(tmp_path: Path, no_orphans: None) -> None:
+    """A random policy with the ``state+rotor`` observation (its rotor-speed estimate is internal
+    state, reset at t = 0) leaves the box: the graph ends the run at the same step as the runner."""
+    from controller_nodes.policy import load_policy_controller
+    from training.export import export_policy
+    from training.observation import observation_dim
+
+    vehicle = VehicleParams.with_tail()
+    rng = np.random.default_rng(0)
+    shapes = [(observation_dim(vehicle, "state+rotor"), 64), (64, 64), (64, vehicle.command_dim)]
+    arrays = {}
+    for k, s in enumerate(shapes):
+        arrays[f"w{k}"] = (rng.standard_normal(s) / np.sqrt(s[0])).astype(np.float32)
+        arrays[f"b{k}"] = (0.1 * rng.standard_normal(s[1])).astype(np.float32)
+    policy = tmp_path / "random.npz"
+    export_policy(arrays, policy, vehicle, "state+rotor", {"seed": 0, "command": ["test"]})
+    plan = fly_cmd.plan_from_args(_args(tail=True, controller="policy", policy=str(policy), duration=DURATION,
+                                        out=tmp_path / "fly.mcap"))
+    run = read_run(fly_cmd.fly(plan, tmp_path / "logs").out)
+    traj = run_loop(load_policy_controller(policy, vehicle), np.array(plan.start), duration=DURATION)
+    assert traj.terminated and len(traj.states) < 201  # the premise: it leaves the box early
+    assert run.state.values.shape == traj.states.shape
+    assert np.max(np.abs(run.state.values - traj.states)) <= 1e-9
+    assert run.metadata["controller"]["type"] == "policy"

@@ -1,0 +1,293 @@
+"""The graph's nodes in real processes: bad commands on the live topic, bad parameters, the
+recorder's clean finish on SIGTERM, the mux's fall-back when a controller dies.
+
+Each test runs on its own free ROS_DOMAIN_ID, discovery limited to this host; the Graph
+context stops every process (SIGINT, SIGTERM, SIGKILL) whatever happens.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from birotor.graph import Graph, free_domain_id, graph_env, sim_diagnostics
+from runlog.reader import read_run
+from sim_node.node import ANSWER_KEY, tag_thrust, thrust_tag
+
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
+
+
+def test_answer_tag_round_trip() -> None:
+    from std_msgs.msg import Float64MultiArray
+
+    msg = tag_thrust(Float64MultiArray(data=[1.0, 2.0]), 1_230_000_000)
+    assert msg.layout.dim[0].label == f"{ANSWER_KEY}1230000000" and msg.layout.dim[0].size == 2
+    assert thrust_tag(msg) == 1_230_000_000
+    assert thrust_tag(Float64MultiArray(data=[1.0, 2.0])) is None
+
+
+@pytest.fixture
+def graph(tmp_path: Path):
+    domain = free_domain_id()
+    with Graph(graph_env(domain), tmp_path / "logs") as g:
+        g.domain_id = domain  # type: ignore[attr-defined]
+        yield g
+
+
+class _Probe:
+    """An rclpy node in the test process on the graph's domain."""
+
+    def __init__(self, domain: int) -> None:
+        import rclpy
+        from rclpy.context import Context
+
+        self.rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("probe", namespace="/birotor", context=self.context)
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, condition, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            self.executor.spin_once(timeout_sec=0.05)
+        return condition()
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+def test_bad_commands_on_the_live_topic_are_rejected_and_counted(graph: Graph, tmp_path: Path) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from sim_node.node import RELIABLE
+
+    graph.start_node("controller", "pd", {"use_sim_time": True})
+    graph.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "wait_for_subscribers": 1})
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    try:
+        diags: list[dict[str, str]] = []
+        states: list[np.ndarray] = []
+        probe.node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda m: diags.extend({kv.key: kv.value for kv in s.values} for s in m.status), RELIABLE)
+        probe.node.create_subscription(
+            JointState, "state", lambda m: states.append(np.array([*m.position, *m.velocity])), RELIABLE)
+        pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
+        assert probe.spin_until(lambda: len(states) > 20 and pub.get_subscription_count() >= 1, 60), graph.log("sim")
+        bad = [[math.nan, 1.0], [1.0, 2.0, 3.0], [math.inf, 0.0], []]
+        for data in bad:
+            pub.publish(Float64MultiArray(data=data))
+        assert probe.spin_until(lambda: diags and int(diags[-1]["rejected_commands"]) >= len(bad), 20), diags[-1:]
+        n = len(states)
+        assert probe.spin_until(lambda: len(states) > n + 20, 20)
+        assert all(np.all(np.isfinite(s)) for s in states)
+        last = diags[-1]
+        assert "rejected thrust command" in last["last_problem"]
+        assert abs(states[-1][1]) < 1.0  # the controller kept flying it: still hovering near the start
+    finally:
+        probe.close()
+    codes = graph.stop()
+    assert codes == {"pd": 0, "sim": 0}
+
+
+def test_bad_node_parameter_is_a_one_line_error() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "birotor.cli", "node", "sim", "--ros-args", "-p", "mode:=warp", "-p", "dt:=0.01"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 2
+    assert "mode must be one of" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, tmp_path: Path) -> None:
+    """Two controllers through the mux, free-running (realtime); select live on mux/select; kill
+    the active one: the backup takes over; SIGTERM the recorder: a complete, readable file."""
+    out = tmp_path / "run.mcap"
+    for name in ("a", "b"):
+        graph.start_node("controller", name, {"use_sim_time": True, "output": f"controllers/{name}/cmd"})
+    graph.start_node("mux", "mux", {"sources": ["a", "b"], "a.timeout": 0.05, "b.timeout": 0.05})
+    graph.start_node("recorder", "recorder", {"out": str(out)})
+    graph.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "wait_for_subscribers": 3,
+                                    "wait_for_recorder": True, "settle_time": 0.5})
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not graph.log("mux").rstrip().endswith("-> a"):
+        time.sleep(0.1)
+    from std_msgs.msg import String
+
+    from sim_node.node import RELIABLE
+
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    try:  # live selection on mux/select: to b and back to a
+        select = probe.node.create_publisher(String, "mux/select", RELIABLE)
+        assert probe.spin_until(lambda: select.get_subscription_count() >= 1, 30)
+        select.publish(String(data="b"))
+        assert probe.spin_until(lambda: graph.log("mux").count("a -> b") == 1, 10), graph.log("mux")
+        select.publish(String(data="a"))
+        assert probe.spin_until(lambda: graph.log("mux").count("b -> a") == 1, 10), graph.log("mux")
+    finally:
+        probe.close()
+    time.sleep(0.3)
+    graph.procs["a"].kill()  # the active controller dies
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and graph.log("mux").count("a -> b") < 2:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    graph.procs["recorder"].send_signal(signal.SIGTERM)
+    assert graph.procs["recorder"].wait(timeout=20) == 0
+    run = read_run(out)
+    assert not run.partial and run.rosbag2 is not None, run.problems
+    assert graph.log("mux").count("a -> b") == 2  # the live selection, then the fall-back
+    n = run.message_counts["/birotor/state"]
+    # the fall-back costs about the source timeout (5 steps) of unanswered states (more on a busy machine)
+    assert n > 50 and 0 <= n - run.message_counts["/birotor/cmd/thrust"] <= 25
+    assert np.all(np.isfinite(run.state.values))
+    assert sim_diagnostics(out)[-1]["mode"] == "realtime"  # /diagnostics recorded too
+    assert abs(run.state.values[-1, 1]) < 1.0  # b flies it: still hovering near the start, not falling
+
+
+def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> None:
+    """A controller (this test) answers state 0.5 s only after the sim's lockstep timeout and
+    answers state 0.3 s with NaN: one late step, one stale reply, one rejection, and every
+    other step answered in time: the pairing did not shift."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from controller_nodes.pd import PDController
+    from sim_node import ros_messages as rm
+    from sim_node.node import RELIABLE, stamp_ns
+    from sim_node.params import VehicleParams
+
+    graph.start_node("sim", "sim", {"mode": "lockstep", "duration": 1.0, "wait_for_subscribers": 1,
+                                    "lockstep_timeout": 0.3, "exit_when_done": True})
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    vehicle = VehicleParams.no_tail()
+    pd = PDController(vehicle)
+    held: list[Float64MultiArray] = []
+    diags: list[dict[str, str]] = []
+    try:
+        pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
+
+        def answer(msg: JointState) -> None:
+            t = stamp_ns(msg.header.stamp)
+            cmd = tag_thrust(rm.thrust_cmd_msg(pd.compute(rm.state_from_msg(vehicle, msg))), t)
+            if held:  # the late answer goes out after the sim moved on (it is stale now)
+                pub.publish(held.pop())
+            if t == 500_000_000:
+                held.append(cmd)
+                return
+            if t == 300_000_000:
+                cmd.data = [math.nan, 1.0]
+            pub.publish(cmd)
+
+        probe.node.create_subscription(JointState, "state", answer, RELIABLE)
+        probe.node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda m: diags.extend({kv.key: kv.value for kv in s.values} for s in m.status), RELIABLE)
+        assert probe.spin_until(lambda: bool(diags) and diags[-1]["state"] == "finished", 60), graph.log("sim")
+    finally:
+        probe.close()
+    final = diags[-1]
+    assert final["steps"] == "100"
+    assert (final["late_steps"], final["stale_replies"], final["rejected_commands"]) == ("1", "1", "1"), final
+    assert graph.wait("sim", 10) == 0
+
+
+def test_reset_service_restarts_the_run(graph: Graph) -> None:
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import Trigger
+
+    from controller_nodes.pd import PDController
+    from sim_node import ros_messages as rm
+    from sim_node.node import RELIABLE, stamp_ns
+    from sim_node.params import VehicleParams
+
+    graph.start_node("sim", "sim", {"duration": 0.1, "wait_for_subscribers": 1, "start": [1.0, 0.5]})
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    vehicle = VehicleParams.no_tail()
+    pd = PDController(vehicle)
+    stamps: list[int] = []
+    first: list[np.ndarray] = []
+    try:
+        pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
+
+        def answer(msg: JointState) -> None:
+            t = stamp_ns(msg.header.stamp)
+            state = rm.state_from_msg(vehicle, msg)
+            stamps.append(t)
+            if t == 0:
+                first.append(state)
+            pub.publish(tag_thrust(rm.thrust_cmd_msg(pd.compute(state)), t))
+
+        probe.node.create_subscription(JointState, "state", answer, RELIABLE)
+        assert probe.spin_until(lambda: len(stamps) == 11, 60), graph.log("sim")
+        client = probe.node.create_client(Trigger, "reset")
+        assert client.wait_for_service(timeout_sec=20)
+        future = client.call_async(Trigger.Request())
+        assert probe.spin_until(lambda: future.done() and len(stamps) == 22, 30), stamps
+        assert future.result().success
+    finally:
+        probe.close()
+    assert stamps == [k * 10_000_000 for k in range(11)] * 2
+    np.testing.assert_array_equal(first[0], first[1])
+    assert first[0][:2].tolist() == [1.0, 0.5]
+
+
+def test_fly_interrupted_leaves_no_process_behind(tmp_path: Path) -> None:
+    logs = tmp_path / "flylogs"
+    proc = subprocess.Popen([sys.executable, "-m", "birotor.cli", "fly", "--duration", "60", "--mode", "realtime",
+                             "--out", str(tmp_path / "run.mcap"), "--logs", str(logs)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "running realtime" not in _read(logs / "sim.log"):
+            time.sleep(0.1)
+        time.sleep(1.0)
+        assert _nodes_running(logs), "the graph did not start"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    assert not _nodes_running(logs)
+    run = read_run(tmp_path / "run.mcap")  # the recorder finished what it had
+    assert not run.partial and len(run.state) > 0
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_text(errors="replace")
+    except OSError:
+        return ""
+
+
+def _nodes_running(logs: Path) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if str(logs).encode() in (entry / "cmdline").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                pass
+    return found
