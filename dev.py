@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Set up the project in ./.venv (if needed) and run the main job or the tests.
 
-    python3 dev.py demo    # set up, then fly the default closed loop, record it, evaluate it
+    python3 dev.py demo    # set up, then fly PD on both vehicles through the ROS 2 graph, record, evaluate
     python3 dev.py test    # set up, then lint and run the test suite
 
 Needs nothing but Python 3.11. Dependencies are pinned in constraints.txt; the set-up
@@ -72,8 +72,11 @@ def main() -> int:
         rc = 0
         for tail in ([], ["--tail"]):
             name = "pd_tail" if tail else "pd_no_tail"
-            rc |= run([birotor, "rollout", "--controller", "pd", *tail, "--start", "2", "0", "--duration", "4",
+            # The ROS 2 graph (sim, PD controller, mux, recorder: one process each), lockstep,
+            # isolated DDS domain on localhost; fly evaluates the recorded run when it lands.
+            rc |= run([birotor, "fly", "--controller", "pd", *tail, "--start", "2", "0", "--duration", "4",
                        "--out", str(out / f"{name}.mcap")])
+        # Side by side, from the run files alone.
         rc |= run([birotor, "eval", str(out / "pd_no_tail.mcap"), str(out / "pd_tail.mcap")])
         return rc
     if what == "test":
