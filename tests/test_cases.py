@@ -1,0 +1,199 @@
+"""``birotor cases 1|2|3`` (birotor/cases.py): run files, evaluation from the files, report, errors."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from birotor import cases
+from birotor.cli import main
+from runlog.metrics import evaluate
+from runlog.reader import read_run
+from sim_node.params import VehicleParams
+from training.export import export_policy
+from training.observation import observation_dim
+
+
+def _policy(directory: Path, name: str, tail: bool, strategy: str, seed: int = 0) -> Path:
+    """A random (untrained) policy file: exercises the policy path, not flying skill."""
+    v = VehicleParams.for_tail(tail)
+    rng = np.random.default_rng(seed)
+    shapes = [(observation_dim(v, "state"), 64), (64, 64), (64, v.command_dim)]
+    arrays = {}
+    for k, s in enumerate(shapes):
+        arrays[f"w{k}"] = (0.1 * rng.standard_normal(s) / np.sqrt(s[0])).astype(np.float32)
+        arrays[f"b{k}"] = np.zeros(s[1], dtype=np.float32)
+    export_policy(arrays, directory / f"{name}.npz", v, "state",
+                  {"seed": seed, "command": ["test"], "config": {"strategy": strategy}})
+    return directory / f"{name}.npz"
+
+
+def _rows(report: str) -> dict[str, list[str]]:
+    """Markdown table rows keyed by their first cell (several tables: the later row wins per key+table)."""
+    out: dict[str, list[str]] = {}
+    for line in report.splitlines():
+        if line.startswith("| ") and not line.startswith("| controller") and not line.startswith("| policy"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            out.setdefault(cells[0], []).append(cells[1:])
+    return out
+
+
+def test_case1_in_process_writes_runs_plots_and_a_report_equal_to_the_files(tmp_path, capsys):
+    pdir = tmp_path / "policies"
+    pdir.mkdir()
+    _policy(pdir, "tail_p2p", True, "p2p")
+    out = tmp_path / "c1"
+    assert main(["cases", "1", "--out", str(out), "--policy-dir", str(pdir), "--duration", "2"]) == 0
+    printed = capsys.readouterr().out
+    report = (out / "report.md").read_text()
+    runs = sorted((out / "runs").glob("*.mcap"))
+    assert [p.name for p in runs] == ["pd_no_tail.mcap", "pd_tail.mcap", "policy_p2p_tail.mcap"]
+    assert "no policy for the vehicle without tail" in report
+    assert "birotor cases 1 --via rollout" in report and "git commit" in report
+    assert "in process" in report
+    rows = _rows(report)
+    for path in runs:
+        m = evaluate(read_run(path))
+        title = {"pd_no_tail": "PD, no tail", "pd_tail": "PD, tail", "policy_p2p_tail": "PPO (p2p), tail"}[path.stem]
+        settle_row, sse_row = rows[title]
+        assert settle_row[0] == f"`{path.name}`"
+        assert settle_row[1] == cases.fmt(m["settling_time_x"])
+        assert settle_row[4] == cases.fmt(m["settling_time"])
+        assert settle_row[5] == cases.fmt(m["total_reward"], 1)
+        assert sse_row[0].split()[0] == cases.fmt(m["steady_state_error"]["p_x"])
+        assert sse_row[1].split()[0] == cases.fmt(m["steady_state_error"]["p_y"])
+        for suffix in ("states", "angles", "commands"):
+            assert (out / "plots" / f"{path.stem}_{suffix}.png").stat().st_size > 1000
+    assert rows["PD, no tail"][0][2] == "1.427" and rows["PPO (p2p), tail"][0][2] == "1.465"
+    assert (out / "plots" / "case1_positions.png").is_file()
+    assert "messages decoded" in printed and "p_x settling time" in printed
+    data = json.loads((out / "results.json").read_text())
+    assert set(data["runs"]) == {"pd_no_tail", "pd_tail", "policy_p2p_tail"}
+
+
+def test_case2_in_process_table_is_the_mean_of_the_files(tmp_path, capsys):
+    out = tmp_path / "c2"
+    assert main(["cases", "2", "--out", str(out), "--controllers", "pd", "--episodes", "4", "--seed", "3",
+                 "--duration", "2.5", "--policy-dir", str(tmp_path)]) == 0
+    capsys.readouterr()
+    report = (out / "report.md").read_text()
+    for tail, title, thesis in ((False, "PD, no tail", "1.610"), (True, "PD, tail", "1.610")):
+        files = sorted((out / "runs").glob(f"pd_{cases.vehicle_key(tail)}_ep*.mcap"))
+        assert len(files) == 4
+        metrics = [evaluate(read_run(p)) for p in files]
+        starts = [m["start"][:2] for m in metrics]
+        np.testing.assert_allclose(starts, cases.case2_starts(4, 3))  # the same seeded starts for both vehicles
+        settled = [m["settling_time"] for m in metrics if m["settling_time"] is not None]
+        row = _rows(report)[title][0]
+        assert row[0] == cases.fmt(float(np.mean(settled)) if settled else None)
+        assert row[2] == thesis
+        left = sum(bool(m["terminated"]) for m in metrics)
+        assert row[4].startswith(f"{len(settled)}/4") and row[5].startswith(f"{left}/4")
+    for name in ("case2_starts", "case2_normalized_error_no_tail", "case2_normalized_error_tail"):
+        assert (out / "plots" / f"{name}.png").stat().st_size > 1000
+    assert "--episodes 4 --seed 3" in report
+    assert "Which controller is better" in report
+
+
+def test_case3_needs_both_policies_and_says_which_is_missing(tmp_path, capsys):
+    _policy(tmp_path, "v", False, "vanilla")
+    assert main(["cases", "3", "--out", str(tmp_path / "c3"), "--policy-dir", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "curriculum-trained policy" in err and "birotor train --strategy curriculum" in err
+    assert not (tmp_path / "c3").exists()  # nothing done
+
+
+def test_case3_compares_vanilla_and_curriculum(tmp_path, capsys):
+    _policy(tmp_path, "v", False, "vanilla", seed=1)
+    _policy(tmp_path, "c", False, "curriculum", seed=2)
+    _policy(tmp_path, "t", True, "curriculum", seed=3)  # the tailed one is not part of case 3
+    out = tmp_path / "c3"
+    assert main(["cases", "3", "--out", str(out), "--policy-dir", str(tmp_path), "--duration", "0.5",
+                 "--no-plots"]) == 0
+    capsys.readouterr()
+    names = sorted(p.name for p in (out / "runs").glob("*.mcap"))
+    assert names == ["policy_curriculum_no_tail.mcap", "policy_vanilla_no_tail.mcap"]
+    report = (out / "report.md").read_text()
+    assert "settles in less than 1 s" in report
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["cases", "1", "--episodes", "5"], "--episodes applies to case 2 only"),
+        (["cases", "2", "--controllers", "pd,lqr"], "unknown controller 'lqr'"),
+        (["cases", "2", "--episodes", "0"], "--episodes must be a whole number >= 1"),
+        (["cases", "1", "--duration", "nan"], "--duration must be"),
+        (["cases", "1", "--jobs", "3"], "--jobs must be 1 or 2"),
+        (["cases", "3", "--controllers", "pd"], "case 3 compares two policies"),
+        (["cases", "1", "--controllers", "policy"], "no policy file"),
+        (["cases", "1", "--policy-dir", "/nonexistent/dir"], "is not a directory"),
+        (["cases", "1", "--vehicles", "quad"], "unknown vehicle 'quad'"),
+    ],
+)
+def test_bad_input_is_a_clear_error(tmp_path, capsys, argv, message):
+    if "--policy-dir" not in argv:
+        argv = [*argv, "--policy-dir", str(tmp_path)]
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_unknown_case_number_is_rejected(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["cases", "4"])
+    assert exc.value.code == 2
+    assert "unknown case '4'" in capsys.readouterr().err
+
+
+def test_broken_policy_file_is_named_before_any_work(tmp_path, capsys):
+    path = _policy(tmp_path, "bad", False, "p2p")
+    path.write_bytes(path.read_bytes()[:-10])  # truncated weights: the hash no longer matches
+    assert main(["cases", "1", "--out", str(tmp_path / "out"), "--policy-dir", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "bad.npz" in err and "sha256" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_policy_preference_and_curves():
+    pf = [cases.PolicyFile(Path("a.npz"), False, "vanilla"), cases.PolicyFile(Path("b.npz"), False, "p2p"),
+          cases.PolicyFile(Path("c.npz"), True, "curriculum")]
+    assert cases.pick_policy(pf, False, cases.POLICY_PREFERENCE[1]).path.name == "b.npz"
+    assert cases.pick_policy(pf, False, cases.POLICY_PREFERENCE[2]).path.name == "a.npz"
+    assert cases.pick_policy(pf, True, cases.POLICY_PREFERENCE[1]).path.name == "c.npz"
+    starts = cases.case2_starts(100, cases.CASE2_SEED)
+    assert starts.shape == (100, 2) and np.all(np.abs(starts) <= cases.CASE2_P_MAX)
+    np.testing.assert_array_equal(starts, cases.case2_starts(100, cases.CASE2_SEED))
+    short = cases.FileResult(Path("x"), {}, "rollout", np.array([0.0, 0.01, 0.02]), np.array([1.0, 1.5, 2.0]), 0, 0.0)
+    t, m = cases.curve_matrix([short], 0.01, 0.05)
+    np.testing.assert_allclose(m[0], [1.0, 1.5, 2.0, 2.0, 2.0, 2.0])  # an escaped run holds its last error
+    assert len(t) == 6
+
+
+@pytest.mark.skipif(importlib.util.find_spec("birotor.graph") is None,
+                    reason="birotor/graph.py (the ROS graph of `birotor fly`) is not in this checkout yet")
+def test_case1_via_fly_equals_in_process(tmp_path, capsys):
+    out = tmp_path / "fly"
+    # No tail: the recorder's tail-torque log time can race one step (reported to the graph's owner).
+    assert main(["cases", "1", "--via", "fly", "--controllers", "pd", "--vehicles", "no_tail", "--duration", "0.5",
+                 "--out", str(out),
+                 "--policy-dir", str(tmp_path), "--no-plots"]) == 0
+    capsys.readouterr()
+    report = (out / "report.md").read_text()
+    assert "the ROS 2 graph" in report
+    assert "EQUAL the in-process runs" in report, report
+    data = json.loads((out / "results.json").read_text())
+    assert data["modes"] == ["ros_graph"]
+
+
+def test_out_that_is_a_file_is_refused_and_kept(tmp_path, capsys):
+    target = tmp_path / "report"
+    target.write_text("keep me")
+    assert main(["cases", "1", "--out", str(target), "--policy-dir", str(tmp_path)]) == 1
+    assert "is not a directory" in capsys.readouterr().err
+    assert target.read_text() == "keep me"
