@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, tuple[str, str, str, str]] = {
     ),
     "loop": ("birotor.bench_loop", "configure", "run", "closed-loop speed through the ROS 2 graph"),
     "train": ("birotor.bench_train", "configure", "run", "PPO training throughput"),
+    "soak": ("birotor.soak", "configure", "run", "realtime soak under CPU load: missed steps, resident memory"),
 }
 
 

@@ -1,0 +1,148 @@
+"""Determinism and exposure of ``birotor fly`` (real processes).
+
+Two lockstep flights with the same seed record the same messages: every topic byte for byte
+(so the decoded messages are equal too), and ``/diagnostics`` equal once its wall-clock values
+(wall time, rates, latency, jitter, memory) are set aside. While they fly, the environment of
+every spawned node is read from /proc: the first flight with the defaults (discovery on this
+host only, on a free random domain of its own), the second with ``--network --domain-id N``
+(discovery open to the subnet, on N): what it records must not change either.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from birotor.commands import fly as fly_cmd
+from birotor.graph import free_domain_id, graph_env
+from runlog.reader import read_run
+
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(150)]
+DURATION = 1.0
+# wall-clock values of the sim's status: the rest of it must repeat exactly
+WALL_KEYS = {"wall_time", "steps_per_second", "latency_p50_ms", "latency_p99_ms", "jitter_p50_ms", "jitter_p99_ms",
+             "rss_mb"}
+NODES = {"pd", "mux", "recorder", "sim"}
+
+
+@dataclass(frozen=True)
+class _PatientPlan(fly_cmd.FlyPlan):
+    """birotor fly's plan with a longer start-up settle: on this loaded machine the mux may see the
+    sim's command subscription later than fly's 0.5 s, and step 0 would go unanswered (a late step
+    on cut motors, not the same flight twice). See docs/reliability.md."""
+
+    def sim_params(self) -> dict[str, Any]:
+        return {**super().sim_params(), "settle_time": 1.5}
+
+
+class _Environments:
+    """``monitor`` of :func:`fly`: the environment of every node process, read once from /proc."""
+
+    def __init__(self) -> None:
+        self.env: dict[str, dict[str, str]] = {}
+
+    def __call__(self, graph: Any) -> None:
+        for name, proc in graph.procs.items():
+            if name not in self.env:
+                try:
+                    raw = Path(f"/proc/{proc.pid}/environ").read_bytes()
+                except OSError:
+                    continue
+                self.env[name] = dict(e.split("=", 1) for e in raw.decode().split("\0") if "=" in e)
+
+
+def _flight(tmp: Path, name: str, *argv: str) -> tuple[Any, _Environments]:
+    parser = argparse.ArgumentParser()
+    fly_cmd.configure(parser)
+    args = parser.parse_args(["--duration", str(DURATION), "--start", "1.5", "-1.0", "--out", str(tmp / f"{name}.mcap"),
+                              *argv])
+    plan = fly_cmd.plan_from_args(args)
+    plan = _PatientPlan(**{f.name: getattr(plan, f.name) for f in fields(plan)})
+    envs = _Environments()
+    return fly_cmd.fly(plan, tmp / f"logs_{name}", monitor=envs), envs
+
+
+def _messages(path: Path) -> dict[str, list[Any]]:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out: dict[str, list[Any]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _schema, channel, message, msg in reader.iter_decoded_messages(log_time_order=False):
+            if channel.topic == "/birotor/rotor_thrust":
+                # logged at "the latest state's stamp", which depends on which of the two arrives
+                # first at the recorder (see the xfail below): the payload sequence must repeat
+                item = bytes(message.data)
+            elif channel.topic == "/diagnostics":
+                item: Any = (message.log_time, [
+                    (s.level, s.name, s.hardware_id, {kv.key: kv.value for kv in s.values if kv.key not in WALL_KEYS})
+                    for s in msg.status])
+            else:
+                item = (message.log_time, message.publish_time, bytes(message.data))
+            out.setdefault(channel.topic, []).append(item)
+    return out
+
+
+@pytest.fixture(scope="module")
+def two_flights(tmp_path_factory: pytest.TempPathFactory) -> list[tuple[Any, _Environments]]:
+    tmp = tmp_path_factory.mktemp("determinism")
+    domain = free_domain_id()
+    return [_flight(tmp, "first", "--seed", "7"),
+            _flight(tmp, "second", "--seed", "7", "--network", "--domain-id", str(domain))]
+
+
+def test_two_lockstep_runs_with_the_same_seed_record_the_same_messages(two_flights: list) -> None:
+    (a, _), (b, _) = two_flights
+    ma, mb = _messages(a.out), _messages(b.out)
+    assert set(ma) == set(mb) and "/birotor/state" in ma
+    for topic in ma:
+        assert len(ma[topic]) == len(mb[topic]), topic
+        assert ma[topic] == mb[topic], topic
+    assert len(ma["/birotor/state"]) == round(DURATION / 0.01) + 1
+    ra, rb = read_run(a.out), read_run(b.out)
+    assert not ra.problems and not rb.problems
+    assert ra.metadata["seed"] == rb.metadata["seed"] == 7
+    differ = {k for k in ra.metadata if ra.metadata[k] != rb.metadata.get(k)}
+    assert differ <= {"created_utc"}, differ  # the description of the run is the same too
+    assert ma["/diagnostics"][-1][1][0][3]["late_steps"] == "0"
+
+
+def test_fly_discovers_on_localhost_and_its_own_domain_unless_told(two_flights: list) -> None:
+    (first, envs), (second, envs_net) = two_flights
+    assert set(envs.env) == set(envs_net.env) == NODES
+    for env in envs.env.values():
+        assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+        assert env["ROS_DOMAIN_ID"] == str(first.domain_id)
+    assert 1 <= first.domain_id <= 101
+    for env in envs_net.env.values():  # --network --domain-id N
+        assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
+        assert env["ROS_DOMAIN_ID"] == str(second.domain_id)
+
+
+def test_graph_env_defaults() -> None:
+    env = graph_env(12, base={"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_DOMAIN_ID": "0"})
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and env["ROS_DOMAIN_ID"] == "12"
+    assert graph_env(12, network=True, base={})["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
+    with pytest.raises(ValueError, match="ROS_DOMAIN_ID"):
+        graph_env(300)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "rotor_thrust (Float64MultiArray) carries no stamp: runlog/recorder_node.py RecorderNode._at_state logs it "
+    "at the latest state's stamp, and the recorder serves rotor_thrust (subscribed before state) first when both "
+    "are ready, so its log time is one step early or not by chance. Needed: sim_node/node.py "
+    "SimNode._publish_state labels rotor_thrust's layout.dim like the command tag (tag_thrust(msg, t)) and "
+    "_at_state logs at thrust_tag_raw(data)"))
+def test_rotor_thrust_carries_its_step(two_flights: list) -> None:
+    from mcap.reader import make_reader
+
+    from sim_node.node import thrust_tag_raw
+
+    with open(two_flights[0][0].out, "rb") as f:
+        for _schema, _channel, message in make_reader(f).iter_messages(topics=["/birotor/rotor_thrust"]):
+            assert thrust_tag_raw(message.data) == message.log_time

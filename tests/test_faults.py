@@ -1,0 +1,350 @@
+"""Fault injection on real processes: a controller, the recorder and the simulator killed mid-flight.
+
+Each scenario is one graph on its own free ROS_DOMAIN_ID (discovery limited to this host), run once
+by a module fixture and checked by one or more tests; the :class:`birotor.graph.Graph` context stops
+every process it started (SIGINT, SIGTERM, SIGKILL) whatever happens. Realtime flights are a few
+seconds of wall time. The figures these tests measure are the ones in docs/reliability.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from birotor.graph import Graph, free_domain_id, graph_env, sim_diagnostics
+from runlog.reader import read_run
+
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
+STEP_NS = 10_000_000
+# The sim starts when *it* sees its command publisher; the publisher may see the sim a moment
+# later (more than birotor fly's 0.5 s on this loaded machine: step 0 then goes unanswered, a
+# late step on cut motors). A longer settle keeps the start-up out of what these tests measure.
+SETTLE = 1.5
+
+
+def _wait_log(graph: Graph, name: str, text: str, timeout: float = 60.0, count: int = 1) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if graph.log(name, last=200_000).count(text) >= count:
+            return
+        if graph.procs[name].poll() is not None:
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"{name} never logged {text!r}:\n{graph.log(name)}")
+
+
+def _new_graph(tmp: Path) -> Graph:
+    return Graph(graph_env(free_domain_id()), tmp)
+
+
+def _state_messages(path: Path) -> list[tuple[int, np.ndarray]]:
+    """(stamp ns, [position..., velocity...]) of every recorded state, in file (arrival) order."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/birotor/state"], log_time_order=False):
+            out.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
+                        np.array([*msg.position, *msg.velocity])))
+    return out
+
+
+def _sim_diagnostics_in_file_order(path: Path) -> list[dict[str, str]]:
+    """As :func:`birotor.graph.sim_diagnostics`, in arrival order: after a sim restart log time
+    goes backwards, and a log-time-ordered read would interleave the two runs."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out = []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/diagnostics"], log_time_order=False):
+            out.extend({kv.key: kv.value for kv in st.values} for st in msg.status if st.name == "birotor/sim")
+    return out
+
+
+def _unanswered(run: Any) -> list[int]:
+    """Steps whose state got no thrust command (by the lockstep tag the recorder logs commands at)."""
+    answered = set(run.cmd_thrust.t_ns.tolist())
+    return [int(t // STEP_NS) for t in run.state.t_ns[:-1] if int(t) not in answered]
+
+
+def _cuts_since(diags: list[dict[str, str]], step: int, until: int | None = None) -> int:
+    """Motor-cut steps counted on /diagnostics after ``step`` (from the last report at or before it)
+    up to the end, or up to the last report at or before ``until``.
+
+    Not from 0: on a loaded machine the first realtime steps may be cut too (the sim starts when
+    it has discovered the command publisher, which may not have discovered the sim yet)."""
+
+    def at(k: int) -> int:
+        before = [int(d["motor_cut_steps"]) for d in diags if int(d["steps"]) <= k]
+        return before[-1] if before else 0
+
+    return (int(diags[-1]["motor_cut_steps"]) if until is None else at(until)) - at(step)
+
+
+# --- 1. a controller SIGKILLed mid-flight, with a fallback source, then the fallback too ----------------
+@pytest.fixture(scope="module")
+def controller_kills(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """Controllers a and b through the mux, realtime from (0.5, 0): a SIGKILLed ~1 s in (b takes
+    over), then b ~3 s in (no source left: the sim cuts the motors, the vehicle leaves the box)."""
+    tmp = tmp_path_factory.mktemp("kills")
+    out = tmp / "run.mcap"
+    names = ["a", "b"]
+    with _new_graph(tmp / "logs") as g:
+        for name in names:
+            g.start_node("controller", name, {"use_sim_time": True, "output": f"controllers/{name}/cmd"})
+        # realtime: the mux's source timeout is 5 steps (birotor fly's realtime value)
+        g.start_node("mux", "mux", {"sources": names, **{f"{n}.timeout": 0.05 for n in names}})
+        g.start_node("recorder", "recorder", {"out": str(out)})
+        g.start_node("sim", "sim", {"mode": "realtime", "duration": 10.0, "start": [0.5, 0.0],
+                                    "wait_for_subscribers": len(names) + 1, "wait_for_recorder": True,
+                                    "settle_time": SETTLE, "exit_when_done": True, "command_timeout": 0.1})
+        _wait_log(g, "sim", "running realtime")
+        time.sleep(1.0)
+        g.procs["a"].send_signal(signal.SIGKILL)
+        time.sleep(2.0)
+        g.procs["b"].send_signal(signal.SIGKILL)
+        rc = g.wait("sim", 60)
+        assert rc == 0, g.log("sim")
+        assert g.stop(["recorder"], timeout=10) == {"recorder": 0}, g.log("recorder")
+        mux_log = g.log("mux", last=200_000)
+    run = read_run(out)
+    return {"out": out, "mux_log": mux_log, "run": run, "diags": sim_diagnostics(out),
+            "last_cmd": int(run.cmd_thrust.t_ns[-1] // STEP_NS)}
+
+
+def test_killed_controller_with_fallback_the_mux_switches_and_the_vehicle_settles(controller_kills: dict) -> None:
+    run, diags, last_cmd = controller_kills["run"], controller_kills["diags"], controller_kills["last_cmd"]
+    assert "active source: a -> b" in controller_kills["mux_log"]
+    assert not run.partial, run.problems
+    # Unanswered states: the first one or two (before the first answer) and the switch gap
+    # (the 0.05 s source timeout + the mux's 0.01 s poll: ~6 steps; more on a loaded machine).
+    gap = [k for k in _unanswered(run) if 10 < k < last_cmd]
+    assert 1 <= len(gap) <= 25, gap
+    assert gap[-1] - gap[0] == len(gap) - 1  # one contiguous gap
+    assert np.all(np.isfinite(run.state.values))
+    settled = run.state.values[last_cmd]  # b flew it to the goal before it was killed in turn
+    assert last_cmd > gap[-1] + 100
+    assert np.max(np.abs(settled[:2])) < 0.05 and np.max(np.abs(settled[3:5])) < 0.1, settled
+    # a gap shorter than the command timeout (0.1 s) is flown on the held command: no motor cut
+    cuts = _cuts_since(diags, gap[0], until=last_cmd)
+    assert cuts <= max(0, len(gap) - 10) + 2, (gap, cuts)
+    print(f"FIGURES fallback: gap {len(gap)} steps {gap[0]}..{gap[-1]}, motor cuts {cuts}, "
+          f"at step {last_cmd} {settled[:2].tolist()}")
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "controller_nodes/mux.py MuxNode publishes nothing on /diagnostics (only mux/active, which the "
+    "recorder does not record): a switch after a source timeout is invisible in the run file"))
+def test_killed_controller_with_fallback_shows_on_diagnostics(controller_kills: dict) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    names = set()
+    with open(controller_kills["out"], "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/diagnostics"]):
+            names.update(s.name for s in msg.status)
+    assert any("mux" in n for n in names), names
+
+
+def test_killed_controller_without_fallback_cuts_the_motors(controller_kills: dict) -> None:
+    run, diags, last_cmd = controller_kills["run"], controller_kills["diags"], controller_kills["last_cmd"]
+    assert "active source: b -> None" in controller_kills["mux_log"]
+    last = diags[-1]
+    # no command: the motors are cut 0.1 s (the command timeout) after the last one; it falls out of the box
+    assert last["terminated"] == "true" and run.state.values[-1, 1] < -5.0
+    steps = int(last["steps"])
+    cut_after_kill = steps - last_cmd - 10
+    assert cut_after_kill > 50
+    assert abs(_cuts_since(diags, last_cmd) - cut_after_kill) <= 2, (last, last_cmd)
+    print(f"FIGURES no fallback: last command step {last_cmd}, motor-cut steps after it "
+          f"{_cuts_since(diags, last_cmd)} (expected {cut_after_kill}), left the box at step {steps}")
+    assert int(last["rejected_commands"]) == 0
+    # the recorded run shows the cut: /diagnostics' motor_cut_steps rises, the rotors spin down (4.27)
+    cuts = [int(d["motor_cut_steps"]) for d in diags]
+    assert cuts == sorted(cuts) and cuts[-1] > cuts[0]
+    assert np.all(run.rotor_thrust.values[-1] < 0.01)
+    assert np.all(np.isfinite(run.state.values))
+
+
+# --- 2. the recorder SIGKILLed: recovery keeps all but the last second ---------------------------------
+class _ClockProbe:
+    """The latest /clock, heard by an rclpy node in the test process (its own context, the graph's domain)."""
+
+    def __init__(self, domain: int) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rosgraph_msgs.msg import Clock
+
+        from sim_node.node import RELIABLE
+
+        self.rclpy, self.context = rclpy, Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("clock_probe", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.latest = -1
+        self.node.create_subscription(Clock, "/clock", self._on_clock, RELIABLE)
+
+    def _on_clock(self, msg: Any) -> None:
+        self.latest = max(self.latest, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+def test_recorder_killed_recovery_loses_at_most_the_last_second(tmp_path: Path) -> None:
+    part = tmp_path / "run.mcap.part"
+    with _new_graph(tmp_path / "logs") as g:
+        g.start_node("controller", "pd", {"use_sim_time": True})
+        g.start_node("recorder", "recorder", {"out": str(part)})
+        g.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "start": [1.0, 0.5],
+                                    "wait_for_subscribers": 2, "wait_for_recorder": True, "settle_time": SETTLE})
+        probe = _ClockProbe(int(g.env["ROS_DOMAIN_ID"]))
+        try:
+            _wait_log(g, "sim", "running realtime")
+            probe.spin_for(2.7)
+            g.procs["recorder"].send_signal(signal.SIGKILL)
+            probe.spin_for(0.02)  # what was in flight at the kill
+            t_kill = probe.latest
+        finally:
+            probe.close()
+        assert g.procs["recorder"].wait(timeout=10) == -signal.SIGKILL
+    assert t_kill > 2 * 10**9
+    fixed = tmp_path / "fixed.mcap"
+    proc = subprocess.run([sys.executable, "-m", "birotor.cli", "recover", str(part), "-o", str(fixed)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "the source is damaged" in proc.stdout or "intact chunk" in proc.stdout
+    run = read_run(fixed)
+    assert not run.partial and run.rosbag2 is not None, run.problems
+    t = run.state.t_ns
+    assert t[0] == 0 and np.all(np.diff(t) == STEP_NS)  # everything from the start, no hole
+    lost_ns = t_kill - int(t[-1])
+    print(f"FIGURES recorder kill: sim time at kill {t_kill / 1e9:.2f} s, recovered up to {t[-1] / 1e9:.2f} s, "
+          f"lost {lost_ns / 1e9:.2f} s; {proc.stdout.strip()}")
+    assert 0 <= lost_ns <= 1_000_000_000 + 5 * STEP_NS, (t_kill, int(t[-1]))
+    for topic in ("/clock", "/birotor/rotor_thrust", "/birotor/odom", "/birotor/cmd/thrust"):
+        assert run.message_counts[topic] >= len(t) - 2, (topic, run.message_counts)
+
+
+# --- 3. the simulator restarted under running controllers and recorder --------------------------------
+@pytest.fixture(scope="module")
+def sim_restart(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    tmp = tmp_path_factory.mktemp("restart")
+    out = tmp / "run.mcap"
+    sim = {"mode": "lockstep", "start": [1.0, 0.5], "wait_for_subscribers": 2, "wait_for_recorder": True,
+           "settle_time": SETTLE, "exit_when_done": True}
+    with _new_graph(tmp / "logs") as g:
+        g.start_node("controller", "pd", {"use_sim_time": True, "output": "controllers/pd/cmd"})
+        g.start_node("mux", "mux", {"sources": ["pd"], "pd.timeout": 0.5})
+        g.start_node("recorder", "recorder", {"out": str(out)})
+        g.start_node("sim", "sim", {**sim, "duration": 0.0})
+        _wait_log(g, "sim", "running lockstep")
+        time.sleep(1.0)
+        g.procs["sim"].send_signal(signal.SIGKILL)
+        assert g.procs["sim"].wait(timeout=10) == -signal.SIGKILL
+        time.sleep(0.5)
+        g.start_node("sim", "sim2", {**sim, "duration": 2.0})
+        rc = g.wait("sim2", 90, watch=["pd", "mux", "recorder"])
+        assert rc == 0, g.log("sim2")
+        alive = {n: g.procs[n].poll() for n in ("pd", "mux", "recorder")}
+        assert g.stop(["recorder"], timeout=10) == {"recorder": 0}, g.log("recorder")
+    return {"out": out, "dir": tmp, "alive": alive, "states": _state_messages(out),
+            "diags": _sim_diagnostics_in_file_order(out)}
+
+
+def test_sim_restart_controllers_follow_the_new_clock(sim_restart: dict) -> None:
+    from controller_nodes.pd import PDController
+    from controller_nodes.runner import run as run_loop
+    from sim_node.params import VehicleParams
+
+    assert sim_restart["alive"] == {"pd": None, "mux": None, "recorder": None}  # nobody crashed on the jump
+    states = sim_restart["states"]
+    starts = [i for i, (t, _) in enumerate(states) if t == 0]
+    assert len(starts) == 2, [t for t, _ in states[:3]]
+    first, second = states[:starts[1]], states[starts[1]:]
+    assert len(first) > 20  # the first sim flew a while before it was killed
+    # after the jump back to t = 0 the second run is answered step by step, exactly as in one process
+    assert [t for t, _ in second] == [k * STEP_NS for k in range(201)]
+    traj = run_loop(PDController(VehicleParams.no_tail()), np.array([1.0, 0.5, 0, 0, 0, 0]), duration=2.0)
+    np.testing.assert_allclose(np.array([s for _, s in second]), traj.states, atol=1e-9)
+    before = run_loop(PDController(VehicleParams.no_tail()), np.array([1.0, 0.5, 0, 0, 0, 0]),
+                      duration=(len(first) - 1) * 0.01)
+    np.testing.assert_allclose(np.array([s for _, s in first]), before.states, atol=1e-9)
+    final = sim_restart["diags"][-1]
+    print(f"FIGURES restart: first run {len(first)} states, second {len(second)}, second final {final['steps']} "
+          f"steps {final['late_steps']} late")
+    assert (final["steps"], final["late_steps"], final["rejected_commands"]) == ("200", "0", "0"), final
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "runlog/recorder_node.py RecorderNode._state/_stamped write a backward jump of sim time into the same "
+    "file unmarked (and RunWriter.write then stops closing chunks until the old time is passed); needed: on a "
+    "state or /clock stamp earlier than the last one, close the file and open RUN.<n>.mcap, or write a "
+    "metadata record 'time_jump' (from_ns, to_ns)"))
+def test_sim_restart_recorder_starts_a_new_file_or_marks_the_jump(sim_restart: dict) -> None:
+    from mcap.reader import make_reader
+
+    files = sorted(p.name for p in sim_restart["dir"].glob("*.mcap"))
+    marked = False
+    with open(sim_restart["out"], "rb") as f:
+        for record in make_reader(f).iter_metadata():
+            marked = marked or "jump" in record.name
+    stamps = [t for t, _ in _state_messages(sim_restart["out"])]
+    assert len(files) > 1 or marked or stamps == sorted(stamps), files
+
+
+# --- 6. the soak: `birotor bench soak` (10 minutes, docs/reliability.md), not run by the suite ---------
+def test_soak_memory_sampler_starts_with_the_first_step_and_summarizes() -> None:
+    import os
+
+    from birotor.soak import RssSampler
+
+    class _Graph:  # the part of birotor.graph.Graph the sampler reads
+        def __init__(self) -> None:
+            self.procs = {"me": argparse.Namespace(pid=os.getpid())}
+            self.text = "waiting for the graph"
+
+        def log(self, name: str, last: int = 2000) -> str:
+            return self.text
+
+    graph, sampler = _Graph(), RssSampler(period=1e-6)
+    sampler(graph)
+    assert sampler.samples == {}  # start-up is not sampled
+    graph.text += "\nrunning realtime, forever"
+    for _ in range(30):
+        time.sleep(1e-4)
+        sampler(graph)
+    summary = sampler.summary()["me"]
+    assert summary["samples"] == 30 and summary["peak_mb"] > 1.0
+    assert abs(summary["growth_mb"]) < 5.0
+
+
+def test_soak_rejects_bad_options() -> None:
+    from birotor.soak import SoakConfig
+
+    for kwargs, word in (({"duration": 0.0}, "--duration"), ({"hogs": -1}, "--hogs"),
+                         ({"max_missed": 2.0}, "--max-missed"), ({"sample_period": float("nan")}, "--sample")):
+        with pytest.raises(ValueError, match=word):
+            SoakConfig(**kwargs)
