@@ -3,7 +3,7 @@
 Three measurements in one run, each in separate processes on a fresh DDS domain:
 
 1. **ping-pong**: the DDS round trip between two processes (``birotor node ping`` /
-   ``pong``), served by the same :class:`sim_node.node.LeanExecutor` as the graph's nodes:
+   ``pong``), served by the same :class:`birotor.ros_util.LeanExecutor` as the graph's nodes:
    the ceiling of any lockstep loop (one round trip per step at best);
 2. **lockstep**: ``birotor fly`` (sim + PD + mux + recorder) for ``--lockstep-seconds`` of sim
    time: closed-loop steps/s as the sim measured them (first to last step), late steps, and
@@ -49,7 +49,7 @@ def _pingpong(role: str, args: list[str] | None) -> int:
     from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import Float64MultiArray
 
-    from sim_node.node import RELIABLE, LeanExecutor, Stop
+    from birotor.ros_util import RELIABLE, LeanExecutor, Stop
 
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     Stop.install()

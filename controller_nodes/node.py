@@ -10,7 +10,10 @@ Parameters (one mapping, :func:`config_from_parameters`): ``controller`` (``pd``
 ``gains_file`` (PD gains YAML, "" = the shipped gains), ``policy_file`` (``.npz``/``.json`` or a
 shipped policy's name), ``tail``, ``vehicle_json``, ``dt``, ``goal`` ([g_x, g_y]: the controller
 sees the error state, thesis ch. 3.1), ``output``. It runs on sim time (``use_sim_time``); its
-law needs no clock: it is the state's stamp that dates an answer. A state stamped 0 starts a
+law needs no clock: it is the state's stamp that dates an answer. With ``use_sim_time`` the
+node's ROS clock is set from each state's stamp (the sim publishes ``/clock`` with that same
+stamp right after the state) instead of by a ``/clock`` subscription: one message and one
+process wake-up less per step on the lockstep loop. A state stamped 0 starts a
 run: the controller is ``reset()`` (a policy's rotor-speed estimate starts from hover again).
 """
 
@@ -22,14 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from rclpy.clock import ClockType
 from rclpy.node import Node
+from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
-from controller_nodes.base import Controller, error_state
-from sim_node import ros_messages as rm
-from sim_node.node import (
+from birotor.ros_util import (
     DEFAULT_NAMESPACE,
     RELIABLE,
     LeanExecutor,
@@ -38,10 +40,10 @@ from sim_node.node import (
     as_floats,
     node_main,
     param,
-    stamp_ns,
-    tag_thrust,
-    vehicle_from_parameters,
 )
+from controller_nodes.answering import Answerer, BadState, UnusableCommand
+from controller_nodes.base import Controller
+from sim_node.node import vehicle_from_parameters
 from sim_node.params import SimConfig, VehicleParams
 
 KINDS = ("pd", "policy")
@@ -116,7 +118,9 @@ class ControllerNode(Node):
             self.create_publisher(Float64, f"{out}/tail_torque", RELIABLE) if self.vehicle.tail else None
         )
         self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RELIABLE)
-        self.create_subscription(JointState, "state", self._on_state, RELIABLE)
+        self.create_subscription(JointState, "state", self._on_state, RELIABLE, raw=True)
+        self.answerer = Answerer(self.vehicle, self.controller, self.cfg.goal)
+        self._sim_clock = self._clock_from_states()
         self.executor_ = LeanExecutor(self)
         self.answers = 0
         self.bad_states = 0
@@ -125,24 +129,29 @@ class ControllerNode(Node):
             f"{self.pub_thrust.topic_name}"
         )
 
-    def _on_state(self, msg: JointState) -> None:
-        t = stamp_ns(msg.header.stamp)
+    def _clock_from_states(self) -> Any:
+        """With use_sim_time: drop rclpy's /clock subscription; the clock follows the states instead."""
+        source = self._time_source  # rclpy's TimeSource (pinned rclpy, constraints.txt)
+        if not source.ros_time_is_active or source._clock_sub is None:
+            return None
+        self.destroy_subscription(source._clock_sub)
+        source._clock_sub = None
+        return self.get_clock()
+
+    def _on_state(self, data: bytes) -> None:
         try:
-            state = rm.state_from_msg(self.vehicle, msg)
-        except ValueError as exc:
+            t, tail, thrust = self.answerer.answer(data)
+        except BadState as exc:
             self.bad_states += 1
-            self.get_logger().error(f"ignoring state at t={t} ns: {exc}", throttle_duration_sec=1.0)
+            at = "" if exc.t_ns is None else f" at t={exc.t_ns} ns"
+            text = str(exc) if isinstance(exc, UnusableCommand) else f"ignoring state{at}: {exc}"
+            self.get_logger().error(text, throttle_duration_sec=1.0)
             return
-        if t == 0:
-            self.controller.reset()
-        cmd = np.asarray(self.controller.compute(error_state(state, self.cfg.goal)), dtype=float)
-        if cmd.shape != (self.vehicle.command_dim,) or not np.all(np.isfinite(cmd)):
-            self.get_logger().error(f"controller gave an unusable command {cmd.tolist()}: not sent",
-                                    throttle_duration_sec=1.0)
-            return
-        if self.pub_tail is not None:
-            self.pub_tail.publish(rm.tail_cmd_msg(cmd[2]))  # before the thrust: sim_node.node's protocol
-        self.pub_thrust.publish(tag_thrust(rm.thrust_cmd_msg(cmd), t))
+        if self._sim_clock is not None:
+            self._sim_clock.set_ros_time_override(Time(nanoseconds=t, clock_type=ClockType.ROS_TIME))
+        if tail is not None:
+            self.pub_tail.publish(tail)  # before the thrust: the lockstep protocol
+        self.pub_thrust.publish(thrust)
         self.answers += 1
 
     def run(self) -> int:

@@ -7,7 +7,10 @@ format as ``birotor rollout`` (log and publish time = sim time, ns; see :mod:`ru
 
 * ``/clock``, ``state``, ``odom``, ``/diagnostics``: their own stamp (read from the CDR bytes:
   the stamp is the first field);
-* ``rotor_thrust``: the stamp of the latest state (the simulator publishes it right after);
+* ``rotor_thrust``: the stamp of the latest state or ``/clock`` served (the simulator publishes
+  both, with that stamp, just before it; :class:`LeanExecutor` serves ``/clock`` before
+  ``rotor_thrust`` but ``state``, subscribed last, after them: the state alone would date
+  ``rotor_thrust`` one step early when they arrive together);
 * ``cmd/thrust``: the stamp of the state it answers (its lockstep tag, :mod:`sim_node.node`;
   an untagged command: the latest state's stamp);
 * ``cmd/tail_torque``: held until the thrust that follows it and logged with that thrust's
@@ -36,9 +39,7 @@ from typing import Any
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from runlog.writer import RunWriter, qos_profile
-from sim_node import ros_messages as rm
-from sim_node.node import (
+from birotor.ros_util import (
     DEFAULT_NAMESPACE,
     DIAGNOSTICS_TOPIC,
     RECORDING,
@@ -48,8 +49,10 @@ from sim_node.node import (
     as_bool,
     node_main,
     param,
-    thrust_tag_raw,
 )
+from runlog.writer import RunWriter, qos_profile
+from sim_node import ros_messages as rm
+from sim_node.lockstep import thrust_tag_raw
 from sim_node.params import VehicleParams
 
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
@@ -118,13 +121,14 @@ class RecorderNode(Node):
         self.cfg = config_from_parameters(self)
         self.writer = RunWriter(self.cfg.out, self.cfg.metadata)
         self.last_state_ns = 0
+        self.last_step_ns = 0  # the latest state or /clock stamp
         self.pending_tail: bytes | None = None
         self.counts: dict[str, int] = {}
         self.executor_ = LeanExecutor(self)
         self._topics: dict[str, str] = {}
         v = self.cfg.vehicle
         self.other_subs = [
-            self._subscribe(rm.CLOCK_TOPIC, rm.Clock, rm.CLOCK_TYPE, self._stamped),
+            self._subscribe(rm.CLOCK_TOPIC, rm.Clock, rm.CLOCK_TYPE, self._on_clock),
             self._subscribe("rotor_thrust", Float64MultiArray, rm.RELATIVE_TOPICS["rotor_thrust"], self._at_state),
             self._subscribe("odom", rm.Odometry, rm.RELATIVE_TOPICS["odom"], self._stamped),
             self._subscribe(DIAGNOSTICS_TOPIC, _diag_type(), DIAGNOSTICS_TYPE, self._stamped),
@@ -155,12 +159,16 @@ class RecorderNode(Node):
     def _stamped(self, topic: str, data: bytes) -> None:
         self._write(topic, data, cdr_stamp_ns(data))
 
+    def _on_clock(self, topic: str, data: bytes) -> None:
+        self.last_step_ns = cdr_stamp_ns(data)
+        self._write(topic, data, self.last_step_ns)
+
     def _state(self, topic: str, data: bytes) -> None:
-        self.last_state_ns = cdr_stamp_ns(data)
+        self.last_state_ns = self.last_step_ns = cdr_stamp_ns(data)
         self._write(topic, data, self.last_state_ns)
 
     def _at_state(self, topic: str, data: bytes) -> None:
-        self._write(topic, data, self.last_state_ns)
+        self._write(topic, data, self.last_step_ns)
 
     def _tail(self, topic: str, data: bytes) -> None:
         if self.pending_tail is not None:  # two tail torques without a thrust between them

@@ -1,0 +1,238 @@
+"""Shared rclpy plumbing of the graph's nodes: QoS profiles, the lean executor, parameter
+helpers, the process ``main`` (:func:`node_main`), resident memory.
+
+The nodes (:mod:`sim_node.node`, :mod:`controller_nodes.node`, :mod:`controller_nodes.mux`,
+:mod:`runlog.recorder_node`) are thin adapters over rclpy-free cores; everything they share
+with rclpy lives here. (The names stay importable from :mod:`sim_node.node`, their first home.)
+
+Profiling: with ``BIROTOR_PROFILE=DIR`` in the environment (the graph's processes inherit it)
+:func:`node_main` runs ``node.run()`` under cProfile and writes ``DIR/<node name>.prof``.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import signal
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from sim_node import ros_messages as rm
+
+# --- QoS ------------------------------------------------------------------------------------
+# Reliable, volatile, depth 10: a control loop has one or two messages in flight.
+RELIABLE = QoSProfile(
+    depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+)
+# The recorder's subscriptions: seconds of messages of slack for a reader on a busy machine
+# (keep-last drops the oldest sample of a full reader queue, whatever the reliability).
+RECORDING = QoSProfile(
+    depth=2000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+)
+# The writers of recorded topics (the sim's outputs, the mux's commands): a reliable keep-last
+# writer drops its oldest unacknowledged sample when its history is full, so a recorder that lags
+# more than ``depth`` samples behind (a loaded machine) would lose messages; 1000 = 10 s of steps.
+# Readers that keep up (the controllers) ack at once: no cost on the loop.
+RECORDED = QoSProfile(
+    depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+)
+LATCHED = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+)
+DIAGNOSTICS_TOPIC = "/diagnostics"
+DEFAULT_NAMESPACE = "/" + rm.NAMESPACE
+
+
+def stamp_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+# --- executor -------------------------------------------------------------------------------
+class LeanExecutor:
+    """Serve one node's subscriptions, services and timers from one thread, with little overhead.
+
+    ``spin_once(timeout)`` waits once and then serves *every* ready entity (subscriptions in
+    creation order, one message each), calling callbacks directly. rclpy's
+    ``SingleThreadedExecutor`` builds a task, a timeout timer and a fresh wait set per
+    callback: about 480 us per ping-pong round trip here against 130 us with this one.
+    Callback groups, coroutines, guard conditions and QoS-event waitables are not served
+    (none of the graph's nodes uses them). Relies on rclpy's pybind11 ``WaitSet`` (pinned
+    rclpy, constraints.txt).
+
+    ``skip``: subscriptions never served (their messages are taken and dropped), e.g. the
+    ``/clock`` subscription rclpy's time source makes for ``use_sim_time`` in a node whose
+    loop never reads the clock.
+    """
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self._key: tuple[int, int, int] | None = None
+        self._subs: list[Any] = []
+        self._srvs: list[Any] = []
+        self._tmrs: list[Any] = []
+        self._ws: Any = None
+
+    def _rebuild(self) -> None:
+        n = self.node
+        self._subs, self._srvs, self._tmrs = list(n._subscriptions), list(n._services), list(n._timers)
+        self._ws = _rclpy.WaitSet(len(self._subs), 0, len(self._tmrs), 0, len(self._srvs), 0, n.context.handle)
+        self._key = (len(self._subs), len(self._srvs), len(self._tmrs))
+
+    def spin_once(self, timeout_sec: float) -> int:
+        """Wait up to ``timeout_sec`` (0: poll) and serve what is ready; returns the number served."""
+        n = self.node
+        if self._key != (len(n._subscriptions), len(n._services), len(n._timers)):
+            self._rebuild()
+        if not n.context.ok():
+            raise ExternalShutdownException()
+        ws = self._ws
+        ws.clear_entities()
+        for s in self._subs:
+            ws.add_subscription(s.handle)
+        for t in self._tmrs:
+            ws.add_timer(t.handle)
+        for s in self._srvs:
+            ws.add_service(s.handle)
+        ws.wait(max(0, int(timeout_sec * 1e9)))
+        served = 0
+        ready = ws.get_ready_entities("subscription")
+        if ready:
+            for s in self._subs:
+                if s.handle.pointer in ready:
+                    taken = s.handle.take_message(s.msg_type, s.raw)
+                    if taken is not None:
+                        s.callback(taken[0])
+                        served += 1
+        if self._tmrs:
+            ready_t = ws.get_ready_entities("timer")
+            for t in self._tmrs:
+                if t.handle.pointer in ready_t and t.handle.is_timer_ready():
+                    t.handle.call_timer()
+                    t.callback()
+                    served += 1
+        if self._srvs:
+            ready_s = ws.get_ready_entities("service")
+            for s in self._srvs:
+                if s.handle.pointer in ready_s:
+                    request, header = s.handle.service_take_request(s.srv_type.Request)
+                    if header is not None:
+                        s.send_response(s.callback(request, s.srv_type.Response()), header)
+                        served += 1
+        return served
+
+
+# --- parameters -----------------------------------------------------------------------------
+def param(node: Node, name: str, default: Any) -> Any:
+    """Declare ``name`` (any type: YAML writes 4 for 4.0) and return its value."""
+    node.declare_parameter(name, default, ParameterDescriptor(name=name, dynamic_typing=True))
+    return node.get_parameter(name).value
+
+
+def as_float(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"parameter {name} must be a number, got {value!r}")
+    return float(value)
+
+
+def as_int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"parameter {name} must be an integer, got {value!r}")
+    return int(value)
+
+
+def as_bool(value: Any, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"parameter {name} must be true or false, got {value!r}")
+    return value
+
+
+def as_floats(value: Any, name: str) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)) and not hasattr(value, "tolist"):
+        raise ValueError(f"parameter {name} must be a list of numbers, got {value!r}")
+    return tuple(as_float(v, name) for v in list(value))
+
+
+# --- process main ---------------------------------------------------------------------------
+class Stop:
+    """SIGINT/SIGTERM set a flag the nodes' loops poll (their waits are bounded to 0.1 s)."""
+
+    requested = False
+    signal_name = ""
+
+    @classmethod
+    def install(cls) -> None:
+        def handler(signum: int, _frame: object) -> None:
+            cls.requested = True
+            cls.signal_name = signal.Signals(signum).name
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+
+def _run(node: Any) -> int:
+    prof_dir = os.environ.get("BIROTOR_PROFILE", "")
+    if not prof_dir:
+        return int(node.run() or 0)
+    import cProfile
+
+    profile = cProfile.Profile()
+    try:
+        return int(profile.runcall(node.run) or 0)
+    finally:
+        Path(prof_dir).mkdir(parents=True, exist_ok=True)
+        profile.dump_stats(str(Path(prof_dir) / f"{node.get_name()}.prof"))
+
+
+def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> int:
+    """Common ``main``: rclpy.init, build the node (a bad parameter is a one-line error, exit 2),
+    ``node.run()`` until done or SIGINT/SIGTERM, then a clean shutdown."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    Stop.install()
+    node = None
+    code = 0
+    try:
+        try:
+            node = build()
+        except (ValueError, OSError) as exc:
+            print(f"{what}: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+        # Everything imported and built so far lives for the whole process: keep it out of the
+        # cyclic collector, whose full passes would otherwise stall the loop for milliseconds.
+        gc.freeze()
+        code = _run(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.close()
+            finally:
+                node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+def rss_mb() -> float:
+    """Resident memory of this process, MB (Linux /proc)."""
+    try:
+        with open(f"/proc/{os.getpid()}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")

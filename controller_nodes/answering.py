@@ -1,0 +1,81 @@
+"""The controller node's per-state work, without rclpy: a serialized state in, the serialized
+command that answers it out (tail torque first, then the tagged thrust; the lockstep protocol
+of :mod:`sim_node.lockstep`).
+
+Serialized in and out (:mod:`sim_node.cdr`): decoding a JointState into a Python message and
+building two command messages costs more than the PD law itself.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+
+from controller_nodes.base import Controller, error_state
+from sim_node import cdr
+from sim_node import ros_messages as rm
+from sim_node.lockstep import ANSWER_KEY
+from sim_node.params import VehicleParams
+
+
+class BadState(ValueError):
+    """A state message the controller cannot use (its stamp, when known, in ``t_ns``)."""
+
+    def __init__(self, text: str, t_ns: int | None) -> None:
+        super().__init__(text)
+        self.t_ns = t_ns
+
+
+class UnusableCommand(BadState):
+    """The controller's output is not ``command_dim`` finite numbers."""
+
+
+class Answerer:
+    """``answer(serialized JointState) -> (t_ns, tail torque bytes or None, thrust bytes)``.
+
+    A state stamped 0 starts a run: the controller is ``reset()`` first. A state that lacks a
+    coordinate or holds a non-finite value raises :class:`BadState`; so does a controller
+    output that is not ``command_dim`` finite numbers (nothing is sent then).
+    """
+
+    def __init__(self, vehicle: VehicleParams, controller: Controller, goal: tuple[float, float]) -> None:
+        self.vehicle = vehicle
+        self.controller = controller
+        self.goal = goal
+        self._names = list(vehicle.coordinate_names)
+        self._n = len(self._names)
+        self._q, self._v = ([0, 1, 2, 6], [3, 4, 5, 7]) if vehicle.tail else ([0, 1, 2], [3, 4, 5])
+        self._x = np.zeros(vehicle.state_dim)
+
+    def state(self, data: bytes) -> tuple[int, np.ndarray]:
+        """The stamp (ns) and the SPEC state vector of a serialized JointState."""
+        try:
+            t, names, position, velocity = cdr.joint_state(data)
+        except ValueError as exc:
+            raise BadState(str(exc), None) from exc
+        if names == self._names and len(position) == self._n and len(velocity) == self._n:
+            x = self._x
+            x[self._q] = position
+            x[self._v] = velocity
+            if not math.isfinite(sum(position) + sum(velocity)):
+                raise BadState(f"JointState has a non-finite value: {x.tolist()}", t)
+            return t, x.copy()
+        # anything else (other order, extra joints, a missing one): the general parser and its messages
+        try:
+            return t, rm.state_from_msg(self.vehicle, SimpleNamespace(name=names, position=position,
+                                                                      velocity=velocity))
+        except ValueError as exc:
+            raise BadState(str(exc), t) from exc
+
+    def answer(self, data: bytes) -> tuple[int, bytes | None, bytes]:
+        t, x = self.state(data)
+        if t == 0:
+            self.controller.reset()
+        cmd = np.asarray(self.controller.compute(error_state(x, self.goal)), dtype=float)
+        if cmd.shape != (self.vehicle.command_dim,) or not np.isfinite(cmd).all():
+            raise UnusableCommand(f"controller gave an unusable command {cmd.tolist()}: not sent", t)
+        c = cmd.tolist()
+        tail = cdr.float64(c[2]) if self.vehicle.tail else None
+        return t, tail, cdr.float64_array2(c[0], c[1], t, ANSWER_KEY)

@@ -1,0 +1,160 @@
+"""The command mux's selection and forwarding, without rclpy (:mod:`controller_nodes.mux` is
+the ROS adapter; the conventions are in its module doc).
+
+:class:`MuxCore` keeps each source's latest answer (serialized: forwarded as it came), decides
+the active source (the selected one if alive, else the alive source of highest priority; alive
+= its last thrust younger than its wall-clock timeout) and forwards through ``emit(tail,
+thrust)``; ``on_switch(old, new)`` hears every change of the active source. An answer whose
+tag was already forwarded is dropped; a tag-0 answer starts a new run (forwarded-tag memory,
+selection and schedule start again; every source is alive for one timeout from then).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from sim_node.lockstep import thrust_tag_raw
+
+
+@dataclass(frozen=True)
+class MuxSource:
+    name: str
+    topic: str
+    priority: int
+    timeout: float  # wall seconds
+
+    def __post_init__(self) -> None:
+        if not self.name or "/" in self.name or "." in self.name:
+            raise ValueError(f"source name must be a plain name, got {self.name!r}")
+        if not self.topic or self.topic.endswith("/"):
+            raise ValueError(f"source {self.name}: topic must be a topic prefix, got {self.topic!r}")
+        if not self.timeout > 0:
+            raise ValueError(f"source {self.name}: timeout must be > 0 s, got {self.timeout!r}")
+
+
+@dataclass(frozen=True)
+class MuxConfig:
+    sources: tuple[MuxSource, ...]
+    tail: bool = False
+    select: str = ""
+    swap_at: float = -1.0  # sim seconds; < 0: no scheduled swap
+    swap_to: str = ""
+    output: str = "cmd"
+    wait_for_sources: bool = True
+
+    def __post_init__(self) -> None:
+        names = [s.name for s in self.sources]
+        if not names:
+            raise ValueError("the mux needs at least one source (parameter sources)")
+        if len(set(names)) != len(names):
+            raise ValueError(f"source names must be unique, got {names}")
+        if self.select and self.select not in names:
+            raise ValueError(f"select {self.select!r} is not a source; sources: {names}")
+        if self.swap_at >= 0 and self.swap_to not in names:
+            raise ValueError(f"swap_to {self.swap_to!r} is not a source; sources: {names}")
+
+    def by_priority(self) -> list[str]:
+        order = sorted(enumerate(self.sources), key=lambda item: (-item[1].priority, item[0]))
+        return [s.name for _, s in order]
+
+
+class _Source:
+    def __init__(self, spec: MuxSource) -> None:
+        self.spec = spec
+        self.thrust: bytes | None = None  # serialized: forwarded as it came
+        self.tail: bytes | None = None
+        self.seen: float | None = None  # steady clock
+
+    def alive(self, now: float) -> bool:
+        return self.seen is not None and now - self.seen <= self.spec.timeout
+
+
+Emit = Callable[[bytes | None, bytes], None]
+
+
+class MuxCore:
+    def __init__(self, cfg: MuxConfig, emit: Emit, on_switch: Callable[[str | None, str | None], None],
+                 on_swap: Callable[[int, str], None] = lambda tag, to: None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg = cfg
+        self.sources = {s.name: _Source(s) for s in cfg.sources}
+        self.priority_order = cfg.by_priority()
+        self.emit: Emit | None = emit  # None until the outputs are open
+        self._on_switch, self._on_swap, self._clock = on_switch, on_swap, clock
+        self.selected = cfg.select
+        self.swap_pending = cfg.swap_at >= 0
+        self.swap_at_ns = round(cfg.swap_at * 1e9)
+        self.active: str | None = None
+        self.forwarded: int | None = None  # tag of the last forwarded answer
+        self.forwarded_count = 0
+        self.switches = 0
+        self.open = False
+
+    # --- selection -----------------------------------------------------------------------
+    def choose(self) -> str | None:
+        now = self._clock()
+        for name in ([self.selected] if self.selected else []) + self.priority_order:
+            if self.sources[name].alive(now):
+                return name
+        return None
+
+    def update(self) -> bool:
+        """Re-evaluate the active source; on a switch forward its latest answer. True if it switched."""
+        new = self.choose()
+        if new == self.active:
+            return False
+        old, self.active = self.active, new
+        self.switches += 1
+        self._on_switch(old, new)
+        if new is not None and self.sources[new].thrust is not None:
+            self.forward(self.sources[new])
+        return True
+
+    def select(self, name: str) -> str:
+        """Select a source by name ("" = by priority); returns a problem, "" if none."""
+        if name and name not in self.sources:
+            return f"unknown source {name!r}; sources: {list(self.sources)}"
+        self.selected = name
+        self.update()
+        return ""
+
+    # --- forwarding ----------------------------------------------------------------------
+    def forward(self, src: _Source) -> None:
+        """Forward a source's latest answer: its tail torque, then its thrust (one pair, in that order)."""
+        msg = src.thrust
+        if not self.open or msg is None:
+            return
+        tag = thrust_tag_raw(msg)
+        if tag is not None and self.forwarded is not None and tag <= self.forwarded:
+            return
+        self.emit(src.tail if self.cfg.tail else None, msg)  # type: ignore[misc]
+        self.forwarded_count += 1
+        if tag is not None:
+            self.forwarded = tag
+
+    def on_tail(self, name: str, msg: bytes) -> None:
+        # Held until the thrust that follows it: the pair is forwarded together (forward).
+        self.sources[name].tail = msg
+
+    def on_thrust(self, name: str, msg: bytes) -> None:
+        src = self.sources[name]
+        src.thrust = msg
+        src.seen = self._clock()
+        tag = thrust_tag_raw(msg)
+        if tag == 0 and self.forwarded != 0:  # the first answer of a new run (sim start or reset)
+            self.forwarded = None
+            # Every source is alive for one timeout from here, answer or not: the first answer of
+            # a lower-priority source must not win the first step over a slower selected one.
+            for other in self.sources.values():
+                other.seen = src.seen
+            if self.swap_pending or self.cfg.swap_at >= 0:
+                self.swap_pending = self.cfg.swap_at >= 0
+                self.selected = self.cfg.select
+        if self.swap_pending and tag is not None and tag >= self.swap_at_ns:
+            self.swap_pending = False
+            self._on_swap(tag, self.cfg.swap_to)
+            self.selected = self.cfg.swap_to
+        if not self.update() and self.active == name:
+            self.forward(src)

@@ -1,0 +1,443 @@
+"""The simulator node's loop logic, without rclpy: lockstep pairing, zero-order hold, command
+checks, the command timeout (motor cut), counters and the diagnostics values.
+
+:class:`SimCore` is driven by :class:`sim_node.node.SimNode` (messages <-> numpy, the wait,
+publishing) and by the tests directly (``tests/test_sim_core.py``): the same object, no graph.
+
+Which command answers state k (lockstep protocol)
+-------------------------------------------------
+Float64MultiArray has no header, so the answer carries the stamp of the state it answers in
+its layout: ``layout.dim[0]`` is the array's one dimension (size 2, stride 2) and its
+``label`` reads ``answers_ns=<state header.stamp in ns>`` (:func:`tag_thrust`,
+:func:`thrust_tag`, :func:`thrust_tag_raw` for the serialized message). The sim steps when
+the thrust tagged with the current state's stamp arrives; a reply with an older tag (a late
+one, or a second one after a mux swap) is *stale*: counted and ignored, so a late reply can
+never shift the pairing. A thrust without a tag (a third-party controller) answers whatever
+state is current when it arrives. In realtime mode any answer newer than the held one is
+taken (zero-order hold by tag). The tail torque (std_msgs/Float64, no room for a tag) is
+published *before* the thrust, and the latest one is applied with the tagged thrust.
+
+Command checks: a non-finite or wrong-length command is rejected (it never reaches the world;
+in lockstep a rejected *answer* still ends the wait, with the held command), a finite
+out-of-range one is clamped to [0, f_max] / [-tau_max, tau_max]; both are counted and
+reported. A command older than ``command_timeout`` (sim seconds) cuts the motors (ESC signal
+loss: zero thrust, zero tail torque), counted per step.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from itertools import islice
+from typing import Any
+
+import numpy as np
+
+from controller_nodes.base import error_state
+from sim_node import cdr, frames
+from sim_node.params import SimConfig, VehicleParams
+from sim_node.task import out_of_box
+from sim_node.world import World
+
+# --- the lockstep tag -----------------------------------------------------------------------
+ANSWER_KEY = "answers_ns="
+_ANSWER_KEY_B = ANSWER_KEY.encode()
+_U32 = {"<": struct.Struct("<I"), ">": struct.Struct(">I")}
+
+
+def tag_thrust(msg: Any, stamp_ns: int) -> Any:
+    """Mark a Float64MultiArray thrust command as the answer to the state stamped ``stamp_ns``."""
+    from std_msgs.msg import MultiArrayDimension
+
+    msg.layout.dim = [MultiArrayDimension(label=f"{ANSWER_KEY}{int(stamp_ns)}", size=2, stride=2)]
+    return msg
+
+
+def thrust_tag(msg: Any) -> int | None:
+    """The state stamp (ns) a thrust command answers, or ``None`` for an untagged command."""
+    dims = msg.layout.dim
+    return tag_from_label(dims[0].label) if dims else None
+
+
+def thrust_tag_raw(data: bytes) -> int | None:
+    """:func:`thrust_tag` of a *serialized* Float64MultiArray (CDR: encapsulation, then
+    ``layout.dim``'s count and its first ``label`` as length + characters + NUL)."""
+    if len(data) < 12:
+        return None
+    u32 = _U32["<" if data[1] & 1 else ">"]
+    (count,) = u32.unpack_from(data, 4)
+    if count == 0:
+        return None
+    (length,) = u32.unpack_from(data, 8)
+    label = data[12:12 + max(length - 1, 0)]
+    if not label.startswith(_ANSWER_KEY_B):
+        return None
+    try:
+        return int(label[len(_ANSWER_KEY_B):])
+    except ValueError:
+        return None
+
+
+def tag_from_label(label: str | None) -> int | None:
+    """The tag of a thrust's first dimension label (:func:`thrust_tag`), None if it carries none."""
+    if label is None or not label.startswith(ANSWER_KEY):
+        return None
+    try:
+        return int(label[len(ANSWER_KEY):])
+    except ValueError:
+        return None
+
+
+def percentile_ms(samples: Any, q: float) -> float:
+    return float(np.percentile(np.asarray(samples), q) * 1e3) if len(samples) else float("nan")
+
+
+def rss_mb() -> float:
+    """Resident memory of this process, MB (Linux /proc)."""
+    try:
+        with open(f"/proc/{os.getpid()}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+# --- configuration --------------------------------------------------------------------------
+MODES = ("lockstep", "realtime")
+
+
+@dataclass(frozen=True)
+class SimNodeConfig:
+    """Everything the simulator node is told (ROS parameters, :func:`sim_node.node.config_from_parameters`).
+
+    ``start``: the full state (2 values = p_x, p_y with the rest zero). ``duration`` in sim
+    seconds, 0 = forever. ``lockstep_timeout`` wall seconds; ``command_timeout`` and
+    ``diagnostics_period`` sim seconds. ``wait_for_subscribers``: state subscribers (controllers
+    + recorder) that must be matched, with a command publisher, before the first step (0: start
+    at once); ``wait_for_recorder`` also waits for subscribers of rotor_thrust, odom, /clock and
+    /diagnostics; ``settle_time`` (wall s) the graph must stay ready before the first step (a reader
+    sees its writer a moment before the writer sees the reader: until then nothing reaches it).
+    ``realtime_priority`` > 0: run the simulator thread SCHED_FIFO at that priority (needs
+    CAP_SYS_NICE; without it a warning and normal scheduling) for a steadier realtime period.
+    ``stop_on_exit``: end the run when it leaves the 10 m box (4.20), as
+    :func:`controller_nodes.runner.run` does.
+    """
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams.no_tail)
+    sim: SimConfig = field(default_factory=SimConfig)
+    start: tuple[float, ...] = (2.0, 0.0)
+    goal: tuple[float, float] = (0.0, 0.0)
+    mode: str = "lockstep"
+    duration: float = 4.0
+    lockstep_timeout: float = 1.0
+    command_timeout: float = 0.1
+    wait_for_subscribers: int = 1
+    wait_for_recorder: bool = False
+    settle_time: float = 0.0
+    realtime_priority: int = 0
+    exit_when_done: bool = False
+    stop_on_exit: bool = True
+    diagnostics_period: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if len(self.start) not in (2, self.vehicle.state_dim) or not all(math.isfinite(v) for v in self.start):
+            raise ValueError(
+                f"start must be 2 finite values [p_x, p_y] or {self.vehicle.state_dim} {self.vehicle.state_names}, "
+                f"got {list(self.start)}"
+            )
+        if len(self.goal) != 2 or not all(math.isfinite(v) for v in self.goal):
+            raise ValueError(f"goal must be 2 finite values [g_x, g_y], got {list(self.goal)}")
+        for name in ("duration", "lockstep_timeout", "command_timeout", "diagnostics_period"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0 or (v == 0 and name != "duration"):
+                raise ValueError(f"{name} must be a {'non-negative' if name == 'duration' else 'positive'} "
+                                 f"finite number of seconds, got {v!r}")
+        if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
+            raise ValueError(f"settle_time must be >= 0 s, got {self.settle_time!r}")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ValueError(f"realtime_priority must be in 0..99, got {self.realtime_priority}")
+        if self.wait_for_subscribers < 0:
+            raise ValueError(f"wait_for_subscribers must be >= 0, got {self.wait_for_subscribers}")
+
+    @property
+    def start_state(self) -> np.ndarray:
+        x = np.zeros(self.vehicle.state_dim)
+        x[: len(self.start)] = self.start
+        return x
+
+    @property
+    def step_ns(self) -> int:
+        return round(self.sim.dt * 1e9)
+
+    @property
+    def steps(self) -> int | None:
+        """Steps of the run, None = forever."""
+        return round(self.duration / self.sim.dt) if self.duration > 0 else None
+
+
+@dataclass
+class SimCounters:
+    """What the sim reports on /diagnostics (cumulative over resets, except ``steps``)."""
+
+    steps: int = 0
+    late_steps: int = 0
+    stale_replies: int = 0
+    rejected_commands: int = 0
+    clamped_commands: int = 0
+    motor_cut_steps: int = 0
+    missed_steps: int = 0
+    last_problem: str = ""
+
+
+class StepMessages:
+    """The serialized messages of one step (INTERFACES.md; the same bytes as
+    :mod:`sim_node.ros_messages` builds, packed by :mod:`sim_node.cdr` at a fraction of the cost)."""
+
+    def __init__(self, vehicle: VehicleParams) -> None:
+        from sim_node import ros_messages as rm
+
+        self._q, self._v = ([0, 1, 2, 6], [3, 4, 5, 7]) if vehicle.tail else ([0, 1, 2], [3, 4, 5])
+        self._state = cdr.JointStateEncoder(vehicle.coordinate_names, rm.WORLD_FRAME)
+        self._odom = cdr.OdometryEncoder(rm.WORLD_FRAME, rm.BODY_FRAME)
+
+    def state(self, t_ns: int, x: np.ndarray, forces: np.ndarray) -> bytes:
+        """sensor_msgs/JointState: position = q, velocity = q_dot, effort = generalized forces (4.12)."""
+        return self._state.encode(t_ns, x[self._q].tolist(), x[self._v].tolist(), forces.tolist())
+
+    def odom(self, t_ns: int, x: np.ndarray) -> bytes:
+        """nav_msgs/Odometry world -> base_link, twist in the body frame (REP 103/105, SPEC.md 6)."""
+        px, py, theta, vx, vy, omega = x[:6].tolist()
+        pose = [*frames.planar_to_position(px, py).tolist(), *frames.theta_to_quaternion(theta).tolist()]
+        twist = [*frames.world_to_body_velocity(theta, vx, vy).tolist(), *frames.angular_velocity_to_3d(omega).tolist()]
+        return self._odom.encode(t_ns, pose, twist)
+
+    @staticmethod
+    def clock(t_ns: int) -> bytes:
+        return cdr.clock(t_ns)
+
+    @staticmethod
+    def rotor_thrust(thrust: np.ndarray) -> bytes:
+        return cdr.float64_array2(float(thrust[0]), float(thrust[1]))
+
+
+# --- the loop logic -------------------------------------------------------------------------
+class SimCore:
+    """The world, the held command and the bookkeeping of one simulator (module doc).
+
+    Use: :meth:`restart` (state 0 is then awaited), for every command message
+    :meth:`on_tail` / :meth:`on_thrust`, :meth:`step` once the answer is in (lockstep,
+    :attr:`answered`) or at a tick (realtime, after :meth:`tick`); :meth:`late` when the
+    lockstep wait gives up. Wall times are ``time.perf_counter`` seconds.
+    """
+
+    def __init__(self, cfg: SimNodeConfig) -> None:
+        self.cfg = cfg
+        self.vehicle = v = cfg.vehicle
+        self.world = World(v, cfg.sim)
+        self.count = SimCounters()
+        self.lockstep = cfg.mode == "lockstep"
+        self._f_max = v.f_max
+        self._tau_max = v.tail_torque_max if v.tail else 0.0
+        self._step_ns = cfg.step_ns
+        self._timeout_ns = cfg.command_timeout * 1e9
+        self._diag_period_ns = int(cfg.diagnostics_period * 1e9)
+        self.held = np.zeros(v.command_dim)  # zero-order hold
+        self.thrust_time_ns: int | None = None  # when the held thrust was accepted (sim ns)
+        self.tail_time_ns: int | None = None
+        self.k = 0
+        self.awaiting: int | None = None  # lockstep: stamp of the state waiting for its answer
+        self.held_tag: int | None = None  # tag of the last accepted answer
+        self.answered = False
+        self.done = False
+        self.terminated = False
+        self.problem_this_step = False
+        self._next_diag_ns = 0
+        self._pub_wall: dict[int, float] = {}
+        self.latency: deque[float] = deque(maxlen=100_000)  # the last ~17 min at 100 Hz
+        self.jitter: deque[float] = deque(maxlen=100_000)
+        self.wall_start: float | None = None
+        self.wall_end: float | None = None
+        self._last_tick: float | None = None
+
+    @property
+    def now_ns(self) -> int:
+        return self.k * self._step_ns
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.world.state
+
+    def problem(self, text: str) -> None:
+        self.count.last_problem = text
+        self.problem_this_step = True
+
+    # --- commands ------------------------------------------------------------------------
+    def reject_tail(self, reason: str) -> None:
+        self.count.rejected_commands += 1
+        self.problem(f"rejected tail torque: {reason}")
+
+    def on_tail(self, tau: float) -> None:
+        """A finite tail torque, N m (clamped to +-tau_max); held from now on."""
+        lim = self._tau_max
+        if not -lim <= tau <= lim:
+            self.count.clamped_commands += 1
+            self.problem(f"clamped tail torque {tau:g} to +-{lim:g} N m")
+            tau = min(max(tau, -lim), lim)
+        self.held[2] = tau
+        self.tail_time_ns = self.now_ns
+
+    def on_thrust(self, tag: int | None, data: Any, wall: float | None = None) -> None:
+        """A thrust message's tag and values (anything array-like). ``wall``: when it arrived
+        (perf_counter s, for the command latency; default now)."""
+        if tag is not None:
+            # lockstep: only the answer to the current state; realtime: any answer newer than the held one
+            fresh = tag == self.awaiting if self.lockstep else (self.held_tag is None or tag > self.held_tag)
+            if not fresh:
+                self.count.stale_replies += 1
+                return
+            self.held_tag = tag
+            sent = self._pub_wall.pop(tag, None)
+            if sent is not None:
+                self.latency.append((time.perf_counter() if wall is None else wall) - sent)
+        values = np.asarray(data, dtype=float).reshape(-1)
+        if values.shape != (2,) or not np.isfinite(values).all():
+            self.count.rejected_commands += 1
+            why = (f"thrust message must hold 2 values [f_l, f_r], got {values.size}" if values.shape != (2,)
+                   else f"thrust message has a non-finite value: {values.tolist()}")
+            self.problem(f"rejected thrust command: {why}")
+            if self.lockstep and tag is not None:
+                self.answered = True  # the answer came, unusable: hold the last command
+            return
+        f_l, f_r = float(values[0]), float(values[1])
+        fm = self._f_max
+        c_l, c_r = min(max(f_l, 0.0), fm), min(max(f_r, 0.0), fm)
+        if c_l != f_l or c_r != f_r:
+            self.count.clamped_commands += 1
+            self.problem(f"clamped thrust {[f_l, f_r]} to [0, {fm:g}] N")
+        held = self.held
+        held[0] = c_l
+        held[1] = c_r
+        self.thrust_time_ns = self.now_ns
+        if self.lockstep:
+            self.answered = True
+
+    def command(self) -> np.ndarray:
+        """The command for this step: the held one, or motors cut if it is too old (ESC signal loss)."""
+        now = self.now_ns
+        limit = self._timeout_ns
+        cmd = self.held.copy()
+        cut = False
+        if self.thrust_time_ns is None or now - self.thrust_time_ns > limit:
+            cmd[:2] = 0.0
+            cut = True
+        if self.vehicle.tail and (self.tail_time_ns is None or now - self.tail_time_ns > limit):
+            cmd[2] = 0.0
+            cut = True
+        if cut:
+            self.count.motor_cut_steps += 1
+        return cmd
+
+    # --- the run -------------------------------------------------------------------------
+    def restart(self) -> None:
+        """Back to the start state at t = 0 (awaiting its answer); counters other than steps stay."""
+        self.world.reset(self.cfg.start_state)
+        self.k = 0
+        self.count.steps = 0
+        self.done = False
+        self.terminated = False
+        self.thrust_time_ns = self.tail_time_ns = None
+        self.held_tag = None
+        self.held[:] = 0.0
+        self._next_diag_ns = 0
+        self.awaiting = 0
+        self.answered = False
+        self._last_tick = None
+
+    def step(self) -> None:
+        """One control step with the command of this step; the new state then awaits its answer."""
+        state = self.world.step(self.command())
+        self.k += 1
+        self.count.steps = self.k
+        if self.cfg.stop_on_exit and out_of_box(error_state(state, self.cfg.goal)):
+            self.terminated = True
+            self.done = True
+        steps = self.cfg.steps
+        if steps is not None and self.k >= steps:
+            self.done = True
+        if self.done:
+            self.wall_end = time.perf_counter()
+        self.awaiting = self.now_ns
+        self.answered = False
+
+    def published(self, t_ns: int, wall: float) -> None:
+        """The state stamped ``t_ns`` went out at ``wall``: its answer's latency is measured from here."""
+        pub = self._pub_wall
+        pub[t_ns] = wall
+        if len(pub) > 64:
+            pub.pop(next(iter(pub)))
+
+    def diagnostics_due(self) -> bool:
+        """True (once) when a report is due: the run ended, a problem this step, or the period elapsed."""
+        now = self.now_ns
+        if self.done or self.problem_this_step or now >= self._next_diag_ns:
+            self._next_diag_ns = now + self._diag_period_ns
+            return True
+        return False
+
+    def late(self) -> None:
+        """The lockstep wait gave up: the step goes ahead with the held command."""
+        self.count.late_steps += 1
+        self.problem(f"late step {self.k}: no answer within {self.cfg.lockstep_timeout:g} s")
+
+    def tick(self, now: float, due: float) -> None:
+        """Realtime: a tick at wall ``now`` for the one due at ``due`` (jitter; missed if > 1 period late)."""
+        period = self.cfg.sim.dt
+        if self._last_tick is not None:
+            self.jitter.append(abs((now - self._last_tick) - period))
+        if now - due > period:
+            self.count.missed_steps += 1
+        self._last_tick = now
+
+    @property
+    def warn(self) -> bool:
+        c = self.count
+        return bool(c.rejected_commands or c.late_steps or c.motor_cut_steps or c.missed_steps)
+
+    def report(self, final: bool = False) -> dict[str, str]:
+        """The diagnostics values; the percentiles are over the whole run when ``final``, else over
+        the last 1000 samples (cheap enough for every periodic report)."""
+        c = self.count
+        lat: Any = self.latency
+        jit: Any = self.jitter
+        if not final:
+            lat, jit = list(islice(reversed(lat), 1000)), list(islice(reversed(jit), 1000))
+        wall = (self.wall_end or time.perf_counter()) - self.wall_start if self.wall_start is not None else 0.0
+        return {
+            "mode": self.cfg.mode,
+            "state": "finished" if self.done else ("running" if self.wall_start is not None else "waiting"),
+            "steps": str(c.steps),
+            "sim_time": f"{self.now_ns / 1e9:.6f}",
+            "late_steps": str(c.late_steps),
+            "stale_replies": str(c.stale_replies),
+            "rejected_commands": str(c.rejected_commands),
+            "clamped_commands": str(c.clamped_commands),
+            "motor_cut_steps": str(c.motor_cut_steps),
+            "missed_steps": str(c.missed_steps),
+            "terminated": str(self.terminated).lower(),
+            "wall_time": f"{wall:.6f}",
+            "steps_per_second": f"{c.steps / wall:.1f}" if wall > 0 else "nan",
+            "latency_p50_ms": f"{percentile_ms(lat, 50):.4f}",
+            "latency_p99_ms": f"{percentile_ms(lat, 99):.4f}",
+            "jitter_p50_ms": f"{percentile_ms(jit, 50):.4f}",
+            "jitter_p99_ms": f"{percentile_ms(jit, 99):.4f}",
+            "rss_mb": f"{rss_mb():.1f}",
+            "last_problem": c.last_problem,
+        }

@@ -1,0 +1,93 @@
+"""The command mux's selection and forwarding without rclpy (:class:`controller_nodes.mux_core.MuxCore`):
+priorities, live selection, the fall-back on a silent source, no step lost or doubled by a
+swap, the scheduled swap and a new run at tag 0 (a fake steady clock, serialized answers)."""
+
+from __future__ import annotations
+
+import pytest
+
+from controller_nodes.mux_core import MuxConfig, MuxCore, MuxSource
+from sim_node import cdr
+from sim_node.lockstep import thrust_tag_raw
+
+STEP = 10_000_000
+
+
+class Harness:
+    def __init__(self, **kw) -> None:
+        self.now = 0.0
+        self.out: list[tuple[bytes | None, int | None]] = []
+        self.switches: list[tuple[str | None, str | None]] = []
+        srcs = (MuxSource("a", "controllers/a/cmd", 2, 0.05), MuxSource("b", "controllers/b/cmd", 1, 0.05))
+        self.core = MuxCore(MuxConfig(sources=srcs, **kw), self._emit, lambda o, n: self.switches.append((o, n)),
+                            clock=lambda: self.now)
+        self.core.open = True
+
+    def _emit(self, tail: bytes | None, thrust: bytes) -> None:
+        self.out.append((tail, thrust_tag_raw(thrust)))
+
+    def answer(self, name: str, k: int, tail: float | None = None) -> None:
+        if tail is not None:
+            self.core.on_tail(name, cdr.float64(tail))
+        self.core.on_thrust(name, cdr.float64_array2(1.0, 1.0, k * STEP))
+
+    def tags(self) -> list[int | None]:
+        return [t for _, t in self.out]
+
+
+def test_priority_forwarding_and_no_double_step_on_a_live_swap() -> None:
+    h = Harness()
+    h.answer("b", 0)  # the lower-priority source answers first: a is alive too from tag 0, and wins
+    assert h.tags() == [] and h.core.active == "a"
+    h.answer("a", 0)
+    assert h.core.active == "a" and h.tags() == [0]
+    h.answer("b", 0)  # not forwarded: b is not active
+    for k in (1, 2):
+        h.answer("b", k)
+        h.answer("a", k)
+    assert h.tags() == [0, STEP, 2 * STEP]
+    assert h.core.select("c").startswith("unknown source")
+    h.answer("b", 3)
+    assert h.core.select("b") == "" and h.core.active == "b"
+    assert h.tags()[-1] == 3 * STEP  # b's latest answer at once: the swap loses no step
+    h.answer("a", 3)  # a's answer to the same state: not forwarded again
+    assert h.tags().count(3 * STEP) == 1 and h.switches[-1] == ("a", "b")
+
+
+def test_a_silent_source_falls_back_and_a_tag_0_starts_a_new_run() -> None:
+    h = Harness(tail=True)
+    h.answer("a", 0, tail=0.5)
+    assert h.out[-1][0] == cdr.float64(0.5)  # the pair: tail torque with its thrust
+    h.now = 0.1  # a silent for longer than its timeout: b's answer makes b active, and is forwarded
+    h.answer("b", 1, tail=0.1)
+    assert h.core.active == "b" and h.out[-1] == (cdr.float64(0.1), STEP)
+    h.now = 0.2  # both silent: nobody
+    assert h.core.update() and h.core.active is None
+    h.answer("b", 2)
+    assert h.tags() == [0, STEP, 2 * STEP] and h.core.forwarded == 2 * STEP
+    h.now = 0.3
+    h.answer("a", 0)  # a restarted run: the forwarded memory starts again
+    assert h.core.active == "a" and h.tags()[-1] == 0
+
+
+@pytest.mark.parametrize("swap_at_k", [0, 3])
+def test_the_scheduled_swap_happens_with_the_first_answer_at_or_after_swap_at(swap_at_k: int) -> None:
+    h = Harness(select="a", swap_at=swap_at_k * STEP / 1e9, swap_to="b")
+    for k in range(6):
+        h.answer("a", k)
+        h.answer("b", k)
+    assert h.tags() == [k * STEP for k in range(6)]
+    assert h.core.active == "b" and h.core.selected == "b"
+    assert h.switches[-1][1] == "b" and len(h.switches) == (1 if swap_at_k == 0 else 2)
+
+
+def test_bad_configurations_are_named() -> None:
+    src = MuxSource("a", "controllers/a/cmd", 1, 0.5)
+    with pytest.raises(ValueError, match="at least one source"):
+        MuxConfig(sources=())
+    with pytest.raises(ValueError, match="unique"):
+        MuxConfig(sources=(src, src))
+    with pytest.raises(ValueError, match="swap_to"):
+        MuxConfig(sources=(src,), swap_at=1.0, swap_to="z")
+    with pytest.raises(ValueError, match="timeout"):
+        MuxSource("a", "t", 1, 0.0)

@@ -1,0 +1,172 @@
+"""The rclpy-free cores of the lockstep loop: the CDR codecs against rclpy's serializer, the
+simulator's pairing / hold / checks / motor cut (:class:`sim_node.lockstep.SimCore`), and the
+controller's answering (:class:`controller_nodes.answering.Answerer`); driven in one process,
+sim and controller exchange the same bytes as on the graph and must fly exactly as
+:func:`controller_nodes.runner.run`."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import Float64, Float64MultiArray
+
+from controller_nodes.answering import Answerer, BadState, UnusableCommand
+from controller_nodes.pd import PDController, PDGains
+from controller_nodes.runner import run as run_loop
+from sim_node import cdr
+from sim_node import ros_messages as rm
+from sim_node.lockstep import SimCore, SimNodeConfig, StepMessages, tag_thrust, thrust_tag, thrust_tag_raw
+from sim_node.params import VehicleParams
+
+
+@pytest.mark.parametrize("tail", [False, True])
+def test_step_messages_match_the_message_builders(tail: bool) -> None:
+    v = VehicleParams.for_tail(tail)
+    x = np.linspace(-0.7, 1.3, v.state_dim)
+    f = np.linspace(2.0, -1.0, len(v.coordinate_names))
+    msgs = StepMessages(v)
+    t = 12_340_000_000
+    # padding bytes of rclpy's serializer are not zeroed: compare decoded messages
+    assert deserialize_message(msgs.state(t, x, f), rm.JointState) == rm.state_msg(v, t, x, f)
+    assert deserialize_message(msgs.odom(t, x), rm.Odometry) == rm.odom_msg(v, t, x)
+    assert msgs.clock(t) == serialize_message(rm.clock_msg(t))
+    assert deserialize_message(msgs.rotor_thrust(np.array([1.5, 2.5])), Float64MultiArray) == \
+        rm.rotor_thrust_msg(np.array([1.5, 2.5]))
+    assert cdr.float64(-0.25) == serialize_message(Float64(data=-0.25))
+
+
+@pytest.mark.parametrize("tag", [None, 0, 10_000_000, 1_230_000_000, 123_456_789_012_345])
+def test_thrust_codec_round_trips_with_the_tag(tag: int | None) -> None:
+    data = cdr.float64_array2(1.5, 2.5, tag)
+    msg = deserialize_message(data, Float64MultiArray)
+    assert list(msg.data) == [1.5, 2.5] and thrust_tag(msg) == tag and thrust_tag_raw(data) == tag
+    ref = rm.thrust_cmd_msg(np.array([1.5, 2.5]))
+    ref = tag_thrust(ref, tag) if tag is not None else ref
+    assert msg == ref
+    label, values = cdr.float64_array(serialize_message(ref))
+    assert values == (1.5, 2.5) and (label is None if tag is None else label == f"answers_ns={tag}")
+
+
+def test_decoders_reject_garbage_with_a_message() -> None:
+    for bad in (b"", b"\x00\x01\x00\x00\x05", b"\x00\x01\x00\x00" + b"\xff" * 16):
+        with pytest.raises(ValueError):
+            cdr.joint_state(bad)
+        with pytest.raises(ValueError):
+            cdr.float64_array(bad)
+    with pytest.raises(ValueError, match="too short"):
+        cdr.float64_value(b"\x00\x01\x00\x00")
+
+
+def _core(**kw) -> SimCore:
+    core = SimCore(SimNodeConfig(**kw))
+    core.restart()
+    return core
+
+
+def test_lockstep_pairs_by_tag_counts_stale_rejects_and_clamps() -> None:
+    core = _core(start=(0.5, 0.0))
+    core.on_thrust(10_000_000, [1.0, 1.0])  # answers a state not published yet: stale
+    assert core.count.stale_replies == 1 and not core.answered
+    core.on_thrust(0, [float("nan"), 1.0])  # the answer, unusable: ends the wait, held command
+    assert core.answered and core.count.rejected_commands == 1 and "non-finite" in core.count.last_problem
+    core.answered = False
+    core.on_thrust(0, [1.0])
+    assert core.count.rejected_commands == 2 and "2 values" in core.count.last_problem
+    core.on_thrust(0, [-1.0, 99.0])
+    assert core.count.clamped_commands == 1 and core.held[:2].tolist() == [0.0, core.vehicle.f_max]
+    core.step()
+    assert core.awaiting == 10_000_000 and core.k == 1 and not core.answered
+    assert core.world.last_command.tolist() == [0.0, core.vehicle.f_max]
+    core.on_thrust(0, [2.0, 2.0])  # the answer to a state already stepped: stale, ignored
+    assert core.count.stale_replies == 2 and not core.answered
+    core.on_thrust(None, [2.0, 2.0])  # untagged: answers the current state
+    assert core.answered and core.held.tolist() == [2.0, 2.0]
+    core.late()
+    assert core.count.late_steps == 1 and "late step 1" in core.count.last_problem
+    assert core.report()["stale_replies"] == "2" and core.warn
+
+
+def test_tail_torque_is_clamped_and_a_silent_controller_cuts_the_motors() -> None:
+    core = _core(vehicle=VehicleParams.with_tail(), start=(0.5, 0.0), command_timeout=0.05)
+    lim = core.vehicle.tail_torque_max
+    core.on_tail(10.0)
+    assert core.held[2] == lim and core.count.clamped_commands == 1
+    core.reject_tail("tail torque is not finite: nan")
+    assert core.count.rejected_commands == 1
+    core.on_thrust(0, [3.0, 3.0])
+    for _ in range(6):  # up to 0.05 s old: the command still holds
+        core.step()
+    assert core.count.motor_cut_steps == 0 and core.world.last_command.tolist() == [3.0, 3.0, lim]
+    core.step()
+    assert core.count.motor_cut_steps == 1 and core.world.last_command.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_realtime_takes_any_newer_answer_and_times_its_ticks() -> None:
+    core = _core(mode="realtime")
+    core.on_thrust(30_000_000, [1.0, 1.0])
+    core.on_thrust(20_000_000, [2.0, 2.0])  # older than the held one
+    assert core.held.tolist() == [1.0, 1.0] and core.count.stale_replies == 1
+    core.tick(1.0, 1.0)
+    core.tick(1.011, 1.01)
+    core.tick(1.04, 1.02)  # more than a period late
+    assert core.count.missed_steps == 1 and len(core.jitter) == 2
+    assert math.isclose(core.jitter[0], 0.001, abs_tol=1e-9)
+
+
+def test_answerer_names_what_is_wrong_with_a_state() -> None:
+    v = VehicleParams.no_tail()
+    ans = Answerer(v, PDController(v, PDGains.default(False)), (0.0, 0.0))
+    good = StepMessages(v).state(10_000_000, np.zeros(6), np.zeros(3))
+    t, tail, thrust = ans.answer(good)
+    assert t == 10_000_000 and tail is None and thrust_tag_raw(thrust) == t
+    bad = rm.state_msg(v, 0, np.zeros(6), np.zeros(3))
+    bad.name = ["p_x", "p_y", "psi"]
+    with pytest.raises(BadState, match="lacks joint"):
+        ans.answer(serialize_message(bad))
+    bad = rm.state_msg(v, 0, np.zeros(6), np.zeros(3))
+    bad.position[1] = float("inf")
+    with pytest.raises(BadState, match="non-finite"):
+        ans.answer(serialize_message(bad))
+    reordered = rm.state_msg(v, 0, np.arange(6.0), np.zeros(3))
+    reordered.name, reordered.position = ["theta", "p_x", "p_y"], [2.0, 0.0, 1.0]
+    reordered.velocity = [5.0, 3.0, 4.0]
+    assert ans.state(serialize_message(reordered))[1].tolist() == list(np.arange(6.0))
+
+    class Broken:
+        vehicle = v
+
+        def reset(self) -> None:
+            pass
+
+        def compute(self, error: np.ndarray) -> np.ndarray:
+            return np.array([1.0, float("nan")])
+
+    with pytest.raises(UnusableCommand):
+        Answerer(v, Broken(), (0.0, 0.0)).answer(good)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("tail", [False, True])
+def test_core_and_answerer_in_lockstep_fly_as_the_runner(tail: bool) -> None:
+    """The graph's protocol without DDS: state bytes -> Answerer -> command bytes -> SimCore."""
+    v = VehicleParams.for_tail(tail)
+    start = (1.0, -0.5)
+    cfg = SimNodeConfig(vehicle=v, start=start, duration=1.0, goal=(0.2, 0.1))
+    core, msgs = SimCore(cfg), StepMessages(v)
+    ans = Answerer(v, PDController(v, PDGains.default(tail)), cfg.goal)
+    core.restart()
+    states = [core.state.copy()]
+    while not core.done:
+        _, tail_bytes, thrust = ans.answer(msgs.state(core.now_ns, core.state, core.world.last_forces))
+        if tail_bytes is not None:
+            core.on_tail(cdr.float64_value(tail_bytes))
+        _label, values = cdr.float64_array(thrust)
+        core.on_thrust(thrust_tag_raw(thrust), values)
+        assert core.answered
+        core.step()
+        states.append(core.state.copy())
+    ref = run_loop(PDController(v, PDGains.default(tail)), cfg.start_state, 1.0, goal=cfg.goal)
+    assert np.max(np.abs(np.array(states) - ref.states)) <= 1e-9
+    assert core.count.motor_cut_steps == 0 and core.count.steps == 100
