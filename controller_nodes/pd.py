@@ -4,7 +4,8 @@ Outer loop: horizontal and vertical PD give the desired force (3.15/3.16, with t
 vehicle's *total* mass in the feed-forward); the total thrust keeps its vertical
 projection (3.17); the desired body angle is the direction of the desired force,
 clipped (3.18/3.19). Inner loop: an angular PD gives the torque (3.20); the mixer
-(3.14) turns thrust and torque into rotor thrusts.
+(3.14) turns thrust and torque into rotor thrusts, keeping the torque when a rotor
+saturates (attitude priority, :meth:`PDController.mix`).
 
 **Erratum 3.18.** The thesis prints ``theta_des = atan2(f_x,des, f_y,des)``. Since
 ``f_x = -f sin(theta)`` (3.6), that tilts the wrong way (from (2, 0) the vehicle flies
@@ -33,7 +34,10 @@ class PDGains:
 
     ``theta_max`` (rad) is the clip of 3.18/3.19, symmetric. The thesis does not give
     it; our default keeps the total thrust needed to hold altitude, M g / cos(theta),
-    within the 1.5 thrust-to-weight ratio with a margin (acos(1/1.5) = 0.84 rad).
+    within the 1.5 thrust-to-weight ratio with a margin (acos(1/1.5) = 0.84 rad). The
+    shipped gain files carry a tuned value (``training.pd_tuner`` searches [0.2, 0.75]).
+    The field defaults are Table 6.1's no-tail column; ``default(tail)`` reads the shipped
+    files (found by ``birotor tune-pd``; their header says how).
     """
 
     k_px: float = 3.23
@@ -88,25 +92,36 @@ class PDGains:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> PDGains:
-        """Read gains from ``<node>: {ros__parameters: {gains...}}`` or a flat mapping."""
+        """Read gains from ``<node>: {ros__parameters: {gains...}}`` or a flat mapping.
+
+        Every problem (unreadable file, malformed YAML, unknown key, non-finite or
+        non-numeric value) is a ``ValueError`` naming the file and what is wrong.
+        """
         path = Path(path)
         try:
             data = yaml.safe_load(path.read_text())
         except yaml.YAMLError as exc:
             raise ValueError(f"{path}: not valid YAML: {exc}") from exc
-        except OSError as exc:
+        except (OSError, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: cannot read gains file: {exc}") from exc
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a mapping of gains, got {type(data).__name__}")
         if len(data) == 1:
-            (inner,) = data.values()
+            (node, inner) = next(iter(data.items()))
             if isinstance(inner, dict) and "ros__parameters" in inner:
                 data = inner["ros__parameters"]
-        params = {k: v for k, v in data.items() if k in {f.name for f in fields(cls)}}
+                if not isinstance(data, dict):
+                    raise ValueError(f"{path}: {node}.ros__parameters must be a mapping, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        params = {k: v for k, v in data.items() if k in known}
+        # Keys a ROS parameter file for the controller node may carry besides the gains.
         extra = set(data) - set(params) - {"use_sim_time", "controller", "tail", "provenance"}
         if extra:
-            raise ValueError(f"{path}: unknown PD gain(s) {sorted(extra)}")
-        return cls.from_dict(params)
+            raise ValueError(f"{path}: unknown PD gain(s) {sorted(map(str, extra))}; known: {sorted(known)}")
+        try:
+            return cls.from_dict(params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: {exc}") from exc
 
     def to_yaml(self, path: str | Path, node_name: str = "pd_controller", provenance: str = "") -> None:
         body: dict[str, Any] = {"ros__parameters": asdict(self)}
@@ -125,7 +140,7 @@ class PDGains:
 
 def tunable_names(tail: bool) -> tuple[str, ...]:
     names = ("k_px", "k_dx", "k_py", "k_dy", "k_ptheta", "k_dtheta")
-    return names + ("k_ptheta_tail", "k_dtheta_tail", "k_pphi", "k_dphi") if tail else names
+    return (*names, "k_ptheta_tail", "k_dtheta_tail", "k_pphi", "k_dphi") if tail else names
 
 
 def default_gains_path(tail: bool) -> Path:
@@ -144,27 +159,56 @@ class PDController:
     def reset(self) -> None:
         """The PD is memoryless."""
 
-    def compute(self, error: np.ndarray) -> np.ndarray:
+    def outer_loop(self, error: np.ndarray) -> tuple[float, float]:
+        """Total thrust f (3.17) and desired body angle theta_des (3.18/3.19, erratum) for ``error``."""
         k = self.gains
         v = self.vehicle
-        px, py, theta, vx, vy, omega = error[:6]
+        px, py, theta, vx, vy = error[:5]
         fx_des = -(k.k_px * px + k.k_dx * vx)  # 3.15
         fy_des = v.total_mass * v.g - (k.k_py * py + k.k_dy * vy)  # 3.16, total mass
         # 3.17; beyond ~84 deg the projection is meaningless: hold the divisor at 0.1.
         f = fy_des / max(math.cos(theta), 0.1)
+        # Erratum 3.18: f_x = -f sin(theta) (3.6), so a force toward -x needs theta > 0.
         sign = 1.0 if k.printed_eq_3_18 else -1.0
-        theta_des = min(max(math.atan2(sign * fx_des, fy_des), -k.theta_max), k.theta_max)  # 3.18 (erratum)
+        theta_des = min(max(math.atan2(sign * fx_des, fy_des), -k.theta_max), k.theta_max)  # 3.19
+        return f, theta_des
+
+    def compute(self, error: np.ndarray) -> np.ndarray:
+        k = self.gains
+        v = self.vehicle
+        theta, omega = error[2], error[5]
+        f, theta_des = self.outer_loop(error)
         tau = k.k_ptheta * (theta_des - theta) - k.k_dtheta * omega  # 3.20
-        half_span = v.half_span
-        out = [f / 2 - tau / (2 * half_span), f / 2 + tau / (2 * half_span)]  # 3.14: [f_l, f_r]
+        out = list(self.mix(f, tau))
         if v.tail:
             phi, phi_dot = error[6], error[7]
-            tau_tail1 = -(k.k_ptheta_tail * (theta_des - theta) - k.k_dtheta_tail * omega)  # 5.4
-            tau_tail2 = k.k_pphi * (-theta_des - phi) - k.k_dphi * phi_dot  # 5.5
+            # 5.4: the joint torque reacts on the body with the opposite sign (4.15), so the
+            # tail helps the body's attitude loop with -(PD on theta).
+            tau_tail1 = -(k.k_ptheta_tail * (theta_des - theta) - k.k_dtheta_tail * omega)
+            # 5.5: the tail's own PD, toward phi = -theta_des (hanging plumb at the desired tilt).
+            tau_tail2 = k.k_pphi * (-theta_des - phi) - k.k_dphi * phi_dot
             out.append(tau_tail1 + tau_tail2)  # 5.6
         # Actuator limits are known to the controller: saturate rather than ask the
         # simulator for the impossible (which it would clip and count).
         return np.clip(np.array(out), self._lo, self._hi)
+
+    def mix(self, f: float, tau: float) -> tuple[float, float]:
+        """Mixer 3.14, ``[f_l, f_r] = f/2 -+ tau/(2d)``, with attitude priority at saturation.
+
+        Clipping each rotor to [0, f_max] on its own (3.14 then clip) loses the torque
+        exactly when it is needed most: high above the goal the outer loop asks for
+        f <= 0, both rotors clip to 0 and the attitude is uncontrolled (from (3, 3) the
+        vehicle flipped and left the box). So the torque is kept and the collective
+        gives way: |tau| is limited to the f_max d one rotor can make, then f to
+        [|tau|/d, 2 f_max - |tau|/d], the range in which both rotors stay within
+        [0, f_max]. Inside that range this is 3.14 unchanged.
+        """
+        d = self.vehicle.half_span
+        f_max = self.vehicle.f_max
+        tau = min(max(tau, -f_max * d), f_max * d)
+        margin = abs(tau) / d
+        f = min(max(f, margin), 2.0 * f_max - margin)
+        return f / 2 - tau / (2 * d), f / 2 + tau / (2 * d)
 
     def describe(self) -> dict[str, Any]:
         return {"type": "pd", "gains": asdict(self.gains)}
