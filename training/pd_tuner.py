@@ -46,6 +46,8 @@ from scipy.optimize import minimize
 
 from controller_nodes.pd import PDController, PDGains, tunable_names
 from controller_nodes.runner import run
+from runlog.metrics import SETTLING_FRACTION
+from runlog.metrics import settling_time as metrics_settling_time
 from sim_node.params import VehicleParams
 from sim_node.task import InitialStateDistribution
 
@@ -67,7 +69,6 @@ BOUNDS: dict[str, tuple[float, float]] = {
 
 CASE1_START = (2.0, 0.0)  # thesis Case 1: the horizontal step whose p_x settling time ch. 6.2.1 reports
 CASE1_DURATION = 4.0  # s, for the Case-1 and corner checks, whatever the tuning episodes' length
-SETTLING_FRACTION = 0.02
 BAD_REWARD = -1e9  # a non-finite score (should not happen: commands are validated) ranks last
 CORNER_TOLERANCE = 0.1  # m: |p| at the end of a corner episode above this counts as not returning
 # Per failed corner: more than the best attainable total (20 starts x 400 steps x 25 = 2e5).
@@ -80,14 +81,10 @@ def settling_time(
     """The 2 % settling time: the first time after which ``|values|`` stays within ``fraction * |initial|``.
 
     ``None`` if the last sample is still outside the band (it never settles in the run).
-    Same definition as the evaluator's (runlog.metrics); duplicated here to keep the
-    tuner free of run-file code.
+    The evaluator's definition (:func:`runlog.metrics.settling_time`), so tuner and
+    ``birotor eval`` agree by construction.
     """
-    outside = np.nonzero(np.abs(np.asarray(values)) > fraction * abs(initial))[0]
-    if len(outside) == 0:
-        return float(times[0])
-    last = outside[-1]
-    return None if last + 1 >= len(times) else float(times[last + 1])
+    return metrics_settling_time(times, values, fraction * abs(initial))
 
 
 @dataclass(frozen=True)
