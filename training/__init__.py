@@ -1,0 +1,13 @@
+"""Learned control of the bi-rotor (thesis ch. 5.2, 6.2-6.4).
+
+* :mod:`training.env`: the gymnasium env over ``sim_node.world.World``;
+* :mod:`training.vec_env`: many worlds per call in one process (an SB3 ``VecEnv``);
+* :mod:`training.observation`: observation layouts, shared with the numpy controller;
+* :mod:`training.ppo`: PPO (stable-baselines3), best-model selection, curriculum, checkpoints;
+* :mod:`training.export`: the weights-only policy file and its JSON description;
+* :mod:`training.assess`: Case 1 / Case 2 figures of a controller, in process;
+* :mod:`training.pd_tuner`: PSO + Nelder-Mead tuning of the PD gains.
+
+Importing this package imports nothing heavy: the controller node uses
+:mod:`training.observation` without torch or stable-baselines3.
+"""

@@ -1,0 +1,79 @@
+"""``birotor train``: PPO training of a bi-rotor policy (thesis ch. 5.2; SPEC section 4).
+
+Writes into ``--out``: ``policy.npz`` + ``policy.json`` (best parameters by the mean
+return of the last 20 episodes, loadable by ``controller_nodes.policy``),
+``best_model.zip`` and ``final_model.zip`` (stable-baselines3), ``checkpoints/``
+(for ``--resume``), ``tb/`` (TensorBoard) and ``config.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from training.observation import OBS_MODES
+
+HELP = "PPO training (vanilla, curriculum, point-to-point)"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(float(text))  # accept 1e7
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from exc
+    if value < 1 or value != float(text):
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive fraction, got {text!r}")
+    return value
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--strategy", choices=["vanilla", "curriculum", "p2p"], required=True,
+                        help="initial-state distribution: vanilla (p_max 3), curriculum (Table 6.4), p2p (+-2, 0)")
+    parser.add_argument("--tail", action="store_true", help="the tailed vehicle")
+    parser.add_argument("--timesteps", type=_positive_int, default=None,
+                        help="env steps (default: thesis budget times --budget: 1e7, curriculum 1.075e8)")
+    parser.add_argument("--budget", type=_fraction, default=1.0,
+                        help="fraction of the thesis budget (scales the curriculum schedule); default 1")
+    parser.add_argument("--seed", type=int, default=0, help="seed of PPO and of the initial states (default 0)")
+    parser.add_argument("--obs", choices=list(OBS_MODES), default="state",
+                        help="observation: the error state (thesis), + rotor speeds, or + previous action")
+    parser.add_argument("--n-envs", type=_positive_int, default=32, help="worlds stepped per call (default 32)")
+    parser.add_argument("--out", type=Path, default=None, help="output directory (default runs/train/<name>)")
+    parser.add_argument("--resume", type=Path, default=None, help="continue from a checkpoint .zip")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from training.ppo import TrainConfig, train
+
+    config = TrainConfig(
+        strategy=args.strategy,
+        tail=args.tail,
+        obs=args.obs,
+        seed=args.seed,
+        timesteps=args.timesteps,
+        budget=args.budget,
+        n_envs=args.n_envs,
+        batch_size=min(2048, args.n_envs * 256),
+        command=["birotor", "train", *sys.argv[2:]] if sys.argv[1:2] == ["train"] else ["birotor", "train"],
+    )
+    out = args.out or Path("runs/train") / (
+        f"{args.strategy}_{'tail' if args.tail else 'notail'}_{args.obs.replace('+', '_')}_s{args.seed}"
+    )
+    print(f"training {config.strategy} {'with' if config.tail else 'without'} tail, obs={config.obs}, "
+          f"{config.total_timesteps} steps, seed {config.seed} -> {out}", flush=True)
+    result = train(config, out, resume=args.resume, progress=not args.no_progress)
+    print(f"done: {result.timesteps} steps; best mean return (last 20 episodes) {result.best_mean_return:.1f}; "
+          f"policy {result.policy_path}")
+    return 0

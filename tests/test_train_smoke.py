@@ -1,0 +1,81 @@
+"""Short PPO runs through the real pipeline (training/ppo.py, birotor train): files, export, curriculum, resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from birotor import cli
+from controller_nodes.policy import load_policy_controller
+from training.export import export_checkpoint
+from training.ppo import CURRICULUM_TABLE_6_4, TrainConfig, train
+
+SMALL = {"n_envs": 4, "n_steps": 256, "batch_size": 256, "n_epochs": 2, "checkpoint_every": 1024}
+
+
+@pytest.mark.parametrize(("tail", "obs"), [(False, "state"), (True, "state+rotor")])
+def test_2k_step_run_writes_a_policy_equal_to_the_torch_actor(tmp_path, tail, obs):
+    config = TrainConfig(strategy="p2p", tail=tail, obs=obs, timesteps=2000, seed=3, **SMALL)
+    result = train(config, tmp_path, progress=False)
+    assert result.timesteps >= 2000
+    for name in ("policy.npz", "policy.json", "final_model.zip", "config.json"):
+        assert (tmp_path / name).is_file(), name
+    assert list((tmp_path / "checkpoints").glob("ppo_*_steps.zip"))
+    assert list((tmp_path / "tb").iterdir())
+    desc = json.loads((tmp_path / "policy.json").read_text())
+    assert desc["training"]["seed"] == 3 and desc["training"]["config"]["strategy"] == "p2p"
+
+    ctrl = load_policy_controller(result.policy_path, config.vehicle)
+    obs_batch = np.random.default_rng(0).normal(0, 1.0, (64, *result.model.observation_space.shape))
+    with torch.no_grad():
+        torch_actions = result.model.policy._predict(torch.as_tensor(obs_batch, dtype=torch.float32), True).numpy()
+    numpy_actions = np.array([ctrl.action(o.astype(np.float32)) for o in obs_batch])
+    np.testing.assert_allclose(numpy_actions, torch_actions, atol=1e-6)
+
+
+def test_curriculum_advances_through_the_scaled_table_6_4(tmp_path):
+    config = TrainConfig(strategy="curriculum", timesteps=4096, **SMALL)
+    assert [p for p, _ in config.schedule] == [p for p, _ in CURRICULUM_TABLE_6_4]
+    assert sum(n for _, n in config.schedule) == pytest.approx(4096, abs=3)
+    result = train(config, tmp_path, progress=False)
+    env = result.model.get_env()
+    assert env.distribution.px_high == 3.0  # the last stage
+
+
+def test_budget_scales_the_curriculum():
+    config = TrainConfig(strategy="curriculum", budget=0.1)
+    assert config.total_timesteps == 10_750_000
+    assert config.schedule[0] == (0.0, 5_000_000)
+
+
+def test_resume_continues_from_a_checkpoint(tmp_path):
+    first = TrainConfig(strategy="vanilla", timesteps=1024, **SMALL)
+    train(first, tmp_path / "a", progress=False)
+    ckpt = sorted((tmp_path / "a" / "checkpoints").glob("*.zip"))[-1]
+    second = TrainConfig(strategy="vanilla", timesteps=2048, **SMALL)
+    result = train(second, tmp_path / "b", resume=ckpt, progress=False)
+    assert result.timesteps == 2048
+    exported = export_checkpoint(ckpt, tmp_path / "ckpt_policy.npz")
+    assert json.loads(exported.read_text())["training"]["timesteps"] == 1024
+    assert load_policy_controller(tmp_path / "ckpt_policy.npz", first.vehicle).obs == "state"
+    with pytest.raises(ValueError, match="does not exist"):
+        train(second, tmp_path / "c", resume=tmp_path / "nope.zip", progress=False)
+    assert not (tmp_path / "c").exists()  # refused before anything was written
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        train(TrainConfig(strategy="vanilla", tail=True, timesteps=2048, **SMALL), tmp_path / "d", resume=ckpt)
+
+
+def test_bad_configuration_is_refused(capsys):
+    with pytest.raises(ValueError, match="unknown strategy"):
+        TrainConfig(strategy="random")
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(n_envs=2, n_steps=8, batch_size=64)
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--strategy", "vanilla", "--budget", "-1"])
+    assert "positive fraction" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--strategy", "vanilla", "--timesteps", "1.5"])
+    assert "positive integer" in capsys.readouterr().err

@@ -1,0 +1,100 @@
+"""Quick assessment of a controller against the targets of SPEC section 5 (used while training).
+
+* Case 1: from (2, 0) for 4 s: 2 % settling time of p_x (band 0.02 * 2 m), steady-state
+  error = mean of each state over the last 0.5 s.
+* Case 2: ``n`` seeded random starts from the vanilla distribution (p_max 3), 4 s each:
+  2 % settling time of the normalized position error |p(t)| / |p(0)|.
+
+The settling time is the first time after which the signal stays inside the band
+(None if it is outside at the end). The project's offline evaluator computes the
+same metrics from run files; this module works on in-process trajectories.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+from controller_nodes.base import Controller
+from controller_nodes.runner import run
+from sim_node.task import InitialStateDistribution
+
+
+def settling_time(times: np.ndarray, signal: np.ndarray, band: float) -> float | None:
+    outside = np.flatnonzero(np.abs(signal) > band)
+    if outside.size == 0:
+        return 0.0
+    last = outside[-1]
+    if last == len(signal) - 1:
+        return None
+    return float(times[last + 1])
+
+
+def case1(controller: Controller, duration: float = 4.0) -> dict[str, Any]:
+    v = controller.vehicle
+    start = np.zeros(v.state_dim)
+    start[0] = 2.0
+    traj = run(controller, start, duration)
+    e = traj.errors
+    tail_rows = traj.times > traj.times[-1] - 0.5
+    return {
+        "settling_time_x": settling_time(traj.times, e[:, 0], 0.02 * 2.0),
+        "steady_state_error": {n: float(np.mean(e[tail_rows, i])) for i, n in enumerate(v.state_names)},
+        "total_reward": float(np.sum(traj.rewards)),
+        "terminated": traj.terminated,
+    }
+
+
+def case2(controller: Controller, n: int = 100, seed: int = 0, p_max: float = 3.0) -> dict[str, Any]:
+    v = controller.vehicle
+    rng = np.random.default_rng(seed)
+    dist = InitialStateDistribution.vanilla(p_max)
+    times, unsettled, terminated = [], 0, 0
+    for _ in range(n):
+        start = dist.sample(rng, v)
+        traj = run(controller, start, 4.0)
+        p = np.linalg.norm(traj.errors[:, :2], axis=1)
+        ts = settling_time(traj.times, p / max(p[0], 1e-9), 0.02)
+        terminated += int(traj.terminated)
+        if ts is None:
+            unsettled += 1
+        else:
+            times.append(ts)
+    return {
+        "n": n,
+        "settled": n - unsettled,
+        "terminated": terminated,
+        "mean_settling_time": float(np.mean(times)) if times else None,
+        "std_settling_time": float(np.std(times)) if times else None,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    import json
+
+    from controller_nodes.pd import PDController, PDGains
+    from controller_nodes.policy import load_policy_controller
+    from sim_node.params import VehicleParams
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("controller", help="'pd', 'pd-thesis' or a policy file")
+    parser.add_argument("--tail", action="store_true")
+    parser.add_argument("--case2", type=int, default=0, help="number of Case 2 starts (0: skip)")
+    args = parser.parse_args(argv)
+    vehicle = VehicleParams.for_tail(args.tail)
+    if args.controller == "pd":
+        ctrl: Controller = PDController(vehicle, PDGains.default(args.tail))
+    elif args.controller == "pd-thesis":
+        ctrl = PDController(vehicle, PDGains.thesis(args.tail))
+    else:
+        ctrl = load_policy_controller(args.controller, vehicle)
+    out: dict[str, Any] = {"case1": case1(ctrl)}
+    if args.case2:
+        out["case2"] = case2(ctrl, args.case2)
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

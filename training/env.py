@@ -1,0 +1,135 @@
+"""Gymnasium environment over the project's pymunk world (SPEC section 2, thesis 3.2-3.4, 4.2).
+
+:class:`BirotorEnv` wraps :class:`sim_node.world.World` (the one physics implementation)
+and the task definitions of :mod:`sim_node.task`:
+
+* **action** ``Box(-1, 1, (2,))``: normalized rotor commands ``[a_l, a_r]`` (3.26), plus
+  ``a_tail`` with tail (tail torque = ``a_tail * tau_max``, tau_max = 2 N m). Values
+  outside [-1, 1] are clipped; the clipped action is what the reward's
+  ``|a - a_h|_1`` sees. Rotor actions become SI thrust via
+  :func:`sim_node.motor.action_to_thrust`, then ``World.step`` (motor lag 4.27 inside).
+* **observation** ``Box(-inf, inf)`` float32, layout by ``obs`` (see
+  :mod:`training.observation`): the error state in SPEC order (m, rad, m/s, rad/s),
+  optionally plus the normalized rotor speeds or the previous action. The goal is the
+  origin, so the state is the error.
+* **reward** :func:`sim_node.task.reward` (4.21/4.22), **termination**
+  :func:`sim_node.task.out_of_box` (4.20), **truncation** after
+  ``EPISODE_STEPS = 400`` steps by gymnasium's ``TimeLimit`` (:func:`make_env`, or
+  ``gymnasium.make("Birotor-v0")``).
+* **initial state** drawn from an :class:`sim_node.task.InitialStateDistribution`
+  (vanilla p_max, a curriculum stage via :meth:`BirotorEnv.set_p_max`, point-to-point)
+  with ``self.np_random`` seeded by ``reset(seed=)``; ``reset(options={"state": x})``
+  starts from a given state instead.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.wrappers import TimeLimit
+
+from sim_node.params import SimConfig, VehicleParams
+from sim_node.task import EPISODE_STEPS, InitialStateDistribution, RewardWeights, hover_action, out_of_box, reward
+from sim_node.world import World
+from training.observation import action_to_command, build_observation, check_obs_mode, observation_dim
+
+ENV_ID = "Birotor-v0"
+
+
+def observation_space(vehicle: VehicleParams, obs: str) -> spaces.Box:
+    n = observation_dim(vehicle, obs)
+    return spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)
+
+
+def action_space(vehicle: VehicleParams) -> spaces.Box:
+    return spaces.Box(-1.0, 1.0, shape=(vehicle.command_dim,), dtype=np.float32)
+
+
+def distribution_for(strategy: str, p_max: float = 3.0, p2p_distance: float = 2.0) -> InitialStateDistribution:
+    """The initial-state distribution a training strategy starts with (curriculum: stage 0, p_max 0)."""
+    if strategy == "vanilla":
+        return InitialStateDistribution.vanilla(p_max)
+    if strategy == "p2p":
+        return InitialStateDistribution.point_to_point(p2p_distance)
+    if strategy == "curriculum":
+        return InitialStateDistribution.vanilla(0.0)
+    raise ValueError(f"unknown strategy {strategy!r}; choose vanilla, curriculum or p2p")
+
+
+class BirotorEnv(gym.Env):
+    """One bi-rotor in one pymunk world; see the module docstring for spaces and units."""
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's convention)
+    render_mode = None
+
+    def __init__(
+        self,
+        vehicle: VehicleParams | None = None,
+        distribution: InitialStateDistribution | None = None,
+        obs: str = "state",
+        config: SimConfig | None = None,
+        weights: RewardWeights | None = None,
+    ) -> None:
+        super().__init__()
+        self.vehicle = vehicle or VehicleParams.no_tail()
+        self.distribution = distribution or InitialStateDistribution.vanilla(3.0)
+        self.obs_mode = check_obs_mode(obs)
+        self.weights = weights or RewardWeights.for_vehicle(self.vehicle)
+        self.world = World(self.vehicle, config)
+        self.observation_space = observation_space(self.vehicle, obs)
+        self.action_space = action_space(self.vehicle)
+        self._hover = hover_action(self.vehicle)
+        self.prev_action = self._hover.copy()
+        self._state = self.world.state
+
+    # --- initial-state distribution (curriculum stages) ---------------------------------
+    def set_distribution(self, distribution: InitialStateDistribution) -> None:
+        """Used from the next reset on."""
+        if not isinstance(distribution, InitialStateDistribution):
+            raise ValueError(f"expected an InitialStateDistribution, got {type(distribution).__name__}")
+        self.distribution = distribution
+
+    def set_p_max(self, p_max: float) -> None:
+        """Vanilla distribution with this p_max (a curriculum stage, Table 6.4)."""
+        self.set_distribution(InitialStateDistribution.vanilla(float(p_max)))
+
+    # --- gymnasium API ------------------------------------------------------------------
+    def _observation(self) -> np.ndarray:
+        o = build_observation(self._state, self.world.motors.speed, self.prev_action, self.obs_mode)
+        return o.astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if options and "state" in options:
+            start = np.asarray(options["state"], dtype=float)
+        else:
+            start = self.distribution.sample(self.np_random, self.vehicle)
+        self._state = self.world.reset(start)
+        self.prev_action = self._hover.copy()
+        return self._observation(), {"state": self._state.copy()}
+
+    def step(self, action):
+        a, command = action_to_command(action, self.vehicle)
+        self._state = self.world.step(command)  # raises CommandError on NaN, world untouched
+        self.prev_action = a
+        r = float(reward(self._state, a, self.vehicle, self.weights))
+        terminated = bool(out_of_box(self._state))
+        return self._observation(), r, terminated, False, {"state": self._state.copy()}
+
+
+def make_env(
+    vehicle: VehicleParams | None = None,
+    distribution: InitialStateDistribution | None = None,
+    obs: str = "state",
+    config: SimConfig | None = None,
+    max_episode_steps: int = EPISODE_STEPS,
+) -> gym.Env:
+    """:class:`BirotorEnv` inside gymnasium's ``TimeLimit`` (4 s = 400 steps)."""
+    return TimeLimit(BirotorEnv(vehicle, distribution, obs, config), max_episode_steps=max_episode_steps)
+
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="training.env:BirotorEnv", max_episode_steps=EPISODE_STEPS)

@@ -1,0 +1,400 @@
+"""PPO training of the bi-rotor policies (thesis ch. 5.2, 6.2.3-6.4; SPEC section 4).
+
+* **Policy** (Fig. 5.2): separate actor and critic MLPs, observation -> 64 ReLU -> 64 ReLU;
+  the actor's output layer is followed by ``tanh``, so the Gaussian's *mean* lies in
+  [-1, 1] (:class:`TanhActorCriticPolicy`). Samples around it are clipped to [-1, 1]
+  by the env. The deterministic action is ``tanh(...)`` of the MLP, exactly what the
+  numpy controller evaluates. (Squashing the samples too, as SAC does, would change
+  the log-likelihood; SB3's PPO does not support it.)
+* **Environment**: :class:`training.vec_env.BirotorVecEnv`, many worlds in one process.
+* **Best parameters** (5.2.2): after every rollout, the mean return of the last 20
+  finished training episodes; when it beats the best so far, the parameters are kept
+  and exported (``policy.npz`` / ``policy.json``, ``best_model.zip``).
+* **Curriculum** (Table 6.4): p_max 0, 1, 1.5, 2, 2.5, 3 for 5e7, 1.25e7, 1.25e7,
+  1.25e7, 1e7, 1e7 steps, scaled by ``budget``. At each stage boundary (at a rollout's
+  end) the envs switch to the next p_max and are reset, the policy is loaded with the
+  finished stage's best parameters, and the 20-episode window and the best return are
+  cleared (returns of different stages are not comparable).
+* **Checkpoints**: ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every``
+  steps; ``resume`` continues one to the configured total (the curriculum stage follows
+  from the step count; the best-return record restarts).
+
+``torch.set_num_threads(1)``: the machine is shared and a 64-64 MLP gains nothing
+from intra-op threads.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.policies import ActorCriticPolicy
+from torch import nn
+from tqdm import tqdm
+
+from sim_node.params import VehicleParams
+from sim_node.task import hover_action
+from training.env import distribution_for
+from training.export import actor_arrays, export_policy
+from training.observation import check_obs_mode
+from training.vec_env import BirotorVecEnv
+
+STRATEGIES = ("vanilla", "curriculum", "p2p")
+# Table 6.4: (p_max in m, steps)
+CURRICULUM_TABLE_6_4: tuple[tuple[float, int], ...] = (
+    (0.0, 50_000_000),
+    (1.0, 12_500_000),
+    (1.5, 12_500_000),
+    (2.0, 12_500_000),
+    (2.5, 10_000_000),
+    (3.0, 10_000_000),
+)
+THESIS_STEPS = 10_000_000  # vanilla (6.2.3) and point-to-point
+BEST_WINDOW = 20  # 5.2.2: the last 20 training episodes
+
+
+class TanhActorCriticPolicy(ActorCriticPolicy):
+    """64-64 ReLU actor and critic; the Gaussian mean is ``tanh`` of the actor's output layer."""
+
+    def __init__(self, *args: Any, mean_init: list[float] | None = None, **kwargs: Any) -> None:
+        kwargs.setdefault("net_arch", {"pi": [64, 64], "vf": [64, 64]})
+        kwargs.setdefault("activation_fn", nn.ReLU)
+        self.mean_init = mean_init
+        super().__init__(*args, **kwargs)
+
+    def _build(self, lr_schedule) -> None:
+        super()._build(lr_schedule)
+        if self.mean_init is not None:
+            # Start at hover: SB3 initializes the output layer with gain 0.01, so the initial
+            # mean is ~tanh(bias). With bias 0 the rotors would command a = 0, i.e. 0.75 of
+            # the weight, and every early episode would be a fall out of the box.
+            linear = self.action_net
+            assert isinstance(linear, nn.Linear)
+            target = torch.as_tensor(np.arctanh(np.clip(self.mean_init, -0.99, 0.99)), dtype=torch.float32)
+            if target.shape != linear.bias.shape:
+                raise ValueError(f"mean_init needs {linear.bias.shape[0]} values, got {self.mean_init}")
+            with torch.no_grad():
+                linear.bias.copy_(target)
+        # Same Linear (and parameters, already in the optimizer), then tanh.
+        self.action_net = nn.Sequential(self.action_net, nn.Tanh())
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. ``timesteps`` None: the thesis's budget (1e7, or Table 6.4 for the
+    curriculum) times ``budget``."""
+
+    strategy: str = "vanilla"
+    tail: bool = False
+    obs: str = "state"
+    seed: int = 0
+    timesteps: int | None = None
+    budget: float = 1.0
+    p_max: float = 3.0  # vanilla
+    p2p_distance: float = 2.0
+    n_envs: int = 32
+    n_steps: int = 256
+    batch_size: int = 2048
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    log_std_init: float = -0.5
+    reward_scale: float = 0.01
+    checkpoint_every: int = 1_000_000
+    command: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {self.strategy!r}; choose one of {list(STRATEGIES)}")
+        check_obs_mode(self.obs)
+        if not (math.isfinite(self.budget) and self.budget > 0):
+            raise ValueError(f"budget must be a positive fraction, got {self.budget!r}")
+        if self.timesteps is not None and (not isinstance(self.timesteps, int) or self.timesteps < 1):
+            raise ValueError(f"timesteps must be a positive integer, got {self.timesteps!r}")
+        for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.batch_size > self.n_envs * self.n_steps:
+            raise ValueError(
+                f"batch_size {self.batch_size} exceeds the rollout size n_envs*n_steps = {self.n_envs * self.n_steps}"
+            )
+        for name in ("learning_rate", "gamma", "gae_lambda", "clip_range", "reward_scale", "max_grad_norm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+
+    @property
+    def vehicle(self) -> VehicleParams:
+        return VehicleParams.for_tail(self.tail)
+
+    @property
+    def schedule(self) -> list[tuple[float, int]]:
+        """Curriculum stages (p_max, steps), scaled to ``total_timesteps``; one stage otherwise."""
+        if self.strategy != "curriculum":
+            return [(self.p_max, self.total_timesteps)]
+        scale = self.total_timesteps / sum(n for _, n in CURRICULUM_TABLE_6_4)
+        return [(p, max(1, round(n * scale))) for p, n in CURRICULUM_TABLE_6_4]
+
+    @property
+    def total_timesteps(self) -> int:
+        if self.timesteps is not None:
+            return self.timesteps
+        base = sum(n for _, n in CURRICULUM_TABLE_6_4) if self.strategy == "curriculum" else THESIS_STEPS
+        return max(1, round(base * self.budget))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["total_timesteps"] = self.total_timesteps
+        d["schedule"] = self.schedule
+        return d
+
+
+# --- callbacks ---------------------------------------------------------------------------
+class ProgressCallback(BaseCallback):
+    """tqdm progress bar over env steps, plus a log line per ``log_every`` steps (for nohup logs)."""
+
+    def __init__(self, total: int, best: BestModelCallback, log_every: int = 200_000) -> None:
+        super().__init__()
+        self.total = total
+        self.best = best
+        self.log_every = log_every
+        self._bar: tqdm | None = None
+        self._last = 0
+        self._next_log = 0
+        self._t0 = 0.0
+        self._n0 = 0
+
+    def _on_training_start(self) -> None:
+        self._last = self.num_timesteps
+        self._n0 = self.num_timesteps
+        self._t0 = time.perf_counter()
+        self._next_log = self.num_timesteps + self.log_every
+        self._bar = tqdm(total=self.total, initial=self.num_timesteps, unit="step", mininterval=5.0, file=sys.stderr)
+
+    def _on_step(self) -> bool:
+        if self._bar is not None:
+            self._bar.update(self.num_timesteps - self._last)
+        self._last = self.num_timesteps
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.num_timesteps >= self._next_log:
+            self._next_log += self.log_every
+            fps = (self.num_timesteps - self._n0) / max(1e-9, time.perf_counter() - self._t0)
+            buf: list[dict[str, Any]] = list(self.model.ep_info_buffer or [])
+            mean = float(np.mean([e["r"] for e in buf])) if buf else float("nan")
+            print(
+                f"[train] steps={self.num_timesteps} mean20={mean:.1f} best={self.best.best_return:.1f} "
+                f"fps={fps:.0f}",
+                flush=True,
+            )
+
+    def _on_training_end(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+class BestModelCallback(BaseCallback):
+    """Keep (and export) the parameters with the best mean return of the last 20 episodes (5.2.2)."""
+
+    def __init__(self, out_dir: Path, config: TrainConfig, window: int = BEST_WINDOW) -> None:
+        super().__init__()
+        self.out_dir = out_dir
+        self.config = config
+        self.window = window
+        self.best_return = -math.inf
+        self.best_state: dict[str, Any] | None = None
+        self.best_timesteps = 0
+        self.stage = 0
+
+    def restart(self, stage: int) -> None:
+        self.best_return = -math.inf
+        self.stage = stage
+        if self.model.ep_info_buffer is not None:
+            self.model.ep_info_buffer.clear()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buf = self.model.ep_info_buffer
+        if buf is None or len(buf) < self.window:
+            return
+        mean = float(np.mean([e["r"] for e in list(buf)[-self.window :]]))
+        if mean > self.best_return:
+            self.best_return = mean
+            self.best_timesteps = self.num_timesteps
+            self.best_state = copy.deepcopy(self.model.policy.state_dict())
+            self.export(self.out_dir / "policy.npz")
+            if self.config.strategy == "curriculum":
+                self.export(self.out_dir / f"stage{self.stage}_policy.npz")
+            self.model.save(self.out_dir / "best_model.zip")
+
+    def export(self, path: Path) -> Path:
+        training = {
+            "algorithm": "PPO (stable-baselines3)",
+            "config": self.config.to_dict(),
+            "seed": self.config.seed,
+            "command": self.config.command,
+            "selected_at_timesteps": self.best_timesteps,
+            "best_mean_return_last_20_episodes": self.best_return,
+            "curriculum_stage": self.stage if self.config.strategy == "curriculum" else None,
+            "versions": {"torch": torch.__version__, "stable_baselines3": _sb3_version()},
+        }
+        return export_policy(
+            actor_arrays(self.model.policy), path, self.config.vehicle, self.config.obs, training
+        )
+
+
+class CurriculumCallback(BaseCallback):
+    """Advance the env's p_max through the (scaled) Table 6.4 stages; start each from the last stage's best."""
+
+    def __init__(self, schedule: list[tuple[float, int]], best: BestModelCallback) -> None:
+        super().__init__()
+        self.schedule = schedule
+        self.bounds = np.cumsum([n for _, n in schedule])
+        self.best = best
+        self.stage = 0
+
+    def stage_at(self, timesteps: int) -> int:
+        return int(min(np.searchsorted(self.bounds, timesteps, side="right"), len(self.schedule) - 1))
+
+    def _on_training_start(self) -> None:
+        self.stage = self.stage_at(self.num_timesteps)
+        self.training_env.env_method("set_p_max", self.schedule[self.stage][0])
+        self.best.restart(self.stage)
+        print(f"[curriculum] stage {self.stage}: p_max={self.schedule[self.stage][0]}", flush=True)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        stage = self.stage_at(self.num_timesteps)
+        if stage == self.stage:
+            return
+        if self.best.best_state is not None:
+            self.model.policy.load_state_dict(self.best.best_state)
+        self.stage = stage
+        p_max = self.schedule[stage][0]
+        env = self.training_env
+        env.env_method("set_p_max", p_max)
+        self.model._last_obs = env.reset()  # new episodes from the new stage's distribution
+        self.model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
+        self.best.restart(stage)
+        print(f"[curriculum] steps={self.num_timesteps}: stage {stage}, p_max={p_max}", flush=True)
+
+
+def _sb3_version() -> str:
+    import stable_baselines3
+
+    return stable_baselines3.__version__
+
+
+# --- training ----------------------------------------------------------------------------
+def make_vec_env(config: TrainConfig) -> BirotorVecEnv:
+    dist = distribution_for(config.strategy, config.p_max, config.p2p_distance)
+    env = BirotorVecEnv(config.n_envs, config.vehicle, dist, config.obs, reward_scale=config.reward_scale)
+    env.seed(config.seed)
+    return env
+
+
+def make_model(config: TrainConfig, env: BirotorVecEnv, tensorboard_log: str | None) -> PPO:
+    return PPO(
+        TanhActorCriticPolicy,
+        env,
+        learning_rate=config.learning_rate,
+        n_steps=config.n_steps,
+        batch_size=config.batch_size,
+        n_epochs=config.n_epochs,
+        gamma=config.gamma,
+        gae_lambda=config.gae_lambda,
+        clip_range=config.clip_range,
+        ent_coef=config.ent_coef,
+        vf_coef=config.vf_coef,
+        max_grad_norm=config.max_grad_norm,
+        policy_kwargs={"log_std_init": config.log_std_init, "mean_init": hover_action(config.vehicle).tolist()},
+        stats_window_size=BEST_WINDOW,
+        tensorboard_log=tensorboard_log,
+        seed=config.seed,
+        device="cpu",
+        verbose=0,
+    )
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    policy_path: Path | None  # policy.npz (best parameters), None if no 20 episodes finished
+    best_mean_return: float
+    timesteps: int
+    model: PPO
+
+
+def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progress: bool = True) -> TrainResult:
+    """Train per ``config``; write TensorBoard logs, checkpoints, ``final_model.zip`` and the best policy."""
+    torch.set_num_threads(1)
+    if resume is not None and not Path(resume).is_file():
+        raise ValueError(f"checkpoint {resume} does not exist")  # before anything is written
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    env = make_vec_env(config)
+    if resume is not None:
+        resume = Path(resume)
+        try:
+            model = PPO.load(resume, env=env, device="cpu")
+        except Exception as exc:  # SB3 raises many types for a bad or mismatched zip
+            raise ValueError(f"cannot resume from {resume}: {exc} (do --tail and --obs match the checkpoint?)") from exc
+        model.tensorboard_log = str(out_dir / "tb")
+    else:
+        model = make_model(config, env, str(out_dir / "tb"))
+    total = config.total_timesteps
+    remaining = max(0, total - model.num_timesteps)
+    best = BestModelCallback(out_dir, config)
+    callbacks: list[BaseCallback] = [best]
+    if progress:
+        callbacks.append(ProgressCallback(total, best))
+    callbacks.append(
+        CheckpointCallback(
+            save_freq=max(1, config.checkpoint_every // config.n_envs),
+            save_path=str(out_dir / "checkpoints"),
+            name_prefix="ppo",
+        )
+    )
+    if config.strategy == "curriculum":
+        callbacks.insert(0, CurriculumCallback(config.schedule, best))
+    if remaining > 0:
+        model.learn(
+            total_timesteps=remaining,
+            callback=CallbackList(callbacks),
+            reset_num_timesteps=resume is None,
+            tb_log_name=f"{config.strategy}_{'tail' if config.tail else 'notail'}",
+        )
+    model.save(out_dir / "final_model.zip")
+    policy_path = out_dir / "policy.npz"
+    if best.best_state is None:
+        # Fewer than 20 episodes finished (a very short run): export the final parameters.
+        best.best_timesteps = model.num_timesteps
+        best.export(policy_path)
+    env.close()
+    return TrainResult(out_dir, policy_path, best.best_return, model.num_timesteps, model)
+
+
+def config_with(config: TrainConfig, **changes: Any) -> TrainConfig:
+    return replace(config, **changes)

@@ -1,0 +1,165 @@
+"""Many bi-rotor worlds stepped by one call, in one process (stable-baselines3 ``VecEnv``).
+
+:class:`BirotorVecEnv` holds ``n`` :class:`sim_node.world.World` instances and steps
+them in a loop (the physics is pymunk's C code; everything around it, action scaling,
+observation, reward 4.21/4.22 and termination 4.20, is vectorized numpy over the
+``n`` worlds). It is step-for-step identical to ``n`` copies of
+:func:`training.env.make_env` reset with seeds ``seed + i`` (tested): same initial-state
+sampling (gymnasium's seeded ``np_random`` per world), same auto-reset semantics as
+SB3's ``DummyVecEnv`` (``terminal_observation`` and ``TimeLimit.truncated`` in the
+info of a finished episode, whose returned observation is the next episode's first).
+
+Each finished episode's info also carries ``episode = {"r": return, "l": length,
+"t": wall seconds}`` (what SB3's ``Monitor`` adds), with the *unscaled* thesis return,
+so that SB3's ``ep_info_buffer`` and the best-model selection see the thesis's numbers.
+``reward_scale`` multiplies only the rewards handed to the learner (a positive
+constant does not change the optimal policy; it keeps the value targets O(10) so the
+value loss does not dominate PPO's global gradient-norm clip).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+from stable_baselines3.common.vec_env import VecEnv
+
+from sim_node.params import SimConfig, VehicleParams
+from sim_node.task import EPISODE_STEPS, InitialStateDistribution, RewardWeights, hover_action, out_of_box, reward
+from sim_node.world import World
+from training.env import action_space, observation_space
+from training.observation import action_to_command, build_observation, check_obs_mode
+
+
+class BirotorVecEnv(VecEnv):
+    """``num_envs`` worlds, one process; see the module docstring."""
+
+    def __init__(
+        self,
+        num_envs: int,
+        vehicle: VehicleParams | None = None,
+        distribution: InitialStateDistribution | None = None,
+        obs: str = "state",
+        config: SimConfig | None = None,
+        weights: RewardWeights | None = None,
+        reward_scale: float = 1.0,
+        max_episode_steps: int = EPISODE_STEPS,
+    ) -> None:
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if not (np.isfinite(reward_scale) and reward_scale > 0):
+            raise ValueError(f"reward_scale must be a positive finite number, got {reward_scale!r}")
+        self.vehicle = vehicle or VehicleParams.no_tail()
+        self.distribution = distribution or InitialStateDistribution.vanilla(3.0)
+        self.obs_mode = check_obs_mode(obs)
+        self.weights = weights or RewardWeights.for_vehicle(self.vehicle)
+        self.reward_scale = float(reward_scale)
+        self.max_episode_steps = int(max_episode_steps)
+        self.render_mode = None
+        self.worlds = [World(self.vehicle, config) for _ in range(num_envs)]
+        self._hover = hover_action(self.vehicle)
+        self._rngs: list[np.random.Generator | None] = [None] * num_envs
+        self._states = np.zeros((num_envs, self.vehicle.state_dim))
+        self._speeds = np.zeros((num_envs, 2))
+        self._prev = np.tile(self._hover, (num_envs, 1))
+        self._steps = np.zeros(num_envs, dtype=int)
+        self._returns = np.zeros(num_envs)
+        self._actions: np.ndarray | None = None
+        self._t0 = time.time()
+        super().__init__(num_envs, observation_space(self.vehicle, obs), action_space(self.vehicle))
+
+    # --- curriculum ---------------------------------------------------------------------
+    def set_distribution(self, distribution: InitialStateDistribution) -> None:
+        if not isinstance(distribution, InitialStateDistribution):
+            raise ValueError(f"expected an InitialStateDistribution, got {type(distribution).__name__}")
+        self.distribution = distribution
+
+    def set_p_max(self, p_max: float) -> None:
+        self.set_distribution(InitialStateDistribution.vanilla(float(p_max)))
+
+    # --- helpers ------------------------------------------------------------------------
+    def _reset_one(self, i: int) -> None:
+        rng = self._rngs[i]
+        if rng is None:
+            rng, _ = seeding.np_random(None)
+            self._rngs[i] = rng
+        start = self.distribution.sample(rng, self.vehicle)
+        self._states[i] = self.worlds[i].reset(start)
+        self._speeds[i] = self.worlds[i].motors.speed
+        self._prev[i] = self._hover
+        self._steps[i] = 0
+        self._returns[i] = 0.0
+
+    def _obs(self, rows: slice | np.ndarray = slice(None)) -> np.ndarray:
+        o = build_observation(self._states[rows], self._speeds[rows], self._prev[rows], self.obs_mode)
+        return o.astype(np.float32)
+
+    # --- VecEnv API ---------------------------------------------------------------------
+    def reset(self) -> np.ndarray:
+        for i, seed in enumerate(self._seeds):
+            if seed is not None:
+                self._rngs[i], _ = seeding.np_random(seed)
+            self._reset_one(i)
+        self._reset_seeds()
+        self._reset_options()
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._obs()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=float).reshape(self.num_envs, -1)
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait called without step_async")
+        a, cmd = action_to_command(self._actions, self.vehicle)
+        self._actions = None
+        for i, world in enumerate(self.worlds):
+            self._states[i] = world.step(cmd[i])
+            self._speeds[i] = world.motors.speed
+        self._prev[:] = a
+        self._steps += 1
+        r = reward(self._states, a, self.vehicle, self.weights)
+        self._returns += r
+        terminated = np.asarray(out_of_box(self._states), dtype=bool)
+        truncated = (self._steps >= self.max_episode_steps) & ~terminated
+        done = terminated | truncated
+        obs = self._obs()
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for j in np.flatnonzero(done):
+            k = int(j)
+            infos[k] = {
+                "terminal_observation": obs[k].copy(),
+                "TimeLimit.truncated": bool(truncated[k]),
+                "episode": {"r": float(self._returns[k]), "l": int(self._steps[k]), "t": time.time() - self._t0},
+            }
+            self._reset_one(k)
+            obs[k] = self._obs(np.array([k]))[0]
+        return obs, (r * self.reward_scale).astype(np.float32), done, infos
+
+    def close(self) -> None:
+        self.worlds = []
+
+    def _indices(self, indices) -> Sequence[int]:
+        if indices is None:
+            return range(self.num_envs)
+        if isinstance(indices, int):
+            return [indices]
+        return indices
+
+    # Attribute access goes to this object: all worlds share one configuration.
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(self, attr_name) for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices=None) -> list[bool]:
+        return [False for _ in self._indices(indices)]
