@@ -5,9 +5,9 @@
 * Case 2: ``n`` seeded random starts from the vanilla distribution (p_max 3), 4 s each:
   2 % settling time of the normalized position error |p(t)| / |p(0)|.
 
-The settling time is the first time after which the signal stays inside the band
-(None if it is outside at the end). The project's offline evaluator computes the
-same metrics from run files; this module works on in-process trajectories.
+The settling time is the offline evaluator's (:func:`runlog.metrics.settling_time`):
+the first time after which the signal stays inside the band (None if it is outside at
+the end). This module works on in-process trajectories, without writing run files.
 """
 
 from __future__ import annotations
@@ -19,17 +19,8 @@ import numpy as np
 
 from controller_nodes.base import Controller
 from controller_nodes.runner import run
+from runlog.metrics import settling_time
 from sim_node.task import InitialStateDistribution
-
-
-def settling_time(times: np.ndarray, signal: np.ndarray, band: float) -> float | None:
-    outside = np.flatnonzero(np.abs(signal) > band)
-    if outside.size == 0:
-        return 0.0
-    last = outside[-1]
-    if last == len(signal) - 1:
-        return None
-    return float(times[last + 1])
 
 
 def case1(controller: Controller, duration: float = 4.0) -> dict[str, Any]:
