@@ -70,7 +70,8 @@ def graph_env(domain_id: int, network: bool = False, base: Mapping[str, str] | N
         env["AMENT_PREFIX_PATH"] = os.pathsep.join([prefix, *parts])
     # Fast DDS's asynchronous publication (rmw_fastrtps's default here) hands every sample to a
     # background thread: one more thread wake per hop. Synchronous writes in the caller's thread
-    # measured ~1.6x the lockstep rate (sim + PD + mux: ~1050 against ~650 steps/s).
+    # measured ~1.4x the lockstep rate: `birotor fly --duration 10` (sim + PD + mux + recorder, no
+    # tail; 2026-12-12, this 2-core machine at load ~1-2): 869 / 904 / 904 against 608 / 611 / 679 steps/s.
     env.setdefault("RMW_FASTRTPS_PUBLICATION_MODE", "SYNCHRONOUS")
     env.setdefault("OMP_NUM_THREADS", "1")
     env["PYTHONUNBUFFERED"] = "1"

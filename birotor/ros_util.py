@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import os
+import re
 import signal
 import sys
 from collections.abc import Callable
@@ -46,6 +47,18 @@ RECORDING = QoSProfile(
 # more than ``depth`` samples behind (a loaded machine) would lose messages; 1000 = 10 s of steps.
 # Readers that keep up (the controllers) ack at once: no cost on the loop.
 RECORDED = QoSProfile(
+    depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+)
+# The simulator's command subscriptions. Keep-last history is one queue per topic, shared by all
+# its writers: with depth 10 a flood from one publisher (10,000 messages in a second) overwrote
+# the real controller's answers before the sim took them, and the motors were cut. Depth 1000
+# holds a flood's messages until the sim has taken (and rejected) them, so the legitimate answer
+# is delayed behind them (the sim takes ~10^4 messages/s) instead of dropped. The trade-off: a
+# larger flood than that is still dropped oldest-first, and a deep queue only ever holds
+# messages while someone floods it (a controller has one in flight); memory is bounded
+# (1000 x ~100 bytes per topic).
+COMMANDS = QoSProfile(
     depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
     history=HistoryPolicy.KEEP_LAST,
 )
@@ -142,6 +155,21 @@ def param(node: Node, name: str, default: Any) -> Any:
     return node.get_parameter(name).value
 
 
+def check_parameters(node: Node) -> None:
+    """Reject a parameter override (``-p name:=...`` or a params file) the node does not declare:
+    rclpy ignores one silently, so a typo (``comand_timeout``) would fly with the default."""
+    # rclpy keeps the overrides given to this node in _parameter_overrides (pinned rclpy,
+    # constraints.txt); Jazzy has no public getter. use_sim_time is declared by every node.
+    overrides = getattr(node, "_parameter_overrides", {})
+    accepted = [re.compile(p) for p in getattr(node, "ACCEPTED_UNDECLARED", ())]  # e.g. the mux's
+    unknown = sorted(name for name in overrides
+                     if not node.has_parameter(name) and not any(p.fullmatch(name) for p in accepted))
+    if unknown:
+        declared = sorted(node._parameters)
+        raise ValueError(f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} "
+                         f"(this node's parameters: {', '.join(declared)})")
+
+
 def as_float(value: Any, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"parameter {name} must be a number, got {value!r}")
@@ -207,6 +235,7 @@ def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> in
     try:
         try:
             node = build()
+            check_parameters(node)
         except (ValueError, OSError) as exc:
             print(f"{what}: error: {exc}", file=sys.stderr, flush=True)
             return 2

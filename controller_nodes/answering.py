@@ -48,6 +48,15 @@ class Answerer:
         self._n = len(self._names)
         self._q, self._v = ([0, 1, 2, 6], [3, 4, 5, 7]) if vehicle.tail else ([0, 1, 2], [3, 4, 5])
         self._x = np.zeros(vehicle.state_dim)
+        self._last: bytes | None = None
+
+    def repeat(self, data: bytes) -> bool:
+        """True if ``data`` is the very state message answered last (the sim re-publishes an
+        unanswered state 0 at start-up, :mod:`sim_node.node`): it is answered once only."""
+        if data == self._last:
+            return True
+        self._last = bytes(data)
+        return False
 
     def state(self, data: bytes) -> tuple[int, np.ndarray]:
         """The stamp (ns) and the SPEC state vector of a serialized JointState."""

@@ -14,7 +14,12 @@ Selection, live: the topic ``mux/select`` (std_msgs/String, a source name; "" = 
 the parameter ``select`` (settable at run time), or a schedule: ``swap_at`` (sim seconds) and
 ``swap_to`` switch to ``swap_to`` with the first answer to a state stamped at or after
 ``swap_at`` (deterministic: the step is known by the answer's tag, see
-:mod:`sim_node.node`). The active source's name is published on ``mux/active`` (latched).
+:mod:`sim_node.node`). The active source's name is published on ``mux/active`` (latched) and,
+at each switch, a ``birotor/mux`` status on ``/diagnostics`` (recorded in the run file): values
+``active``, ``previous``, ``reason`` (``selected`` | ``timeout fallback`` | ``recovered`` |
+``no source alive``), ``switches``; level WARN for a fallback or no source. Its stamp is the
+newest answer's tag (sim time: the mux has no /clock of its own), so the run file dates it at
+the step the switch took effect.
 
 No step is lost or doubled by a swap: every controller answers every state; the mux keeps
 each source's latest answer (tail torque and thrust: a source's tail torque is held until its
@@ -36,12 +41,14 @@ import time
 from functools import partial
 from typing import Any
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from birotor.ros_util import (
     DEFAULT_NAMESPACE,
+    DIAGNOSTICS_TOPIC,
     LATCHED,
     RECORDED,
     RELIABLE,
@@ -67,6 +74,8 @@ def config_from_parameters(node: Node) -> MuxConfig:
     names = param(node, "sources", ["pd"])
     if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) for n in names):
         raise ValueError(f"parameter sources must be a list of names, got {names!r}")
+    if len(set(names)) != len(names):  # before the per-source parameters are declared (twice)
+        raise ValueError(f"source names must be unique, got {list(names)}")
     sources = []
     for i, name in enumerate(names):
         sources.append(MuxSource(
@@ -87,6 +96,11 @@ def config_from_parameters(node: Node) -> MuxConfig:
 
 
 class MuxNode(Node):
+    # Per-source settings of sources not in ``sources`` are accepted unused (birotor_bringup's
+    # birotor.yaml carries them for every controller it may launch); any other unknown
+    # parameter is an error (birotor.ros_util.check_parameters).
+    ACCEPTED_UNDECLARED = (r"[^./]+\.(topic|priority|timeout)",)
+
     def __init__(self) -> None:
         super().__init__("mux", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
@@ -96,6 +110,7 @@ class MuxNode(Node):
         self.pub_tail: Any = None
         self.pub_thrust: Any = None
         self.pub_active = self.create_publisher(String, "mux/active", LATCHED)
+        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, RECORDED)
         self.subs: list[Any] = []
         for spec in self.cfg.sources:
             if self.cfg.tail:  # tail first: served before the thrust (the lockstep protocol)
@@ -115,7 +130,17 @@ class MuxNode(Node):
 
     def _on_switch(self, old: str | None, new: str | None) -> None:
         self.pub_active.publish(String(data=new or ""))
-        self.get_logger().info(f"active source: {old} -> {new}")
+        reason = self.core.last_reason
+        self.get_logger().info(f"{reason}: active source: {old} -> {new}")
+        level = DiagnosticStatus.OK if reason in ("selected", "recovered") else DiagnosticStatus.WARN
+        status = DiagnosticStatus(
+            level=level, name="birotor/mux", message=f"{old} -> {new}: {reason}", hardware_id="birotor_mux",
+            values=[KeyValue(key="active", value=new or ""), KeyValue(key="previous", value=old or ""),
+                    KeyValue(key="reason", value=reason), KeyValue(key="switches", value=str(self.core.switches))])
+        msg = DiagnosticArray(status=[status])
+        tag = self.core.latest_tag or 0
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(tag, 1_000_000_000)
+        self.pub_diag.publish(msg)
 
     def _on_swap(self, tag: int, to: str) -> None:
         self.get_logger().info(f"scheduled swap at t={tag / 1e9:.3f} s to {to}")

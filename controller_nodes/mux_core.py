@@ -4,7 +4,9 @@ the ROS adapter; the conventions are in its module doc).
 :class:`MuxCore` keeps each source's latest answer (serialized: forwarded as it came), decides
 the active source (the selected one if alive, else the alive source of highest priority; alive
 = its last thrust younger than its wall-clock timeout) and forwards through ``emit(tail,
-thrust)``; ``on_switch(old, new)`` hears every change of the active source. An answer whose
+thrust)``; ``on_switch(old, new)`` hears every change of the active source, whose reason
+(:meth:`MuxCore.switch_reason`: ``selected``, ``timeout fallback``, ``recovered``, ``no source
+alive``) is then in :attr:`MuxCore.last_reason`. An answer whose
 tag was already forwarded is dropped; a tag-0 answer starts a new run (forwarded-tag memory,
 selection and schedule start again; every source is alive for one timeout from then).
 """
@@ -91,6 +93,9 @@ class MuxCore:
         self.forwarded_count = 0
         self.switches = 0
         self.open = False
+        self.last_reason = ""
+        self.latest_tag: int | None = None  # the newest tag any source answered (sim time, ns)
+        self._selecting = False
 
     # --- selection -----------------------------------------------------------------------
     def choose(self) -> str | None:
@@ -105,6 +110,7 @@ class MuxCore:
         new = self.choose()
         if new == self.active:
             return False
+        self.last_reason = self.switch_reason(self.active, new)
         old, self.active = self.active, new
         self.switches += 1
         self._on_switch(old, new)
@@ -112,12 +118,26 @@ class MuxCore:
             self.forward(self.sources[new])
         return True
 
+    def switch_reason(self, old: str | None, new: str | None) -> str:
+        """Why the active source changes from ``old`` to ``new`` (before the change)."""
+        if new is None:
+            return "no source alive"
+        if old is not None and not self.sources[old].alive(self._clock()):
+            return "timeout fallback"
+        if self._selecting or old is None or new == self.selected:
+            return "selected"
+        return "recovered"  # a preferred source is alive again
+
     def select(self, name: str) -> str:
         """Select a source by name ("" = by priority); returns a problem, "" if none."""
         if name and name not in self.sources:
             return f"unknown source {name!r}; sources: {list(self.sources)}"
         self.selected = name
-        self.update()
+        self._selecting = True
+        try:
+            self.update()
+        finally:
+            self._selecting = False
         return ""
 
     # --- forwarding ----------------------------------------------------------------------
@@ -143,6 +163,8 @@ class MuxCore:
         src.thrust = msg
         src.seen = self._clock()
         tag = thrust_tag_raw(msg)
+        if tag is not None and (self.latest_tag is None or tag > self.latest_tag or tag == 0):
+            self.latest_tag = tag
         if tag == 0 and self.forwarded != 0:  # the first answer of a new run (sim start or reset)
             self.forwarded = None
             # Every source is alive for one timeout from here, answer or not: the first answer of

@@ -139,6 +139,8 @@ class ControllerNode(Node):
         return self.get_clock()
 
     def _on_state(self, data: bytes) -> None:
+        if self.answerer.repeat(data):
+            return
         try:
             t, tail, thrust = self.answerer.answer(data)
         except BadState as exc:

@@ -13,10 +13,23 @@ format as ``birotor rollout`` (log and publish time = sim time, ns; see :mod:`ru
   ``rotor_thrust`` one step early when they arrive together);
 * ``cmd/thrust``: the stamp of the state it answers (its lockstep tag, :mod:`sim_node.node`;
   an untagged command: the latest state's stamp);
-* ``cmd/tail_torque``: held until the thrust that follows it and logged with that thrust's
-  time (controllers publish the tail torque first).
+* ``cmd/tail_torque``: held in a FIFO until a thrust comes and logged with that thrust's time
+  (controllers publish the tail torque first, but the thrust may arrive after the next torque:
+  :class:`sim_node.lockstep.TailPairing`); never dated by the latest state.
 
 Memory stays flat: the writer closes a chunk every second of sim time, nothing else is kept.
+
+Sim time jumping backwards (the simulator restarted, or its ``reset`` service was called): the
+run goes on in the same file, marked. On a /clock, state or odom stamped earlier than the
+previous one of its topic (or a /diagnostics stamp well behind the latest step) the
+recorder closes the current chunk (so the writer's chunk timing starts again from the new time
+and chunks keep closing every second) and writes a metadata record ``time_jump`` (the n-th
+jump after the first: ``time_jump.<n>``) with ``from_ns`` (the last state's stamp), ``to_ns``
+(the new one), ``jump`` (n) and ``message_index`` (messages written before it). One file per run
+of the simulator would be the alternative; one file keeps ``birotor fly --out RUN.mcap`` the one
+file it names, and a reader that wants the segments splits at the marks (states are written in
+arrival order, ``log_time_order=False``). Each topic is compared with itself: ``/clock`` (another
+writer) may arrive a step behind the state without any restart.
 SIGINT or SIGTERM: serve what is already queued (until the graph has been quiet for 0.2 s,
 at most 2 s), then close the file properly. Parameters (:func:`config_from_parameters`):
 ``out`` (the run file), ``metadata_file`` (a JSON file holding the run description,
@@ -52,10 +65,11 @@ from birotor.ros_util import (
 )
 from runlog.writer import RunWriter, qos_profile
 from sim_node import ros_messages as rm
-from sim_node.lockstep import thrust_tag_raw
+from sim_node.lockstep import TailPairing, thrust_tag_raw
 from sim_node.params import VehicleParams
 
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+JUMP_SLACK_NS = 500_000_000  # a /diagnostics stamp this far behind the latest step: sim time jumped back
 _STAMP = struct.Struct("<iI")
 _STAMP_BE = struct.Struct(">iI")
 
@@ -122,7 +136,11 @@ class RecorderNode(Node):
         self.writer = RunWriter(self.cfg.out, self.cfg.metadata)
         self.last_state_ns = 0
         self.last_step_ns = 0  # the latest state or /clock stamp
-        self.pending_tail: bytes | None = None
+        self.tails = TailPairing()
+        self._last_state: bytes | None = None
+        self.jumps = 0
+        self._last_by_topic: dict[str, int] = {}
+        self._tail_topic = ""
         self.counts: dict[str, int] = {}
         self.executor_ = LeanExecutor(self)
         self._topics: dict[str, str] = {}
@@ -157,31 +175,66 @@ class RecorderNode(Node):
         self.counts[topic] += 1
 
     def _stamped(self, topic: str, data: bytes) -> None:
-        self._write(topic, data, cdr_stamp_ns(data))
+        t = cdr_stamp_ns(data)
+        self._watch_time(topic, t)
+        self._write(topic, data, t)
 
     def _on_clock(self, topic: str, data: bytes) -> None:
-        self.last_step_ns = cdr_stamp_ns(data)
-        self._write(topic, data, self.last_step_ns)
+        t = cdr_stamp_ns(data)
+        self._watch_time(topic, t)
+        self.last_step_ns = t
+        self._write(topic, data, t)
 
     def _state(self, topic: str, data: bytes) -> None:
-        self.last_state_ns = self.last_step_ns = cdr_stamp_ns(data)
-        self._write(topic, data, self.last_state_ns)
+        if data == self._last_state:  # state 0 re-published while the sim awaits its answer (sim_node.node)
+            return
+        self._last_state = bytes(data)
+        t = cdr_stamp_ns(data)
+        self._watch_time(topic, t)
+        self.last_state_ns = self.last_step_ns = t
+        self._write(topic, data, t)
+
+    def _watch_time(self, topic: str, t: int) -> None:
+        """Mark a jump back of sim time (module doc) by whichever message shows it first: a stamp
+        earlier than the previous one of the same topic (/clock, state, odom: one writer each, in
+        order), or for /diagnostics (several writers, the mux's stamp lags a step) one more than
+        ``JUMP_SLACK_NS`` before the latest step."""
+        last = self._last_by_topic.get(topic)
+        if topic == DIAGNOSTICS_TOPIC:
+            jumped = t < self.last_step_ns - JUMP_SLACK_NS
+        else:
+            jumped = last is not None and t < last
+        if jumped:
+            self._time_jump(max(self.last_step_ns, last or 0), t)
+            for name in self._last_by_topic:  # a new epoch: the other topics' first stamps are no jump
+                self._last_by_topic[name] = t
+            self.last_state_ns = self.last_step_ns = t
+        self._last_by_topic[topic] = t
+
+    def _time_jump(self, from_ns: int, to_ns: int) -> None:
+        """Sim time went backwards: mark it and restart the writer's chunk timing (module doc)."""
+        self.jumps += 1
+        self.writer.flush()
+        name = "time_jump" if self.jumps == 1 else f"time_jump.{self.jumps}"
+        self.writer.add_metadata_record(name, {
+            "from_ns": str(from_ns), "to_ns": str(to_ns), "jump": str(self.jumps),
+            "message_index": str(self.writer.messages_written)})
+        self.get_logger().warning(f"sim time jumped back from {from_ns / 1e9:.3f} s to {to_ns / 1e9:.3f} s "
+                                  f"(simulator restarted): marked in the run file as {name}")
 
     def _at_state(self, topic: str, data: bytes) -> None:
         self._write(topic, data, self.last_step_ns)
 
     def _tail(self, topic: str, data: bytes) -> None:
-        if self.pending_tail is not None:  # two tail torques without a thrust between them
-            self._write(topic, self.pending_tail, self.last_state_ns)
-        self.pending_tail = data
         self._tail_topic = topic
+        for payload, t in self.tails.on_tail(data, self.last_state_ns):
+            self._write(topic, payload, t)
 
     def _command(self, topic: str, data: bytes) -> None:
         tag = thrust_tag_raw(data)
         t = self.last_state_ns if tag is None else tag
-        if self.pending_tail is not None:
-            self._write(self._tail_topic, self.pending_tail, t)
-            self.pending_tail = None
+        for payload, t_tail in self.tails.on_thrust(t):
+            self._write(self._tail_topic, payload, t_tail)
         self._write(topic, data, t)
 
     # --- loop -----------------------------------------------------------------------------
@@ -203,9 +256,8 @@ class RecorderNode(Node):
         return 0
 
     def close(self) -> None:
-        if self.pending_tail is not None:
-            self._write(self._tail_topic, self.pending_tail, self.last_state_ns)
-            self.pending_tail = None
+        for payload, t in self.tails.flush(self.last_state_ns):  # torques whose thrust never came
+            self._write(self._tail_topic, payload, t)
         self.writer.close()
         summary = ", ".join(f"{t} {n}" for t, n in self.counts.items())
         print(f"recorder: wrote {self.cfg.out}: {summary}", file=sys.stderr, flush=True)

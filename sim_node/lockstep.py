@@ -441,3 +441,42 @@ class SimCore:
             "rss_mb": f"{rss_mb():.1f}",
             "last_problem": c.last_problem,
         }
+
+
+# --- the recorder's tail-torque pairing -----------------------------------------------------
+class TailPairing:
+    """Which log time a held tail torque gets in a recorded run (:mod:`runlog.recorder_node`).
+
+    The tail torque (std_msgs/Float64) has no room for a tag; a controller publishes it just
+    before its tagged thrust (module doc). The two arrive on different topics, so a thrust can
+    arrive after the *next* tail torque: ``tail_k, tail_k+1, thrust_k``. The torques therefore
+    wait in a FIFO and each thrust releases the oldest one with the thrust's own time (its tag,
+    or for an untagged thrust the time the caller gives it). A torque is never dated by the
+    latest state (that is one step early when the thrust comes late). Torques whose thrust
+    never comes are released by :meth:`flush` (at the end of the run) or, past ``limit``
+    pending ones (a publisher of torques without thrusts), the oldest with the time given.
+
+    :meth:`on_tail` and :meth:`on_thrust` return the ``(payload, log_time_ns)`` pairs to write.
+    """
+
+    def __init__(self, limit: int = 256) -> None:
+        if limit < 1:
+            raise ValueError(f"limit must be >= 1, got {limit}")
+        self.limit = limit
+        self.pending: deque[Any] = deque()
+
+    def on_tail(self, data: Any, overflow_ns: int) -> list[tuple[Any, int]]:
+        """Hold a tail torque; returns the oldest one (at ``overflow_ns``) if over the limit."""
+        self.pending.append(data)
+        if len(self.pending) > self.limit:
+            return [(self.pending.popleft(), overflow_ns)]
+        return []
+
+    def on_thrust(self, t_ns: int) -> list[tuple[Any, int]]:
+        """A thrust logged at ``t_ns``: the oldest held torque goes with it."""
+        return [(self.pending.popleft(), t_ns)] if self.pending else []
+
+    def flush(self, t_ns: int) -> list[tuple[Any, int]]:
+        out = [(d, t_ns) for d in self.pending]
+        self.pending.clear()
+        return out

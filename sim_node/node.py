@@ -13,6 +13,15 @@ wall-clock loop at 1/dt stepping with the latest command, optionally SCHED_FIFO
 (``realtime_priority``), reporting period jitter, missed steps and command latency.
 The command checks, the hold and the motor cut are :class:`~sim_node.lockstep.SimCore`'s.
 
+Start-up: a subscriber that matched the sim's publisher is not yet one the sim's state reaches
+(discovery completes on both sides at different moments), so state 0 can be lost. Until state 0
+is answered the sim therefore re-publishes it (the state message alone, every ``REPUBLISH_S``
+wall seconds, for at most ``START_WAIT_S``; controllers and the recorder drop a repeated,
+byte-identical state). In lockstep this waiting is not counted as late steps (a state 0 still
+unanswered after ``START_WAIT_S`` then waits ``lockstep_timeout`` more and is a late step); in
+realtime the wall clock of the run starts at the first accepted command (or after
+``START_WAIT_S``, then flying the motor cut until one comes).
+
 The tail torque is served before the thrust when both are ready: :class:`LeanExecutor` serves
 subscriptions in creation order and the tail subscription is created first (writers of one
 participant reach a reader in the order they were sent), so a controller's pair stays together.
@@ -39,6 +48,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
 from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
+    COMMANDS,
     DEFAULT_NAMESPACE,
     DIAGNOSTICS_TOPIC,
     LATCHED,
@@ -72,6 +82,9 @@ from sim_node.lockstep import (  # noqa: F401  (re-exports)
     thrust_tag_raw,
 )
 from sim_node.params import SimConfig, VehicleParams
+
+REPUBLISH_S = 0.05  # wall s between re-publications of an unanswered state 0
+START_WAIT_S = 10.0  # wall s the sim waits for state 0's answer before it goes ahead
 
 
 def vehicle_from_parameters(node: Node) -> VehicleParams:
@@ -136,9 +149,10 @@ class SimNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, RECORDED)
         # Tail first: served before the thrust when both are ready (module doc).
         self.sub_tail = (
-            self.create_subscription(Float64, "cmd/tail_torque", self._on_tail, RELIABLE, raw=True)
+            self.create_subscription(Float64, "cmd/tail_torque", self._on_tail, COMMANDS, raw=True)
             if v.tail else None)
-        self.sub_thrust = self.create_subscription(Float64MultiArray, "cmd/thrust", self._on_thrust, RELIABLE,
+        # COMMANDS: deep enough that a flood cannot push the controller's answers out (ros_util)
+        self.sub_thrust = self.create_subscription(Float64MultiArray, "cmd/thrust", self._on_thrust, COMMANDS,
                                                    raw=True)
         self.create_service(Trigger, "reset", self._on_reset)
         self.executor_ = LeanExecutor(self)
@@ -236,7 +250,11 @@ class SimNode(Node):
         return False
 
     def _lockstep_wait(self) -> None:
-        core, spin = self.core, self.executor_.spin_once
+        core = self.core
+        if core.k == 0 and not core.answered:
+            if self._await_start():
+                return
+        spin = self.executor_.spin_once
         deadline = time.perf_counter() + self.cfg.lockstep_timeout
         while not core.answered and not Stop.requested:
             remaining = deadline - time.perf_counter()
@@ -244,6 +262,23 @@ class SimNode(Node):
                 core.late()
                 return
             spin(min(remaining, 0.1))
+
+    def _await_start(self) -> bool:
+        """Re-publish state 0 until a command is accepted (module doc); False after START_WAIT_S."""
+        core, spin = self.core, self.executor_.spin_once
+        started = time.perf_counter()
+        next_pub = started + REPUBLISH_S
+        while not Stop.requested:
+            if core.answered or core.thrust_time_ns is not None:
+                return True
+            now = time.perf_counter()
+            if now - started >= START_WAIT_S:
+                return False
+            if now >= next_pub:
+                self.pub_state.publish(self.msgs.state(0, core.world.state, core.world.last_forces))
+                next_pub = now + REPUBLISH_S
+            spin(max(0.0, min(next_pub - now, 0.02)))
+        return True
 
     def _raise_priority(self) -> None:
         prio = self.cfg.realtime_priority
@@ -263,6 +298,8 @@ class SimNode(Node):
                                f"from {cfg.start_state.tolist()}")
         self._restart()
         self.publish_diagnostics()
+        if not core.lockstep:
+            self._await_start()  # the run's wall clock starts with the first accepted command
         core.wall_start = time.perf_counter()
         period = cfg.sim.dt
         next_tick = time.perf_counter() + period

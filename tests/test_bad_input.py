@@ -109,9 +109,12 @@ def hostile_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     with Graph(graph_env(free_domain_id()), tmp / "logs") as g:
         g.start_node("controller", "pd", {"use_sim_time": True, "tail": True})
         g.start_node("recorder", "recorder", {"out": str(out), "tail": True})
-        g.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "tail": True, "start": list(START),
-                                    "wait_for_subscribers": 2, "wait_for_recorder": True, "settle_time": SETTLE})
+        # The hostile participants join *before* the run: one joining mid-flight was seen to stall the
+        # controller's answers for ~0.23 s (23 motor-cut steps, the vehicle dropped ~1 m) on a loaded
+        # machine: discovery, not bad input. The sim waits for its state subscription (3 subscribers).
         h = _Hostile(int(g.env["ROS_DOMAIN_ID"]))
+        g.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "tail": True, "start": list(START),
+                                    "wait_for_subscribers": 3, "wait_for_recorder": True, "settle_time": SETTLE})
         try:
             Float64MultiArray, Float64, String = h.types
             assert h.spin_until(lambda: len(h.states) > 50 and h.thrust.get_subscription_count() >= 2
@@ -364,23 +367,18 @@ def test_bad_node_parameters_and_policy_are_one_line_errors(tmp_path: Path) -> N
     assert proc.returncode == 2 and "unrecognized arguments: --durration" in proc.stderr
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "controller_nodes/mux.py config_from_parameters declares '<name>.topic' per source before MuxConfig checks "
-    "that the names are unique: duplicate names crash with rclpy's ParameterAlreadyDeclaredException traceback "
-    "(exit 1); needed: check len(set(names)) == len(names) before the loop and raise ValueError"))
 def test_duplicate_mux_sources_are_a_one_line_error() -> None:
     proc = _cli("node", "mux", "--ros-args", "-p", "sources:=['a', 'a']")
     assert proc.returncode == 2 and "unique" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "sim_node/node.py (and every node via param()): a parameter override the node does not declare, e.g. a "
-    "typo 'comand_timeout', is silently ignored by rclpy; needed: after config_from_parameters, compare "
-    "node.get_parameter_overrides() (minus use_sim_time) with the declared names and raise ValueError naming it"))
 def test_unknown_node_parameter_is_an_error() -> None:
     proc = _cli("node", "sim", "--ros-args", "-p", "comand_timeout:=0.5", "-p", "duration:=0.01",
                 "-p", "wait_for_subscribers:=0", "-p", "exit_when_done:=true")
-    assert proc.returncode == 2 and "comand_timeout" in proc.stderr, proc.stderr[-2000:]
+    assert proc.returncode == 2 and "unknown parameter comand_timeout" in proc.stderr, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr and "command_timeout" in proc.stderr  # the declared names are listed
+    proc = _cli("node", "mux", "--ros-args", "-p", "sources:=['a']", "-p", "a.timeuot:=0.2")
+    assert proc.returncode == 2 and "unknown parameter a.timeuot" in proc.stderr, proc.stderr[-2000:]
 
 
 def test_node_failing_at_start_takes_the_graph_down(tmp_path: Path) -> None:

@@ -85,6 +85,8 @@ def _messages(path: Path) -> dict[str, list[Any]]:
             else:
                 item = (message.log_time, message.publish_time, bytes(message.data))
             out.setdefault(channel.topic, []).append(item)
+    # the sim's and the mux's statuses of one step may arrive in either order: compare them by time, then name
+    out["/diagnostics"] = sorted(out.get("/diagnostics", []), key=lambda d: (d[0], [s[1] for s in d[1]]))
     return out
 
 

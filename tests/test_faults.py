@@ -144,19 +144,20 @@ def test_killed_controller_with_fallback_the_mux_switches_and_the_vehicle_settle
           f"at step {last_cmd} {settled[:2].tolist()}")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "controller_nodes/mux.py MuxNode publishes nothing on /diagnostics (only mux/active, which the "
-    "recorder does not record): a switch after a source timeout is invisible in the run file"))
 def test_killed_controller_with_fallback_shows_on_diagnostics(controller_kills: dict) -> None:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    names = set()
+    names: set[str] = set()
+    reasons: list[str | None] = []
     with open(controller_kills["out"], "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/diagnostics"]):
             names.update(s.name for s in msg.status)
-    assert any("mux" in n for n in names), names
+            reasons.extend({kv.key: kv.value for kv in s.values}.get("reason") for s in msg.status
+                           if s.name == "birotor/mux")
+    assert "birotor/mux" in names, names
+    assert "timeout fallback" in reasons, reasons  # a -> b when a was killed
 
 
 def test_killed_controller_without_fallback_cuts_the_motors(controller_kills: dict) -> None:
@@ -298,21 +299,21 @@ def test_sim_restart_controllers_follow_the_new_clock(sim_restart: dict) -> None
     assert (final["steps"], final["late_steps"], final["rejected_commands"]) == ("200", "0", "0"), final
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "runlog/recorder_node.py RecorderNode._state/_stamped write a backward jump of sim time into the same "
-    "file unmarked (and RunWriter.write then stops closing chunks until the old time is passed); needed: on a "
-    "state or /clock stamp earlier than the last one, close the file and open RUN.<n>.mcap, or write a "
-    "metadata record 'time_jump' (from_ns, to_ns)"))
 def test_sim_restart_recorder_starts_a_new_file_or_marks_the_jump(sim_restart: dict) -> None:
     from mcap.reader import make_reader
 
     files = sorted(p.name for p in sim_restart["dir"].glob("*.mcap"))
-    marked = False
+    jumps = []
     with open(sim_restart["out"], "rb") as f:
-        for record in make_reader(f).iter_metadata():
-            marked = marked or "jump" in record.name
-    stamps = [t for t, _ in _state_messages(sim_restart["out"])]
-    assert len(files) > 1 or marked or stamps == sorted(stamps), files
+        reader = make_reader(f)
+        jumps = [r.metadata for r in reader.iter_metadata() if r.name.startswith("time_jump")]
+        f.seek(0)
+        chunks = list(make_reader(f).get_summary().chunk_indexes)
+    assert len(files) == 1 and len(jumps) == 1, (files, jumps)  # one file, the jump marked (recorder_node doc)
+    assert int(jumps[0]["to_ns"]) == 0 and int(jumps[0]["from_ns"]) > 0, jumps
+    # the writer's chunk timing started again: no chunk spans more than ~1 s of sim time (+ one step)
+    assert all(c.message_end_time - c.message_start_time <= 1_010_000_000 for c in chunks), \
+        [(c.message_start_time, c.message_end_time) for c in chunks]
 
 
 # --- 6. the soak: `birotor bench soak` (10 minutes, docs/reliability.md), not run by the suite ---------

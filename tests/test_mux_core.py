@@ -18,10 +18,15 @@ class Harness:
         self.now = 0.0
         self.out: list[tuple[bytes | None, int | None]] = []
         self.switches: list[tuple[str | None, str | None]] = []
+        self.reasons: list[str] = []
         srcs = (MuxSource("a", "controllers/a/cmd", 2, 0.05), MuxSource("b", "controllers/b/cmd", 1, 0.05))
-        self.core = MuxCore(MuxConfig(sources=srcs, **kw), self._emit, lambda o, n: self.switches.append((o, n)),
+        self.core = MuxCore(MuxConfig(sources=srcs, **kw), self._emit, self._switch,
                             clock=lambda: self.now)
         self.core.open = True
+
+    def _switch(self, old: str | None, new: str | None) -> None:
+        self.switches.append((old, new))
+        self.reasons.append(self.core.last_reason)
 
     def _emit(self, tail: bytes | None, thrust: bytes) -> None:
         self.out.append((tail, thrust_tag_raw(thrust)))
@@ -68,6 +73,18 @@ def test_a_silent_source_falls_back_and_a_tag_0_starts_a_new_run() -> None:
     h.now = 0.3
     h.answer("a", 0)  # a restarted run: the forwarded memory starts again
     assert h.core.active == "a" and h.tags()[-1] == 0
+    # what /diagnostics reports at each switch (controller_nodes.mux)
+    assert h.switches == [(None, "a"), ("a", "b"), ("b", None), (None, "b"), ("b", "a")]
+    assert h.reasons == ["selected", "timeout fallback", "no source alive", "selected", "recovered"]
+    assert h.core.latest_tag == 0
+
+
+def test_switch_reasons_of_a_live_selection() -> None:
+    h = Harness()
+    h.answer("a", 0)
+    h.answer("b", 0)
+    assert h.core.select("b") == "" and h.core.select("") == ""
+    assert h.switches == [(None, "a"), ("a", "b"), ("b", "a")] and h.reasons == ["selected"] * 3
 
 
 @pytest.mark.parametrize("swap_at_k", [0, 3])

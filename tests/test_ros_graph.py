@@ -79,7 +79,8 @@ def test_bad_commands_on_the_live_topic_are_rejected_and_counted(graph: Graph, t
     from sim_node.node import RELIABLE
 
     graph.start_node("controller", "pd", {"use_sim_time": True})
-    graph.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "wait_for_subscribers": 1})
+    # the probe joins before the run starts (a participant joining mid-flight can stall the answers on a
+    # loaded machine, tests/test_bad_input.py): the sim waits for its state subscription too
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
     try:
         diags: list[dict[str, str]] = []
@@ -90,6 +91,8 @@ def test_bad_commands_on_the_live_topic_are_rejected_and_counted(graph: Graph, t
         probe.node.create_subscription(
             JointState, "state", lambda m: states.append(np.array([*m.position, *m.velocity])), RELIABLE)
         pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
+        graph.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "wait_for_subscribers": 2,
+                                        "settle_time": 0.5})
         assert probe.spin_until(lambda: len(states) > 20 and pub.get_subscription_count() >= 1, 60), graph.log("sim")
         bad = [[math.nan, 1.0], [1.0, 2.0, 3.0], [math.inf, 0.0], []]
         for data in bad:
@@ -116,27 +119,43 @@ def test_bad_node_parameter_is_a_one_line_error() -> None:
     assert "mode must be one of" in proc.stderr and "Traceback" not in proc.stderr
 
 
+TIMEOUT = 0.25  # the mux's source timeout in the fallback test, wall s
+
+
+def _mux_diagnostics(path: Path) -> list[dict[str, str]]:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [{kv.key: kv.value for kv in s.values}
+                for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/diagnostics"], log_time_order=False)
+                for s in msg.status if s.name == "birotor/mux"]
+
+
 def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, tmp_path: Path) -> None:
     """Two controllers through the mux, free-running (realtime); select live on mux/select; kill
     the active one: the backup takes over; SIGTERM the recorder: a complete, readable file."""
     out = tmp_path / "run.mcap"
     for name in ("a", "b"):
         graph.start_node("controller", name, {"use_sim_time": True, "output": f"controllers/{name}/cmd"})
-    graph.start_node("mux", "mux", {"sources": ["a", "b"], "a.timeout": 0.05, "b.timeout": 0.05})
+    # 0.25 s: a source silent for 5 steps is not dead on a loaded machine (load average ~9 made
+    # spurious a -> b fallbacks with 0.05 s); the fallback below then costs ~25 steps
+    graph.start_node("mux", "mux", {"sources": ["a", "b"], "a.timeout": TIMEOUT, "b.timeout": TIMEOUT})
     graph.start_node("recorder", "recorder", {"out": str(out)})
-    graph.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "wait_for_subscribers": 3,
-                                    "wait_for_recorder": True, "settle_time": 0.5})
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not graph.log("mux").rstrip().endswith("-> a"):
-        time.sleep(0.1)
     from std_msgs.msg import String
 
     from sim_node.node import RELIABLE
 
-    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]  # joins before the run (see above)
     try:  # live selection on mux/select: to b and back to a
         select = probe.node.create_publisher(String, "mux/select", RELIABLE)
         assert probe.spin_until(lambda: select.get_subscription_count() >= 1, 30)
+        graph.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "wait_for_subscribers": 3,
+                                        "wait_for_recorder": True, "settle_time": 0.5})
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not graph.log("mux").rstrip().endswith("-> a"):
+            time.sleep(0.1)
         select.publish(String(data="b"))
         assert probe.spin_until(lambda: graph.log("mux").count("a -> b") == 1, 10), graph.log("mux")
         select.publish(String(data="a"))
@@ -155,8 +174,10 @@ def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, 
     assert not run.partial and run.rosbag2 is not None, run.problems
     assert graph.log("mux").count("a -> b") == 2  # the live selection, then the fall-back
     n = run.message_counts["/birotor/state"]
-    # the fall-back costs about the source timeout (5 steps) of unanswered states (more on a busy machine)
-    assert n > 50 and 0 <= n - run.message_counts["/birotor/cmd/thrust"] <= 25
+    # the fall-back costs about the source timeout (25 steps) of unanswered states (more on a busy machine)
+    assert n > 50 and 0 <= n - run.message_counts["/birotor/cmd/thrust"] <= round(TIMEOUT / 0.01) + 25
+    reasons = [d.get("reason") for d in _mux_diagnostics(out)]
+    assert reasons == ["selected", "selected", "selected", "timeout fallback"], reasons  # in the run file
     assert np.all(np.isfinite(run.state.values))
     assert sim_diagnostics(out)[-1]["mode"] == "realtime"  # /diagnostics recorded too
     assert abs(run.state.values[-1, 1]) < 1.0  # b flies it: still hovering near the start, not falling

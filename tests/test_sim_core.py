@@ -18,7 +18,15 @@ from controller_nodes.pd import PDController, PDGains
 from controller_nodes.runner import run as run_loop
 from sim_node import cdr
 from sim_node import ros_messages as rm
-from sim_node.lockstep import SimCore, SimNodeConfig, StepMessages, tag_thrust, thrust_tag, thrust_tag_raw
+from sim_node.lockstep import (
+    SimCore,
+    SimNodeConfig,
+    StepMessages,
+    TailPairing,
+    tag_thrust,
+    thrust_tag,
+    thrust_tag_raw,
+)
 from sim_node.params import VehicleParams
 
 
@@ -36,6 +44,32 @@ def test_step_messages_match_the_message_builders(tail: bool) -> None:
     assert deserialize_message(msgs.rotor_thrust(np.array([1.5, 2.5])), Float64MultiArray) == \
         rm.rotor_thrust_msg(np.array([1.5, 2.5]))
     assert cdr.float64(-0.25) == serialize_message(Float64(data=-0.25))
+    # and each decodes exactly as rclpy's own serialization of the same message does
+    for packed, msg in ((msgs.state(t, x, f), rm.state_msg(v, t, x, f)), (msgs.odom(t, x), rm.odom_msg(v, t, x)),
+                        (msgs.clock(t), rm.clock_msg(t)),
+                        (msgs.rotor_thrust(np.array([1.5, 2.5])), rm.rotor_thrust_msg(np.array([1.5, 2.5])))):
+        assert deserialize_message(packed, type(msg)) == deserialize_message(serialize_message(msg), type(msg))
+
+
+def test_tail_torques_are_dated_by_the_thrust_that_follows_even_out_of_order() -> None:
+    """The recorder's pairing (runlog.recorder_node): tail_k, tail_k+1, thrust_k, thrust_k+1 must log
+    tail_k at thrust_k's tag and tail_k+1 at thrust_k+1's, never at the latest state's stamp."""
+    pair = TailPairing(limit=3)
+    latest_state = 30
+    assert pair.on_tail("tau0", latest_state) == []
+    assert pair.on_tail("tau1", latest_state) == []  # the next torque before thrust 0
+    assert pair.on_thrust(10) == [("tau0", 10)]
+    assert pair.on_thrust(20) == [("tau1", 20)]
+    assert pair.on_thrust(30) == []  # a thrust without a torque
+    # in order works as before
+    assert pair.on_tail("tau3", latest_state) == [] and pair.on_thrust(40) == [("tau3", 40)]
+    # torques without thrusts: bounded, the oldest overflows; the rest are flushed at the end
+    for i in range(3):
+        assert pair.on_tail(f"x{i}", 50) == []
+    assert pair.on_tail("x3", 50) == [("x0", 50)]
+    assert pair.flush(60) == [("x1", 60), ("x2", 60), ("x3", 60)] and pair.flush(60) == []
+    with pytest.raises(ValueError, match="limit"):
+        TailPairing(limit=0)
 
 
 @pytest.mark.parametrize("tag", [None, 0, 10_000_000, 1_230_000_000, 123_456_789_012_345])
@@ -170,3 +204,16 @@ def test_core_and_answerer_in_lockstep_fly_as_the_runner(tail: bool) -> None:
     ref = run_loop(PDController(v, PDGains.default(tail)), cfg.start_state, 1.0, goal=cfg.goal)
     assert np.max(np.abs(np.array(states) - ref.states)) <= 1e-9
     assert core.count.motor_cut_steps == 0 and core.count.steps == 100
+
+
+def test_a_repeated_state_is_answered_once() -> None:
+    """The sim re-publishes an unanswered state 0 at start-up (sim_node.node): the controller node answers
+    the first copy only (Answerer.repeat), a new state (even stamped 0 again, after a reset) as usual."""
+    v = VehicleParams.no_tail()
+    msgs = StepMessages(v)
+    ans = Answerer(v, PDController(v, PDGains.thesis(False)), (0.0, 0.0))
+    x = np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    zero = msgs.state(0, x, np.zeros(3))
+    assert not ans.repeat(zero) and ans.repeat(zero) and ans.repeat(zero)
+    nxt = msgs.state(10_000_000, x, np.zeros(3))
+    assert not ans.repeat(nxt) and not ans.repeat(zero)
