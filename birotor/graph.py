@@ -27,6 +27,8 @@ from typing import Any
 
 import yaml
 
+from sim_node.lockstep import rss_mb as rss_mb  # re-exported: the supervisor samples its nodes with it
+
 # Fast DDS / RTPS well-known ports (PB 7400, DG 250, PG 2, d1 10, d3 11): participant p of
 # domain d listens for discovery unicast on 7410 + 250 d + 2 p and user traffic on 7411 + ...
 _PB, _DG, _PG = 7400, 250, 2
@@ -193,17 +195,6 @@ class Graph:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def rss_mb(pid: int) -> float:
-    """Resident memory (VmRSS) of a process, MB; NaN if it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
 
 
 def sim_diagnostics(path: str | Path) -> list[dict[str, str]]:

@@ -253,15 +253,3 @@ def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> in
                 node.destroy_node()
         rclpy.try_shutdown()
     return code
-
-
-def rss_mb() -> float:
-    """Resident memory of this process, MB (Linux /proc)."""
-    try:
-        with open(f"/proc/{os.getpid()}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")

@@ -96,10 +96,10 @@ def percentile_ms(samples: Any, q: float) -> float:
     return float(np.percentile(np.asarray(samples), q) * 1e3) if len(samples) else float("nan")
 
 
-def rss_mb() -> float:
-    """Resident memory of this process, MB (Linux /proc)."""
+def rss_mb(pid: int | None = None) -> float:
+    """Resident memory (VmRSS) of a process (default: this one), MB; NaN if it is gone (Linux /proc)."""
     try:
-        with open(f"/proc/{os.getpid()}/status") as f:
+        with open(f"/proc/{os.getpid() if pid is None else pid}/status") as f:
             for line in f:
                 if line.startswith("VmRSS:"):
                     return int(line.split()[1]) / 1024.0

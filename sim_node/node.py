@@ -63,7 +63,6 @@ from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
     as_int,
     node_main,
     param,
-    rss_mb,
     stamp_ns,
 )
 from sim_node import cdr
@@ -76,6 +75,7 @@ from sim_node.lockstep import (  # noqa: F401  (re-exports)
     SimNodeConfig,
     StepMessages,
     percentile_ms,
+    rss_mb,
     tag_from_label,
     tag_thrust,
     thrust_tag,
