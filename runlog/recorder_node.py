@@ -7,10 +7,9 @@ format as ``birotor rollout`` (log and publish time = sim time, ns; see :mod:`ru
 
 * ``/clock``, ``state``, ``odom``, ``/diagnostics``: their own stamp (read from the CDR bytes:
   the stamp is the first field);
-* ``rotor_thrust``: the stamp of the latest state or ``/clock`` served (the simulator publishes
-  both, with that stamp, just before it; :class:`LeanExecutor` serves ``/clock`` before
-  ``rotor_thrust`` but ``state``, subscribed last, after them: the state alone would date
-  ``rotor_thrust`` one step early when they arrive together);
+* ``rotor_thrust``: the step it carries in its layout label (the simulator tags it like a
+  lockstep command, :func:`sim_node.ros_messages.rotor_thrust_msg`); an untagged one: the
+  stamp of the latest state or ``/clock`` served;
 * ``cmd/thrust``: the stamp of the state it answers (its lockstep tag, :mod:`sim_node.node`;
   an untagged command: the latest state's stamp);
 * ``cmd/tail_torque``: held in a FIFO until a thrust comes and logged with that thrust's time
@@ -223,7 +222,10 @@ class RecorderNode(Node):
                                   f"(simulator restarted): marked in the run file as {name}")
 
     def _at_state(self, topic: str, data: bytes) -> None:
-        self._write(topic, data, self.last_step_ns)
+        # Tagged rotor thrust carries its step; an untagged one (another simulator) is dated
+        # by the latest state or /clock.
+        tag = thrust_tag_raw(data)
+        self._write(topic, data, self.last_step_ns if tag is None else tag)
 
     def _tail(self, topic: str, data: bytes) -> None:
         self._tail_topic = topic

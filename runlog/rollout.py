@@ -84,7 +84,7 @@ def write_trajectory(
             t = k * step_ns
             writer.write(rm.CLOCK_TOPIC, serialize_message(rm.clock_msg(t)), t)
             writer.write(t_state, serialize_message(rm.state_msg(vehicle, t, traj.states[k], traj.forces[k])), t)
-            writer.write(t_thrust, serialize_message(rm.rotor_thrust_msg(traj.rotor_thrust[k])), t)
+            writer.write(t_thrust, serialize_message(rm.rotor_thrust_msg(traj.rotor_thrust[k], t)), t)
             writer.write(t_odom, serialize_message(rm.odom_msg(vehicle, t, traj.states[k])), t)
             if k + 1 < n:
                 command = traj.commands[k + 1]

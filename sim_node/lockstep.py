@@ -224,8 +224,8 @@ class StepMessages:
         return cdr.clock(t_ns)
 
     @staticmethod
-    def rotor_thrust(thrust: np.ndarray) -> bytes:
-        return cdr.float64_array2(float(thrust[0]), float(thrust[1]))
+    def rotor_thrust(thrust: np.ndarray, t_ns: int | None = None) -> bytes:
+        return cdr.float64_array2(float(thrust[0]), float(thrust[1]), t_ns)
 
 
 # --- the loop logic -------------------------------------------------------------------------

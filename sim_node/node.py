@@ -194,7 +194,7 @@ class SimNode(Node):
         # The rest while they compute: deferring these until the answer is in measured worse (the
         # recorder then wakes once per message instead of once per burst: 14 against 7 wake-ups a step).
         self.pub_clock.publish(msgs.clock(t))
-        self.pub_thrust.publish(msgs.rotor_thrust(world.rotor_thrust))
+        self.pub_thrust.publish(msgs.rotor_thrust(world.rotor_thrust, t))  # tagged with its step
         self.pub_odom.publish(msgs.odom(t, world.state))
 
     def publish_diagnostics(self, final: bool = False) -> None:

@@ -138,9 +138,19 @@ def state_msg(vehicle: VehicleParams, t_ns: int, state: np.ndarray, forces: np.n
     return msg
 
 
-def rotor_thrust_msg(thrust: np.ndarray) -> Float64MultiArray:
-    """Actual rotor thrusts [f_l, f_r] in N."""
-    return Float64MultiArray(data=_floats(thrust, "rotor thrust [f_l, f_r]", 2))
+def rotor_thrust_msg(thrust: np.ndarray, stamp_ns: int | None = None) -> Float64MultiArray:
+    """Actual rotor thrusts [f_l, f_r] in N.
+
+    The message type has no header: with ``stamp_ns`` the step it belongs to is carried like
+    the lockstep command tag (``layout.dim[0].label = "answers_ns=<stamp_ns>"``), so a recorder
+    dates it by its content, not by when it arrived.
+    """
+    msg = Float64MultiArray(data=_floats(thrust, "rotor thrust [f_l, f_r]", 2))
+    if stamp_ns is not None:
+        from std_msgs.msg import MultiArrayDimension
+
+        msg.layout.dim = [MultiArrayDimension(label=f"answers_ns={int(stamp_ns)}", size=2, stride=2)]
+    return msg
 
 
 def odom_msg(vehicle: VehicleParams, t_ns: int, state: np.ndarray) -> Odometry:

@@ -74,11 +74,7 @@ def _messages(path: Path) -> dict[str, list[Any]]:
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _schema, channel, message, msg in reader.iter_decoded_messages(log_time_order=False):
-            if channel.topic == "/birotor/rotor_thrust":
-                # logged at "the latest state's stamp", which depends on which of the two arrives
-                # first at the recorder (see the xfail below): the payload sequence must repeat
-                item = bytes(message.data)
-            elif channel.topic == "/diagnostics":
+            if channel.topic == "/diagnostics":
                 item: Any = (message.log_time, [
                     (s.level, s.name, s.hardware_id, {kv.key: kv.value for kv in s.values if kv.key not in WALL_KEYS})
                     for s in msg.status])
@@ -134,12 +130,6 @@ def test_graph_env_defaults() -> None:
         graph_env(300)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "rotor_thrust (Float64MultiArray) carries no stamp: runlog/recorder_node.py RecorderNode._at_state logs it "
-    "at the latest state's stamp, and the recorder serves rotor_thrust (subscribed before state) first when both "
-    "are ready, so its log time is one step early or not by chance. Needed: sim_node/node.py "
-    "SimNode._publish_state labels rotor_thrust's layout.dim like the command tag (tag_thrust(msg, t)) and "
-    "_at_state logs at thrust_tag_raw(data)"))
 def test_rotor_thrust_carries_its_step(two_flights: list) -> None:
     from mcap.reader import make_reader
 

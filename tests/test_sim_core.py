@@ -43,11 +43,14 @@ def test_step_messages_match_the_message_builders(tail: bool) -> None:
     assert msgs.clock(t) == serialize_message(rm.clock_msg(t))
     assert deserialize_message(msgs.rotor_thrust(np.array([1.5, 2.5])), Float64MultiArray) == \
         rm.rotor_thrust_msg(np.array([1.5, 2.5]))
+    assert deserialize_message(msgs.rotor_thrust(np.array([1.5, 2.5]), t), Float64MultiArray) == \
+        rm.rotor_thrust_msg(np.array([1.5, 2.5]), t)
     assert cdr.float64(-0.25) == serialize_message(Float64(data=-0.25))
     # and each decodes exactly as rclpy's own serialization of the same message does
     for packed, msg in ((msgs.state(t, x, f), rm.state_msg(v, t, x, f)), (msgs.odom(t, x), rm.odom_msg(v, t, x)),
                         (msgs.clock(t), rm.clock_msg(t)),
-                        (msgs.rotor_thrust(np.array([1.5, 2.5])), rm.rotor_thrust_msg(np.array([1.5, 2.5])))):
+                        (msgs.rotor_thrust(np.array([1.5, 2.5])), rm.rotor_thrust_msg(np.array([1.5, 2.5]))),
+                        (msgs.rotor_thrust(np.array([1.5, 2.5]), t), rm.rotor_thrust_msg(np.array([1.5, 2.5]), t))):
         assert deserialize_message(packed, type(msg)) == deserialize_message(serialize_message(msg), type(msg))
 
 
