@@ -1019,7 +1019,7 @@ def _report(options: CaseOptions, plan: Plan, ev: Evaluated, produced: dict[str,
     titles = {1: "Case 1: horizontal step from (2, 0)", 2: "Case 2: 100 randomly started episodes",
               3: "Case 3: curriculum vs vanilla training"}
     path_text = {"rollout": "in process (controller_nodes.runner + runlog.rollout.write_trajectory), no ROS graph",
-                 "ros_graph": "the ROS 2 graph of `birotor fly` (sim node, controller node, recorder)"}
+                 "ros_graph": "the ROS 2 graph of `birotor fly` (sim node, controller node, command mux, recorder)"}
     lines = [
         f"# {titles[options.case]}",
         "",
