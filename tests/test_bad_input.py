@@ -10,7 +10,6 @@ down with it (no process left: checked in /proc).
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
@@ -27,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from graph_helpers import fly_args, processes_mentioning
 
 from birotor.commands import fly as fly_cmd
 from birotor.graph import Graph, free_domain_id, graph_env, sim_diagnostics
@@ -278,15 +278,6 @@ def _bad_policies(tmp: Path) -> list[tuple[str, Path, str]]:
     ]
 
 
-def _fly_args(**overrides: Any) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    fly_cmd.configure(parser)
-    args = parser.parse_args([])
-    for key, value in overrides.items():
-        setattr(args, key, value)
-    return args
-
-
 def _children() -> list[int]:
     """Live child processes of this test process (from /proc)."""
     me, found = os.getpid(), []
@@ -306,7 +297,7 @@ def test_bad_policy_files_fail_before_any_process(tmp_path: Path) -> None:
     before = set(_children())
     for case, path, message in _bad_policies(tmp_path):
         tail = case != "no_tail_vehicle"
-        plan = fly_cmd.plan_from_args(_fly_args(tail=tail, controller="policy", policy=str(path),
+        plan = fly_cmd.plan_from_args(fly_args(tail=tail, controller="policy", policy=str(path),
                                                 out=tmp_path / f"{case}.mcap"))
         work = tmp_path / f"work_{case}"
         with pytest.raises(ValueError, match=message) as err:
@@ -327,7 +318,7 @@ def test_bad_policy_files_fail_before_any_process(tmp_path: Path) -> None:
 def test_bad_gains_files_fail_before_any_process(tmp_path: Path, text: str, message: str) -> None:
     gains = tmp_path / "gains.yaml"
     gains.write_text(text)
-    plan = fly_cmd.plan_from_args(_fly_args(gains=gains, out=tmp_path / "x.mcap"))
+    plan = fly_cmd.plan_from_args(fly_args(gains=gains, out=tmp_path / "x.mcap"))
     with pytest.raises(ValueError, match=message):
         fly_cmd.fly(plan, tmp_path / "work")
     assert not list((tmp_path / "work").glob("*.log")) if (tmp_path / "work").exists() else True
@@ -342,7 +333,7 @@ def test_bad_gains_files_fail_before_any_process(tmp_path: Path, text: str, mess
 ])
 def test_out_of_range_fly_options_are_errors(overrides: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        fly_cmd.plan_from_args(_fly_args(**overrides))
+        fly_cmd.plan_from_args(fly_args(**overrides))
 
 
 def _cli(*argv: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -399,16 +390,4 @@ def test_node_failing_at_start_takes_the_graph_down(tmp_path: Path) -> None:
     assert "recorder" in err and "Traceback" not in err.split("\n", 1)[0], err
     assert (logs / "pd.log").exists()  # the graph had started
     time.sleep(0.2)
-    assert not _graph_processes(logs), "processes of the failed graph are still running"
-
-
-def _graph_processes(logs: Path) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if str(logs).encode() in (entry / "cmdline").read_bytes():
-                    found.append(int(entry.name))
-            except OSError:
-                pass
-    return found
+    assert not processes_mentioning(logs), "processes of the failed graph are still running"

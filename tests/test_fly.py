@@ -6,7 +6,6 @@ of :func:`birotor.commands.fly.fly` stops every process, and a fixture checks no
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from graph_helpers import fly_args
 
 from birotor.commands import fly as fly_cmd
 from controller_nodes.pd import PDController, PDGains
@@ -25,15 +25,6 @@ from sim_node.params import VehicleParams
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 DURATION = 2.0
-
-
-def _args(**overrides: object) -> argparse.Namespace:
-    parser = argparse.ArgumentParser()
-    fly_cmd.configure(parser)
-    args = parser.parse_args([])
-    for key, value in overrides.items():
-        setattr(args, key, value)
-    return args
 
 
 @pytest.fixture
@@ -55,7 +46,7 @@ def _parent_is_us(pid: int) -> bool:
 
 @pytest.mark.parametrize("tail", [False, True], ids=["no_tail", "tail"])
 def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_orphans: None) -> None:
-    plan = fly_cmd.plan_from_args(_args(tail=tail, duration=DURATION, out=tmp_path / "fly.mcap"))
+    plan = fly_cmd.plan_from_args(fly_args(tail=tail, duration=DURATION, out=tmp_path / "fly.mcap"))
     result = fly_cmd.fly(plan, tmp_path / "logs")
     run = read_run(result.out)
     assert not run.problems and not run.partial
@@ -131,7 +122,7 @@ def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None
 )
 def test_bad_fly_options_are_one_line_errors(overrides: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        fly_cmd.plan_from_args(_args(**overrides))
+        fly_cmd.plan_from_args(fly_args(**overrides))
 
 
 def test_bad_gains_file_fails_before_any_process(tmp_path: Path) -> None:
@@ -160,7 +151,7 @@ def test_policy_flight_with_hidden_state_leaving_the_box(tmp_path: Path, no_orph
         arrays[f"b{k}"] = (0.1 * rng.standard_normal(s[1])).astype(np.float32)
     policy = tmp_path / "random.npz"
     export_policy(arrays, policy, vehicle, "state+rotor", {"seed": 0, "command": ["test"]})
-    plan = fly_cmd.plan_from_args(_args(tail=True, controller="policy", policy=str(policy), duration=DURATION,
+    plan = fly_cmd.plan_from_args(fly_args(tail=True, controller="policy", policy=str(policy), duration=DURATION,
                                         out=tmp_path / "fly.mcap"))
     run = read_run(fly_cmd.fly(plan, tmp_path / "logs").out)
     traj = run_loop(load_policy_controller(policy, vehicle), np.array(plan.start), duration=DURATION)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from graph_helpers import processes_mentioning
 
 from birotor.graph import Graph, free_domain_id, graph_env, sim_diagnostics
 from runlog.reader import read_run
@@ -282,7 +283,7 @@ def test_fly_interrupted_leaves_no_process_behind(tmp_path: Path) -> None:
         while time.monotonic() < deadline and "running realtime" not in _read(logs / "sim.log"):
             time.sleep(0.1)
         time.sleep(1.0)
-        assert _nodes_running(logs), "the graph did not start"
+        assert processes_mentioning(logs), "the graph did not start"
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
@@ -290,7 +291,7 @@ def test_fly_interrupted_leaves_no_process_behind(tmp_path: Path) -> None:
             proc.kill()
     assert proc.returncode == 130, err
     assert "interrupted" in err
-    assert not _nodes_running(logs)
+    assert not processes_mentioning(logs)
     run = read_run(tmp_path / "run.mcap")  # the recorder finished what it had
     assert not run.partial and len(run.state) > 0
 
@@ -300,15 +301,3 @@ def _read(path: Path) -> str:
         return path.read_text(errors="replace")
     except OSError:
         return ""
-
-
-def _nodes_running(logs: Path) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if str(logs).encode() in (entry / "cmdline").read_bytes():
-                    found.append(int(entry.name))
-            except OSError:
-                pass
-    return found
