@@ -59,7 +59,23 @@ def distribution_for(strategy: str, p_max: float = 3.0, p2p_distance: float = 2.
     raise ValueError(f"unknown strategy {strategy!r}; choose vanilla, curriculum or p2p")
 
 
-class BirotorEnv(gym.Env):
+class InitialStates:
+    """The initial-state distribution of an env (single or vectorized): the curriculum's lever."""
+
+    distribution: InitialStateDistribution
+
+    def set_distribution(self, distribution: InitialStateDistribution) -> None:
+        """Used from the next reset on."""
+        if not isinstance(distribution, InitialStateDistribution):
+            raise ValueError(f"expected an InitialStateDistribution, got {type(distribution).__name__}")
+        self.distribution = distribution
+
+    def set_p_max(self, p_max: float) -> None:
+        """Vanilla distribution with this p_max (a curriculum stage, Table 6.4)."""
+        self.set_distribution(InitialStateDistribution.vanilla(float(p_max)))
+
+
+class BirotorEnv(InitialStates, gym.Env):
     """One bi-rotor in one pymunk world; see the module docstring for spaces and units."""
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's convention)
@@ -84,17 +100,6 @@ class BirotorEnv(gym.Env):
         self._hover = hover_action(self.vehicle)
         self.prev_action = self._hover.copy()
         self._state = self.world.state
-
-    # --- initial-state distribution (curriculum stages) ---------------------------------
-    def set_distribution(self, distribution: InitialStateDistribution) -> None:
-        """Used from the next reset on."""
-        if not isinstance(distribution, InitialStateDistribution):
-            raise ValueError(f"expected an InitialStateDistribution, got {type(distribution).__name__}")
-        self.distribution = distribution
-
-    def set_p_max(self, p_max: float) -> None:
-        """Vanilla distribution with this p_max (a curriculum stage, Table 6.4)."""
-        self.set_distribution(InitialStateDistribution.vanilla(float(p_max)))
 
     # --- gymnasium API ------------------------------------------------------------------
     def _observation(self) -> np.ndarray:

@@ -31,11 +31,11 @@ from stable_baselines3.common.vec_env import VecEnv
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import EPISODE_STEPS, InitialStateDistribution, RewardWeights, hover_action, out_of_box, reward
 from sim_node.world import World
-from training.env import action_space, observation_space
+from training.env import InitialStates, action_space, observation_space
 from training.observation import action_to_command, build_observation, check_obs_mode
 
 
-class BirotorVecEnv(VecEnv):
+class BirotorVecEnv(InitialStates, VecEnv):
     """``num_envs`` worlds, one process; see the module docstring."""
 
     def __init__(
@@ -71,15 +71,6 @@ class BirotorVecEnv(VecEnv):
         self._actions: np.ndarray | None = None
         self._t0 = time.time()
         super().__init__(num_envs, observation_space(self.vehicle, obs), action_space(self.vehicle))
-
-    # --- curriculum ---------------------------------------------------------------------
-    def set_distribution(self, distribution: InitialStateDistribution) -> None:
-        if not isinstance(distribution, InitialStateDistribution):
-            raise ValueError(f"expected an InitialStateDistribution, got {type(distribution).__name__}")
-        self.distribution = distribution
-
-    def set_p_max(self, p_max: float) -> None:
-        self.set_distribution(InitialStateDistribution.vanilla(float(p_max)))
 
     # --- helpers ------------------------------------------------------------------------
     def _reset_one(self, i: int) -> None:
