@@ -174,26 +174,26 @@ def pick_policy(policies: Sequence[PolicyFile], tail: bool, preference: Sequence
 
 
 # --- options ------------------------------------------------------------------------------------
-def parse_vehicles(text: str) -> tuple[str, ...]:
-    """``"no_tail,tail"`` -> ``("no_tail", "tail")``; ValueError naming a bad entry."""
+def _parse_choices(text: str, option: str, choices: Sequence[str], what: str) -> list[str]:
+    """Comma-separated entries of ``choices``; ValueError naming the option and a bad entry."""
     items = [s.strip() for s in str(text).split(",") if s.strip()]
     if not items:
-        raise ValueError(f"--vehicles needs at least one of {', '.join(VEHICLES)}, got {text!r}")
+        raise ValueError(f"{option} needs at least one of {', '.join(choices)}, got {text!r}")
     for item in items:
-        if item not in VEHICLES:
-            raise ValueError(f"--vehicles: unknown vehicle {item!r}; choose from {', '.join(VEHICLES)}")
+        if item not in choices:
+            raise ValueError(f"{option}: unknown {what} {item!r}; choose from {', '.join(choices)}")
+    return items
+
+
+def parse_vehicles(text: str) -> tuple[str, ...]:
+    """``"no_tail,tail"`` -> ``("no_tail", "tail")`` (always in that order); ValueError naming a bad entry."""
+    items = _parse_choices(text, "--vehicles", VEHICLES, "vehicle")
     return tuple(v for v in VEHICLES if v in items)
 
 
 def parse_controllers(text: str) -> tuple[str, ...]:
-    """``"pd,policy"`` -> ``("pd", "policy")``; ValueError naming a bad entry."""
-    items = [s.strip() for s in str(text).split(",") if s.strip()]
-    if not items:
-        raise ValueError(f"--controllers needs at least one of {', '.join(CONTROLLER_KINDS)}, got {text!r}")
-    for item in items:
-        if item not in CONTROLLER_KINDS:
-            raise ValueError(f"--controllers: unknown controller {item!r}; choose from {', '.join(CONTROLLER_KINDS)}")
-    return tuple(dict.fromkeys(items))
+    """``"pd,policy"`` -> ``("pd", "policy")`` (the order given, duplicates dropped); ValueError naming a bad entry."""
+    return tuple(dict.fromkeys(_parse_choices(text, "--controllers", CONTROLLER_KINDS, "controller")))
 
 
 @dataclass(frozen=True)
