@@ -30,26 +30,24 @@ from rclpy.signals import SignalHandlerOptions
 
 from sim_node import ros_messages as rm
 
+
 # --- QoS ------------------------------------------------------------------------------------
+def _reliable(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATILE) -> QoSProfile:
+    """Reliable keep-last of ``depth``: every profile below differs only in depth and durability."""
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE, durability=durability,
+                      history=HistoryPolicy.KEEP_LAST)
+
+
 # Reliable, volatile, depth 10: a control loop has one or two messages in flight.
-RELIABLE = QoSProfile(
-    depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-    history=HistoryPolicy.KEEP_LAST,
-)
+RELIABLE = _reliable(10)
 # The recorder's subscriptions: seconds of messages of slack for a reader on a busy machine
 # (keep-last drops the oldest sample of a full reader queue, whatever the reliability).
-RECORDING = QoSProfile(
-    depth=2000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-    history=HistoryPolicy.KEEP_LAST,
-)
+RECORDING = _reliable(2000)
 # The writers of recorded topics (the sim's outputs, the mux's commands): a reliable keep-last
 # writer drops its oldest unacknowledged sample when its history is full, so a recorder that lags
 # more than ``depth`` samples behind (a loaded machine) would lose messages; 1000 = 10 s of steps.
 # Readers that keep up (the controllers) ack at once: no cost on the loop.
-RECORDED = QoSProfile(
-    depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-    history=HistoryPolicy.KEEP_LAST,
-)
+RECORDED = _reliable(1000)
 # The simulator's command subscriptions. Keep-last history is one queue per topic, shared by all
 # its writers: with depth 10 a flood from one publisher (10,000 messages in a second) overwrote
 # the real controller's answers before the sim took them, and the motors were cut. Depth 1000
@@ -58,14 +56,8 @@ RECORDED = QoSProfile(
 # larger flood than that is still dropped oldest-first, and a deep queue only ever holds
 # messages while someone floods it (a controller has one in flight); memory is bounded
 # (1000 x ~100 bytes per topic).
-COMMANDS = QoSProfile(
-    depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-    history=HistoryPolicy.KEEP_LAST,
-)
-LATCHED = QoSProfile(
-    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-    history=HistoryPolicy.KEEP_LAST,
-)
+COMMANDS = _reliable(1000)
+LATCHED = _reliable(1, DurabilityPolicy.TRANSIENT_LOCAL)
 DIAGNOSTICS_TOPIC = "/diagnostics"
 DEFAULT_NAMESPACE = "/" + rm.NAMESPACE
 
