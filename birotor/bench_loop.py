@@ -1,6 +1,8 @@
 """``birotor bench loop``: the closed loop through the ROS 2 graph, beside its ceiling.
 
-Three measurements in one run, each in separate processes on a fresh DDS domain:
+Three measurements in one run, each in separate processes on a fresh DDS domain (ping-pong and
+lockstep ``--rounds`` times, interleaved, the best of each compared: on a shared machine a burst
+of other load would otherwise decide the ratio):
 
 1. **ping-pong**: the DDS round trip between two processes (``birotor node ping`` /
    ``pong``), served by the same :class:`birotor.ros_util.LeanExecutor` as the graph's nodes:
@@ -37,6 +39,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep-seconds", type=float, default=30.0,
                         help="sim seconds of the lockstep flight (default %(default)s)")
     parser.add_argument("--pings", type=int, default=5000, help="ping-pong round trips (default %(default)s)")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="ping-pong + lockstep pairs, interleaved; the best of each compared (default %(default)s)")
     parser.add_argument("--tail", action="store_true", help="the tailed vehicle")
     parser.add_argument("--skip-realtime", action="store_true", help="only ping-pong and lockstep")
     parser.add_argument("--json", action="store_true", help="print the results as one JSON object")
@@ -160,15 +164,28 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if not value > 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    if args.rounds < 1:
+        raise ValueError(f"--rounds must be >= 1, got {args.rounds}")
     if args.pings < 100:
         raise ValueError(f"--pings must be >= 100, got {args.pings}")
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="birotor-bench-loop-") as tmp:
         work = Path(tmp)
-        print("ping-pong ...", file=sys.stderr, flush=True)
-        results["ping_pong"] = _ping_pong(work / "pingpong", args.pings)
-        print(f"lockstep flight, {args.lockstep_seconds:g} s of sim time ...", file=sys.stderr, flush=True)
-        results["lockstep"] = _flight(work, args.tail, "lockstep", args.lockstep_seconds)
+        pings, flights = [], []
+        for r in range(args.rounds):  # interleaved: a burst of load on the shared machine hits both
+            print(f"round {r + 1}/{args.rounds}: ping-pong, then a lockstep flight of {args.lockstep_seconds:g} s "
+                  "of sim time ...", file=sys.stderr, flush=True)
+            pings.append(_ping_pong(work / f"pingpong{r}", args.pings))
+            flights.append(_flight(work / f"round{r}", args.tail, "lockstep", args.lockstep_seconds))
+        # Best of each (as timeit reports the minimum): the capacity of the loop and of its ceiling,
+        # with the noise of the other tenants' load taken out of both alike.
+        results["ping_pong"] = max(pings, key=lambda p: p["per_second"])
+        results["lockstep"] = max(flights, key=lambda f: f["steps_per_second"])
+        results["rounds"] = [{"ping_pong_per_second": round(p["per_second"], 1),
+                              "lockstep_steps_per_second": f["steps_per_second"],
+                              "fraction": round(f["steps_per_second"] / p["per_second"], 3)}
+                             for p, f in zip(pings, flights, strict=True)]
+        results["recorder_complete_all_rounds"] = all(f["recorder_complete"] for f in flights)
         if not args.skip_realtime:
             print(f"realtime flight, {args.seconds:g} s ...", file=sys.stderr, flush=True)
             results["realtime"] = _flight(work, args.tail, "realtime", args.seconds)
@@ -177,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     checks = {
         "lockstep >= 1000 steps/s": lock["steps_per_second"] >= TARGET_STEPS_PER_S,
         "lockstep >= 40 % of ping-pong": lock["steps_per_second"] >= TARGET_CEILING_FRACTION * ceiling,
-        "lockstep recorder counts = steps + 1": lock["recorder_complete"],
+        "lockstep recorder counts = steps + 1": results["recorder_complete_all_rounds"],
         "nodes <= 150 MB (lockstep)": max(lock["rss_mb"].values()) <= TARGET_RSS_MB,
     }
     if "realtime" in results:
@@ -191,6 +208,10 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(results))
         return 0
     pp = results["ping_pong"]
+    for i, r in enumerate(results["rounds"]):
+        print(f"round {i + 1}: ping-pong {r['ping_pong_per_second']:8.0f} round trips/s, lockstep "
+              f"{r['lockstep_steps_per_second']:6.0f} steps/s ({r['fraction']:.0%})")
+    print(f"best of {len(results['rounds'])} rounds:")
     print(f"ping-pong      {pp['per_second']:8.0f} round trips/s  (rtt p50 {pp['rtt_p50_us']:.0f} us, "
           f"p99 {pp['rtt_p99_us']:.0f} us)")
     print(f"lockstep       {lock['steps_per_second']:8.0f} steps/s = {lock['steps_per_second'] / ceiling:.0%} of "

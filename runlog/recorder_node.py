@@ -18,6 +18,11 @@ format as ``birotor rollout`` (log and publish time = sim time, ns; see :mod:`ru
 
 Memory stays flat: the writer closes a chunk every second of sim time, nothing else is kept.
 
+Progress: every ``PROGRESS_EVERY`` states written, the recorder publishes the latest one's stamp on
+``recorder/progress`` (rosgraph_msgs/Clock, not recorded). In lockstep the simulator does not run
+more than ``recorder_max_lag`` of sim time ahead of it (:class:`sim_node.lockstep.RecorderPacer`):
+on a loaded machine the loop waits for the recorder instead of overflowing the DDS queues.
+
 Sim time jumping backwards (the simulator restarted, or its ``reset`` service was called): the
 run goes on in the same file, marked. On a /clock, state or odom stamped earlier than the
 previous one of its topic (or a /diagnostics stamp well behind the latest step) the
@@ -41,7 +46,6 @@ the whole graph).
 from __future__ import annotations
 
 import json
-import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -63,22 +67,15 @@ from birotor.ros_util import (
     param,
 )
 from runlog.writer import RunWriter, qos_profile
+from sim_node import cdr
 from sim_node import ros_messages as rm
 from sim_node.lockstep import TailPairing, thrust_tag_raw
 from sim_node.params import VehicleParams
 
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 JUMP_SLACK_NS = 500_000_000  # a /diagnostics stamp this far behind the latest step: sim time jumped back
-_STAMP = struct.Struct("<iI")
-_STAMP_BE = struct.Struct(">iI")
-
-
-def cdr_stamp_ns(data: bytes) -> int:
-    """The leading builtin_interfaces/Time of a CDR message (Clock, or any message with a header)."""
-    if len(data) < 12:
-        raise ValueError(f"message of {len(data)} bytes is too short to hold a stamp")
-    sec, nanosec = (_STAMP if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
-    return sec * 1_000_000_000 + nanosec
+PROGRESS_EVERY = 10  # states written between two recorder/progress reports (the sim's RecorderPacer)
+cdr_stamp_ns = cdr.stamp_ns  # the leading builtin_interfaces/Time of a CDR message
 
 
 @dataclass(frozen=True)
@@ -156,6 +153,8 @@ class RecorderNode(Node):
         self.other_subs.append(
             self._subscribe("cmd/thrust", Float64MultiArray, rm.RELATIVE_TOPICS["cmd/thrust"], self._command))
         self.state_sub: Any = None
+        self.pub_progress = self.create_publisher(rm.Clock, "recorder/progress", RELIABLE)
+        self._states = 0
 
     def _subscribe(self, name: str, msg_type: Any, type_name: str, handler: Any) -> Any:
         holder: dict[str, str] = {}
@@ -192,6 +191,9 @@ class RecorderNode(Node):
         self._watch_time(topic, t)
         self.last_state_ns = self.last_step_ns = t
         self._write(topic, data, t)
+        self._states += 1
+        if self._states % PROGRESS_EVERY == 0:
+            self.pub_progress.publish(cdr.clock(t))
 
     def _watch_time(self, topic: str, t: int) -> None:
         """Mark a jump back of sim time (module doc) by whichever message shows it first: a stamp

@@ -196,6 +196,15 @@ class _Reader:
         return v
 
 
+def stamp_ns(data: bytes) -> int:
+    """The leading builtin_interfaces/Time of a CDR message (rosgraph_msgs/Clock, or a header), ns."""
+    if len(data) < 12:
+        raise ValueError(f"message of {len(data)} bytes is too short to hold a stamp")
+    r = _Reader(data)
+    sec = r.i32()
+    return sec * 1_000_000_000 + r.u32()
+
+
 def joint_state(data: bytes) -> tuple[int, list[str], tuple[float, ...], tuple[float, ...]]:
     """A serialized sensor_msgs/JointState -> (stamp ns, names, positions, velocities); a
     truncated or garbled message is a ValueError."""

@@ -126,7 +126,8 @@ class SimNodeConfig:
     ``realtime_priority`` > 0: run the simulator thread SCHED_FIFO at that priority (needs
     CAP_SYS_NICE; without it a warning and normal scheduling) for a steadier realtime period.
     ``stop_on_exit``: end the run when it leaves the 10 m box (4.20), as
-    :func:`controller_nodes.runner.run` does.
+    :func:`controller_nodes.runner.run` does. ``recorder_max_lag`` (sim s, 0 = off): in lockstep,
+    how far the sim may run ahead of the recorder's ``recorder/progress`` (:class:`RecorderPacer`).
     """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams.no_tail)
@@ -144,6 +145,7 @@ class SimNodeConfig:
     exit_when_done: bool = False
     stop_on_exit: bool = True
     diagnostics_period: float = 0.1
+    recorder_max_lag: float = 2.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -195,6 +197,43 @@ class SimCounters:
     motor_cut_steps: int = 0
     missed_steps: int = 0
     last_problem: str = ""
+
+
+class RecorderPacer:
+    """Lockstep back-pressure from the recorder: the sim does not run more than ``max_lag_ns`` of
+    sim time ahead of what the recorder has written (its ``recorder/progress`` stamps).
+
+    Without it a recorder that gets less CPU than the loop (a loaded machine: the loop's three
+    processes against the recorder's one) falls behind until the DDS queues (``RECORDED`` /
+    ``RECORDING`` depth, 1000 / 2000 messages) overflow and drop messages. With ``expected``
+    (the sim's ``wait_for_recorder``) the pacer counts from sim time 0 at :meth:`start`;
+    otherwise it is off until the first progress report (a graph without a recorder never
+    waits). A recorder that reports nothing for ``stall_s`` wall seconds is taken as gone (or
+    one that does not report, e.g. ``ros2 bag record``) and no longer waited for.
+    """
+
+    def __init__(self, max_lag_s: float, stall_s: float = 2.0, expected: bool = False) -> None:
+        self.max_lag_ns = int(max_lag_s * 1e9)
+        self.stall_s = stall_s
+        self.expected = expected
+        self.progress_ns: int | None = None
+        self.progress_wall = 0.0
+        self.waits = 0  # steps that waited for the recorder
+
+    def start(self, wall: float) -> None:
+        """The run starts (first step): an expected recorder is at sim time 0 as of now."""
+        if self.expected and self.progress_ns is None:
+            self.progress_ns, self.progress_wall = 0, wall
+
+    def on_progress(self, t_ns: int, wall: float) -> None:
+        self.progress_ns = t_ns
+        self.progress_wall = wall
+
+    def behind(self, now_ns: int, wall: float) -> bool:
+        """True while the sim at ``now_ns`` must wait for the recorder."""
+        if self.max_lag_ns <= 0 or self.progress_ns is None:
+            return False
+        return now_ns - self.progress_ns > self.max_lag_ns and wall - self.progress_wall < self.stall_s
 
 
 class StepMessages:

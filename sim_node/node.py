@@ -12,6 +12,8 @@ Modes: ``lockstep`` (experiments): publish state k, wait for the command that an
 wall-clock loop at 1/dt stepping with the latest command, optionally SCHED_FIFO
 (``realtime_priority``), reporting period jitter, missed steps and command latency.
 The command checks, the hold and the motor cut are :class:`~sim_node.lockstep.SimCore`'s.
+In lockstep the sim also listens to ``recorder/progress`` and waits while it is more than
+``recorder_max_lag`` sim seconds ahead of the recorder (:class:`~sim_node.lockstep.RecorderPacer`).
 
 Start-up: a subscriber that matched the sim's publisher is not yet one the sim's state reaches
 (discovery completes on both sides at different moments), so state 0 can be lost. Until state 0
@@ -70,6 +72,7 @@ from sim_node import ros_messages as rm
 from sim_node.lockstep import (  # noqa: F401  (re-exports)
     ANSWER_KEY,
     MODES,
+    RecorderPacer,
     SimCore,
     SimCounters,
     SimNodeConfig,
@@ -133,6 +136,7 @@ def config_from_parameters(node: Node) -> SimNodeConfig:
         exit_when_done=as_bool(param(node, "exit_when_done", d.exit_when_done), "exit_when_done"),
         stop_on_exit=as_bool(param(node, "stop_on_exit", d.stop_on_exit), "stop_on_exit"),
         diagnostics_period=as_float(param(node, "diagnostics_period", d.diagnostics_period), "diagnostics_period"),
+        recorder_max_lag=as_float(param(node, "recorder_max_lag", d.recorder_max_lag), "recorder_max_lag"),
     )
 
 
@@ -155,6 +159,9 @@ class SimNode(Node):
         self.sub_thrust = self.create_subscription(Float64MultiArray, "cmd/thrust", self._on_thrust, COMMANDS,
                                                    raw=True)
         self.create_service(Trigger, "reset", self._on_reset)
+        self.pacer = RecorderPacer(self.cfg.recorder_max_lag, expected=self.cfg.wait_for_recorder)
+        if self.core.lockstep and self.cfg.recorder_max_lag > 0:
+            self.create_subscription(rm.Clock, "recorder/progress", self._on_progress, RELIABLE, raw=True)
         self.executor_ = LeanExecutor(self)
         self.msgs = StepMessages(v)
 
@@ -177,6 +184,20 @@ class SimNode(Node):
             self.core.problem(f"rejected thrust command: {exc}")
             return
         self.core.on_thrust(tag_from_label(label), values)
+
+    def _on_progress(self, data: bytes) -> None:
+        try:
+            self.pacer.on_progress(cdr.stamp_ns(data), time.perf_counter())
+        except ValueError as exc:
+            self.core.problem(f"ignored recorder/progress: {exc}")
+
+    def _pace_recorder(self) -> None:
+        """Lockstep: wait while the recorder is more than ``recorder_max_lag`` behind (RecorderPacer)."""
+        pacer, core = self.pacer, self.core
+        if pacer.behind(core.now_ns, time.perf_counter()):
+            pacer.waits += 1
+            while not Stop.requested and pacer.behind(core.now_ns, time.perf_counter()):
+                self.executor_.spin_once(0.05)
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._restart()
@@ -301,6 +322,7 @@ class SimNode(Node):
         if not core.lockstep:
             self._await_start()  # the run's wall clock starts with the first accepted command
         core.wall_start = time.perf_counter()
+        self.pacer.start(core.wall_start)
         period = cfg.sim.dt
         next_tick = time.perf_counter() + period
         while not Stop.requested:
@@ -314,6 +336,7 @@ class SimNode(Node):
                 continue
             if core.lockstep:
                 self._lockstep_wait()
+                self._pace_recorder()
                 if not Stop.requested:
                     self._advance()
                 continue
@@ -330,7 +353,8 @@ class SimNode(Node):
         r = core.report(final=True)
         self.get_logger().info(
             f"{r['state']}: {r['steps']} steps, {r['steps_per_second']} steps/s, {r['late_steps']} late, "
-            f"{r['rejected_commands']} rejected, {r['clamped_commands']} clamped, {r['motor_cut_steps']} motor cuts")
+            f"{r['rejected_commands']} rejected, {r['clamped_commands']} clamped, {r['motor_cut_steps']} motor cuts, "
+            f"{self.pacer.waits} waits for the recorder")
         return 0
 
     def close(self) -> None:

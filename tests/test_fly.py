@@ -159,3 +159,36 @@ def test_policy_flight_with_hidden_state_leaving_the_box(tmp_path: Path, no_orph
     assert run.state.values.shape == traj.states.shape
     assert np.max(np.abs(run.state.values - traj.states)) <= 1e-9
     assert run.metadata["controller"]["type"] == "policy"
+
+
+def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: Path, no_orphans: None) -> None:
+    """In lockstep the sim paces itself on the recorder's ``recorder/progress``: a recorder frozen for
+    a second (SIGSTOP) stops the loop within ``recorder_max_lag`` (2 s) of sim time instead of letting
+    the DDS queues overflow, and the file is whole."""
+    import signal
+    import time
+
+    frozen: dict[str, float] = {}
+
+    def freeze(graph) -> None:
+        rec = graph.procs["recorder"]
+        if "at" not in frozen and "running lockstep" in graph.log("sim"):
+            rec.send_signal(signal.SIGSTOP)
+            frozen["at"] = time.monotonic()
+        elif "at" in frozen and "thawed" not in frozen and time.monotonic() - frozen["at"] > 1.0:
+            rec.send_signal(signal.SIGCONT)
+            frozen["thawed"] = time.monotonic()
+
+    plan = fly_cmd.plan_from_args(fly_args(duration=6.0, out=tmp_path / "run.mcap"))
+    result = fly_cmd.fly(plan, tmp_path / "logs", monitor=freeze)
+    assert "thawed" in frozen, "the flight ended before the recorder was thawed"
+    sim_log = (tmp_path / "logs" / "sim.log").read_text()
+    waits = [line for line in sim_log.splitlines() if "waits for the recorder" in line]
+    assert waits and " 0 waits" not in waits[-1], sim_log[-2000:]
+    run = read_run(result.out)
+    assert not run.partial, run.problems
+    steps = len(run.state.t_ns)
+    assert steps == 601
+    for topic, n in run.message_counts.items():
+        if topic != "/diagnostics":
+            assert n == steps, (topic, n, steps)

@@ -220,3 +220,27 @@ def test_a_repeated_state_is_answered_once() -> None:
     assert not ans.repeat(zero) and ans.repeat(zero) and ans.repeat(zero)
     nxt = msgs.state(10_000_000, x, np.zeros(3))
     assert not ans.repeat(nxt) and not ans.repeat(zero)
+
+
+def test_recorder_pacer_holds_the_sim_within_the_lag_until_the_recorder_is_gone() -> None:
+    from sim_node.lockstep import RecorderPacer
+
+    p = RecorderPacer(max_lag_s=0.5, stall_s=2.0)
+    assert not p.behind(10 * 10**9, 0.0)  # no recorder heard: never wait
+    p.on_progress(1 * 10**9, wall=100.0)
+    assert not p.behind(1_500_000_000, 100.1)  # exactly the lag: go on
+    assert p.behind(1_510_000_000, 100.1)  # beyond it: wait
+    assert p.behind(1_510_000_000, 101.9)
+    assert not p.behind(1_510_000_000, 102.0)  # silent for stall_s: taken as gone
+    p.on_progress(1_500_000_000, wall=102.5)
+    assert not p.behind(1_510_000_000, 102.6)
+    assert not RecorderPacer(max_lag_s=0.0).behind(10**12, 0.0)  # 0 = off
+    expected = RecorderPacer(max_lag_s=0.5, expected=True)
+    expected.start(wall=5.0)  # a recorder is part of the graph: counted from sim time 0
+    assert not expected.behind(500_000_000, 5.1) and expected.behind(510_000_000, 5.1)
+
+
+def test_stamp_of_a_clock_message_and_a_short_one() -> None:
+    assert cdr.stamp_ns(cdr.clock(12_345_678_901)) == 12_345_678_901
+    with pytest.raises(ValueError, match="too short"):
+        cdr.stamp_ns(b"\x00\x01\x00\x00\x01")

@@ -79,3 +79,35 @@ def test_bad_configuration_is_refused(capsys):
     with pytest.raises(SystemExit):
         cli.main(["train", "--strategy", "vanilla", "--timesteps", "1.5"])
     assert "positive integer" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="gamma must be below 1"):
+        TrainConfig(gamma=1.0)
+    with pytest.raises(ValueError, match="init must be"):
+        TrainConfig(init="lqr")
+
+
+@pytest.mark.parametrize("tail", [False, True])
+def test_warm_start_clones_the_pd(tail):
+    """``--init pd``: after behaviour cloning the actor's mean is close to the PD's normalized command
+    on states of the training distribution, and the critic has learned the returns' scale."""
+    from controller_nodes.pd import PDController, PDGains
+    from controller_nodes.runner import run as run_loop
+    from training.ppo import make_model, make_vec_env
+    from training.warmstart import WarmStartConfig, pd_action, warm_start_from_pd
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(strategy="vanilla", tail=tail, n_envs=8, n_steps=64, batch_size=256, init="pd")
+    env = make_vec_env(cfg)
+    model = make_model(cfg, env, None)
+    warm = WarmStartConfig(samples=24_000, epochs=30, seed=3)
+    fitted = warm_start_from_pd(model, env, cfg.vehicle, PDGains.default(tail), warm, cfg.gamma, log=lambda _m: None)
+    assert fitted["actor_mse"] < 0.01, fitted
+    pd = PDController(cfg.vehicle, PDGains.default(tail))
+    errors = []
+    for start in ([1.0, 0.5], [-2.0, 1.0], [0.3, -2.5]):  # along the PD's own flights
+        x0 = np.zeros(cfg.vehicle.state_dim)
+        x0[:2] = start
+        for x in run_loop(pd, x0, 3.0).errors[::10]:
+            mean = model.policy.predict(x.astype(np.float32), deterministic=True)[0]
+            errors.append(np.abs(mean - pd_action(pd, cfg.vehicle, x)).max())
+    assert np.median(errors) < 0.05, np.median(errors)
+    env.close()

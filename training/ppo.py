@@ -111,11 +111,14 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_range: float = 0.2
     ent_coef: float = 0.0
+    target_kl: float | None = None  # SB3: stop an update's epochs once the approximate KL exceeds 1.5x this
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     log_std_init: float = -0.5
     reward_scale: float = 0.01
     checkpoint_every: int = 1_000_000
+    init: str = "none"  # "pd": behaviour-clone the tuned PD first (training.warmstart)
+    warm_start_samples: int = 400_000
     command: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -138,6 +141,16 @@ class TrainConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if self.init not in ("none", "pd"):
+            raise ValueError(f"init must be 'none' or 'pd', got {self.init!r}")
+        if not isinstance(self.warm_start_samples, int) or self.warm_start_samples < 1:
+            raise ValueError(f"warm_start_samples must be a positive integer, got {self.warm_start_samples!r}")
+        if not math.isfinite(self.log_std_init):
+            raise ValueError(f"log_std_init must be finite, got {self.log_std_init!r}")
+        if self.target_kl is not None and not (math.isfinite(self.target_kl) and self.target_kl > 0):
+            raise ValueError(f"target_kl must be a positive number, got {self.target_kl!r}")
+        if not self.gamma < 1:
+            raise ValueError(f"gamma must be below 1, got {self.gamma!r}")
 
     @property
     def vehicle(self) -> VehicleParams:
@@ -326,6 +339,7 @@ def make_model(config: TrainConfig, env: BirotorVecEnv, tensorboard_log: str | N
         gae_lambda=config.gae_lambda,
         clip_range=config.clip_range,
         ent_coef=config.ent_coef,
+        target_kl=config.target_kl,
         vf_coef=config.vf_coef,
         max_grad_norm=config.max_grad_norm,
         policy_kwargs={"log_std_init": config.log_std_init, "mean_init": hover_action(config.vehicle).tolist()},
@@ -364,6 +378,13 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         model.tensorboard_log = str(out_dir / "tb")
     else:
         model = make_model(config, env, str(out_dir / "tb"))
+        if config.init == "pd":
+            from controller_nodes.pd import PDGains
+            from training.warmstart import WarmStartConfig, warm_start_from_pd
+
+            warm = WarmStartConfig(samples=config.warm_start_samples, seed=config.seed)
+            fitted = warm_start_from_pd(model, env, config.vehicle, PDGains.default(config.tail), warm, config.gamma)
+            (out_dir / "warm_start.json").write_text(json.dumps({**asdict(warm), **fitted}, indent=2) + "\n")
     total = config.total_timesteps
     remaining = max(0, total - model.num_timesteps)
     best = BestModelCallback(out_dir, config)

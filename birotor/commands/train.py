@@ -49,6 +49,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--obs", choices=list(OBS_MODES), default="state",
                         help="observation: the error state (thesis), + rotor speeds, or + previous action")
     parser.add_argument("--n-envs", type=_positive_int, default=32, help="worlds stepped per call (default 32)")
+    parser.add_argument("--gamma", type=float, default=0.99,
+                        help="discount factor (default 0.99, stable-baselines3's; 0.995 looks 2 s ahead)")
+    parser.add_argument("--init", choices=["none", "pd"], default="none",
+                        help="pd: clone the tuned PD (behaviour cloning) before PPO (training.warmstart)")
+    parser.add_argument("--log-std-init", type=float, default=-0.5,
+                        help="initial log std of the Gaussian policy, normalized units (default -0.5)")
+    parser.add_argument("--learning-rate", type=float, default=3e-4, help="Adam step size (default 3e-4)")
+    parser.add_argument("--target-kl", type=float, default=None,
+                        help="stop an update's epochs once the approximate KL exceeds 1.5x this (default: off)")
     parser.add_argument("--out", type=Path, default=None, help="output directory (default runs/train/<name>)")
     parser.add_argument("--resume", type=Path, default=None, help="continue from a checkpoint .zip")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -65,11 +74,17 @@ def run(args: argparse.Namespace) -> int:
         timesteps=args.timesteps,
         budget=args.budget,
         n_envs=args.n_envs,
+        gamma=args.gamma,
+        init=args.init,
+        log_std_init=args.log_std_init,
+        learning_rate=args.learning_rate,
+        target_kl=args.target_kl,
         batch_size=min(2048, args.n_envs * 256),
         command=["birotor", "train", *sys.argv[2:]] if sys.argv[1:2] == ["train"] else ["birotor", "train"],
     )
     out = args.out or Path("runs/train") / (
-        f"{args.strategy}_{'tail' if args.tail else 'notail'}_{args.obs.replace('+', '_')}_s{args.seed}"
+        f"{args.strategy}_{'tail' if args.tail else 'notail'}_{args.obs.replace('+', '_')}"
+        f"{'_pdinit' if args.init == 'pd' else ''}_s{args.seed}"
     )
     print(f"training {config.strategy} {'with' if config.tail else 'without'} tail, obs={config.obs}, "
           f"{config.total_timesteps} steps, seed {config.seed} -> {out}", flush=True)
