@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -111,3 +112,13 @@ def test_warm_start_clones_the_pd(tail):
             errors.append(np.abs(mean - pd_action(pd, cfg.vehicle, x)).max())
     assert np.median(errors) < 0.05, np.median(errors)
     env.close()
+
+
+def test_eval_selection_scores_deterministic_validation_episodes(tmp_path):
+    """``--select eval``: the kept parameters are scored by deterministic episodes from fixed starts."""
+    cfg = TrainConfig(strategy="vanilla", timesteps=4096, select="eval", eval_episodes=4, eval_every=2048, **SMALL)
+    result = train(cfg, tmp_path / "run", progress=False)
+    desc = json.loads((tmp_path / "run" / "policy.json").read_text())
+    assert desc["training"]["selection"].startswith("deterministic mean return over 4")
+    assert math.isfinite(desc["training"]["best_eval_mean_return"]) and result.best_mean_return == \
+        desc["training"]["best_eval_mean_return"]

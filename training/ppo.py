@@ -13,8 +13,10 @@
 * **Curriculum** (Table 6.4): p_max 0, 1, 1.5, 2, 2.5, 3 for 5e7, 1.25e7, 1.25e7,
   1.25e7, 1e7, 1e7 steps, scaled by ``budget``. At each stage boundary (at a rollout's
   end) the envs switch to the next p_max and are reset, the policy is loaded with the
-  finished stage's best parameters, and the 20-episode window and the best return are
-  cleared (returns of different stages are not comparable).
+  finished stage's best parameters, its exploration noise is set back to ``log_std_init``
+  (``stage_reset_std``: hovering at p_max 0 shrinks the std to 0.02, too little to learn
+  the tilting of a horizontal start later), and the 20-episode window and the best return
+  are cleared (returns of different stages are not comparable).
 * **Checkpoints**: ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every``
   steps; ``resume`` continues one to the configured total (the curriculum stage follows
   from the step count; the best-return record restarts).
@@ -111,6 +113,10 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_range: float = 0.2
     ent_coef: float = 0.0
+    stage_reset_std: bool = True  # curriculum: each stage starts with log_std_init again (CurriculumCallback)
+    select: str = "return20"  # "eval": best deterministic return on validation starts (BestModelCallback)
+    eval_episodes: int = 50
+    eval_every: int = 250_000
     target_kl: float | None = None  # SB3: stop an update's epochs once the approximate KL exceeds 1.5x this
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
@@ -129,7 +135,7 @@ class TrainConfig:
             raise ValueError(f"budget must be a positive fraction, got {self.budget!r}")
         if self.timesteps is not None and (not isinstance(self.timesteps, int) or self.timesteps < 1):
             raise ValueError(f"timesteps must be a positive integer, got {self.timesteps!r}")
-        for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every"):
+        for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "checkpoint_every", "eval_episodes", "eval_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -141,6 +147,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if self.select not in ("return20", "eval"):
+            raise ValueError(f"select must be 'return20' or 'eval', got {self.select!r}")
         if self.init not in ("none", "pd"):
             raise ValueError(f"init must be 'none' or 'pd', got {self.init!r}")
         if not isinstance(self.warm_start_samples, int) or self.warm_start_samples < 1:
@@ -223,8 +231,27 @@ class ProgressCallback(BaseCallback):
             self._bar.close()
 
 
+def evaluate_deterministic(policy: Any, env: BirotorVecEnv, seed: int) -> float:
+    """Mean (unscaled) return of one deterministic episode per world of ``env`` from seeded starts."""
+    env.seed(seed)
+    obs = env.reset()
+    total = np.zeros(env.num_envs)
+    alive = np.ones(env.num_envs, dtype=bool)
+    while alive.any():
+        actions, _ = policy.predict(obs, deterministic=True)
+        obs, _rewards, dones, infos = env.step(actions)
+        for i in np.flatnonzero(dones & alive):
+            total[i] = infos[int(i)]["episode"]["r"]
+            alive[i] = False
+    return float(total.mean())
+
+
 class BestModelCallback(BaseCallback):
-    """Keep (and export) the parameters with the best mean return of the last 20 episodes (5.2.2)."""
+    """Keep (and export) the best parameters: by default those with the best mean return of the
+    last 20 training episodes (5.2.2); with ``select="eval"`` those with the best mean return of
+    deterministic episodes from ``eval_episodes`` fixed starts of the same distribution, every
+    ``eval_every`` steps (stable-baselines3's EvalCallback convention). The thesis's window is
+    cheap but noisy: 20 episodes from random starts whose returns differ by thousands."""
 
     def __init__(self, out_dir: Path, config: TrainConfig, window: int = BEST_WINDOW) -> None:
         super().__init__()
@@ -235,21 +262,39 @@ class BestModelCallback(BaseCallback):
         self.best_state: dict[str, Any] | None = None
         self.best_timesteps = 0
         self.stage = 0
+        self.eval_env: BirotorVecEnv | None = None
+        self._last_eval = -math.inf
+        if config.select == "eval":
+            self.eval_env = make_vec_env(replace(config, n_envs=config.eval_episodes))
 
     def restart(self, stage: int) -> None:
         self.best_return = -math.inf
         self.stage = stage
+        self._last_eval = -math.inf
         if self.model.ep_info_buffer is not None:
             self.model.ep_info_buffer.clear()
+        if self.eval_env is not None:
+            self.eval_env.set_p_max(self.config.schedule[stage][0])
 
     def _on_step(self) -> bool:
         return True
 
-    def _on_rollout_end(self) -> None:
+    def _score(self) -> float | None:
+        if self.eval_env is not None:
+            if self.num_timesteps - self._last_eval < self.config.eval_every:
+                return None
+            self._last_eval = self.num_timesteps
+            # Validation starts: their own seed, never the Case 2 starts (birotor.cases).
+            return evaluate_deterministic(self.model.policy, self.eval_env, self.config.seed + 100_003)
         buf = self.model.ep_info_buffer
         if buf is None or len(buf) < self.window:
+            return None
+        return float(np.mean([e["r"] for e in list(buf)[-self.window :]]))
+
+    def _on_rollout_end(self) -> None:
+        mean = self._score()
+        if mean is None:
             return
-        mean = float(np.mean([e["r"] for e in list(buf)[-self.window :]]))
         if mean > self.best_return:
             self.best_return = mean
             self.best_timesteps = self.num_timesteps
@@ -266,7 +311,11 @@ class BestModelCallback(BaseCallback):
             "seed": self.config.seed,
             "command": self.config.command,
             "selected_at_timesteps": self.best_timesteps,
-            "best_mean_return_last_20_episodes": self.best_return,
+            "selection": ("deterministic mean return over "
+                          f"{self.config.eval_episodes} validation starts" if self.config.select == "eval"
+                          else "mean return of the last 20 training episodes (thesis 5.2.2)"),
+            "best_mean_return_last_20_episodes" if self.config.select != "eval" else "best_eval_mean_return":
+                self.best_return,
             "curriculum_stage": self.stage if self.config.strategy == "curriculum" else None,
             "versions": {"torch": torch.__version__, "stable_baselines3": _sb3_version()},
         }
@@ -278,12 +327,14 @@ class BestModelCallback(BaseCallback):
 class CurriculumCallback(BaseCallback):
     """Advance the env's p_max through the (scaled) Table 6.4 stages; start each from the last stage's best."""
 
-    def __init__(self, schedule: list[tuple[float, int]], best: BestModelCallback) -> None:
+    def __init__(self, schedule: list[tuple[float, int]], best: BestModelCallback,
+                 stage_log_std: float | None = None) -> None:
         super().__init__()
         self.schedule = schedule
         self.bounds = np.cumsum([n for _, n in schedule])
         self.best = best
         self.stage = 0
+        self.stage_log_std = stage_log_std
 
     def stage_at(self, timesteps: int) -> int:
         return int(min(np.searchsorted(self.bounds, timesteps, side="right"), len(self.schedule) - 1))
@@ -303,6 +354,12 @@ class CurriculumCallback(BaseCallback):
             return
         if self.best.best_state is not None:
             self.model.policy.load_state_dict(self.best.best_state)
+        if self.stage_log_std is not None:
+            # Fresh exploration for the new stage. Stage 0 (p_max 0: hovering at the goal) drives
+            # the Gaussian's std from 0.61 to 0.02 (ent_coef 0), and from there PPO never learned
+            # the tilting a horizontal start needs: every later stage left the box from (2, 0).
+            with torch.no_grad():
+                self.model.policy.log_std.fill_(self.stage_log_std)
         self.stage = stage
         p_max = self.schedule[stage][0]
         env = self.training_env
@@ -399,7 +456,8 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         )
     )
     if config.strategy == "curriculum":
-        callbacks.insert(0, CurriculumCallback(config.schedule, best))
+        callbacks.insert(0, CurriculumCallback(config.schedule, best,
+                                               config.log_std_init if config.stage_reset_std else None))
     if remaining > 0:
         model.learn(
             total_timesteps=remaining,
