@@ -122,3 +122,25 @@ def test_eval_selection_scores_deterministic_validation_episodes(tmp_path):
     assert desc["training"]["selection"].startswith("deterministic mean return over 4")
     assert math.isfinite(desc["training"]["best_eval_mean_return"]) and result.best_mean_return == \
         desc["training"]["best_eval_mean_return"]
+
+
+def test_each_curriculum_stage_starts_with_fresh_exploration():
+    """At a stage boundary the best parameters come back and the std is log_std_init again."""
+    from types import SimpleNamespace
+
+    from training.ppo import CurriculumCallback, make_model, make_vec_env
+
+    config = TrainConfig(strategy="curriculum", timesteps=4096, **SMALL)
+    env = make_vec_env(config)
+    model = make_model(config, env, None)
+    with torch.no_grad():
+        model.policy.log_std.fill_(-4.0)  # what 5e6 steps of hovering do to it
+    best = SimpleNamespace(best_state=None, restart=lambda stage: None)
+    cb = CurriculumCallback(config.schedule, best, stage_log_std=config.log_std_init)
+    cb.init_callback(model)
+    model.num_timesteps = config.schedule[0][1] + 1  # past stage 0
+    cb.on_step()  # the callback reads the step count here
+    cb.on_rollout_end()
+    assert cb.stage == 1
+    assert torch.allclose(model.policy.log_std, torch.full_like(model.policy.log_std, config.log_std_init))
+    assert env.distribution.px_high == config.schedule[1][0]
