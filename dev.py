@@ -81,6 +81,7 @@ def main() -> int:
         return rc
     if what == "test":
         rc = run([str(PY), "-m", "ruff", "check", "."])
+        rc = rc or run([str(PY), "-m", "mypy"])  # the files and settings of [tool.mypy] in pyproject.toml
         return rc or run([str(PY), "-m", "pytest", "-q", *extra])
     sys.exit(f"usage: python3 dev.py demo|test [pytest args]; got {what!r}")
 

@@ -128,6 +128,8 @@ class ControllerChoice:
             return PDController(vehicle, PDGains.default(self.tail))
         from controller_nodes.policy import load_policy_controller
 
+        if self.policy_path is None:
+            raise ValueError(f"{self.label}: a policy controller needs a policy file")
         return load_policy_controller(self.policy_path, vehicle, config)
 
 
@@ -155,8 +157,8 @@ def find_policies(policy_dir: Path) -> list[PolicyFile]:
             continue
         if not isinstance(desc, dict) or not isinstance(desc.get("vehicle"), dict):
             continue
-        training = desc.get("training") if isinstance(desc.get("training"), dict) else {}
-        config = training.get("config") if isinstance(training.get("config"), dict) else {}
+        training: dict = desc["training"] if isinstance(desc.get("training"), dict) else {}
+        config: dict = training["config"] if isinstance(training.get("config"), dict) else {}
         strategy = config.get("strategy")
         npz = json_path.with_suffix(".npz")
         found.append(PolicyFile(npz, bool(desc["vehicle"].get("tail", False)), strategy if strategy else None))
@@ -392,7 +394,7 @@ def plan_case(options: CaseOptions, runs_dir: Path) -> Plan:
     policies = find_policies(options.policies_dir) if "policy" in options.controllers else []
     duration = options.run_duration
     if options.case == 3:
-        chosen = {}
+        chosen: dict[str, PolicyFile] = {}
         for strategy in ("vanilla", "curriculum"):
             match = [p for p in policies if not p.tail and p.strategy == strategy]
             if not match:
@@ -411,21 +413,21 @@ def plan_case(options: CaseOptions, runs_dir: Path) -> Plan:
         return plan
 
     starts = case2_starts(options.episodes, options.seed) if options.case == 2 else np.array([CASE1_START])
-    missing = []
+    missing: list[str] = []
     for tail in (vk == "tail" for vk in options.vehicles):
         for kind in options.controllers:
             if kind == "pd":
                 choice = ControllerChoice("pd", tail)
             else:
-                pf = pick_policy(policies, tail, POLICY_PREFERENCE[options.case])
-                if pf is None:
+                picked = pick_policy(policies, tail, POLICY_PREFERENCE[options.case])
+                if picked is None:
                     missing.append(vehicle_key(tail))
                     plan.notes.append(
                         f"no policy for the vehicle {'with' if tail else 'without'} tail in {options.policies_dir}: "
                         "its policy runs are left out"
                     )
                     continue
-                choice = ControllerChoice("policy", tail, pf.path, pf.strategy)
+                choice = ControllerChoice("policy", tail, picked.path, picked.strategy)
                 preferred = POLICY_PREFERENCE[options.case][0]
                 if pf.strategy != preferred:
                     plan.notes.append(
@@ -1029,7 +1031,7 @@ def _report(options: CaseOptions, plan: Plan, ev: Evaluated, produced: dict[str,
         f"- {sum(len(v) for v in ev.results.values())} run file(s) in `{_rel(out / 'runs', out)}/`; every number "
         "below was computed from the run files alone (runlog.reader.read_run + runlog.metrics.evaluate)",
         "- controllers: " + "; ".join(
-            f"{c.title} = " + ("shipped PD gains" if c.kind == "pd" else f"`{c.policy_path.name}`")
+            f"{c.title} = " + ("shipped PD gains" if c.policy_path is None else f"`{c.policy_path.name}`")
             for c in plan.choices.values()),
         f"- timing: flying + writing {produced['seconds']:.1f} s wall"
         + (f" ({produced['cpu_seconds']:.1f} CPU-s in the flying processes)" if options.via == "rollout" else

@@ -151,7 +151,7 @@ class ControllerNode(Node):
             return
         if self._sim_clock is not None:
             self._sim_clock.set_ros_time_override(Time(nanoseconds=t, clock_type=ClockType.ROS_TIME))
-        if tail is not None:
+        if tail is not None and self.pub_tail is not None:
             self.pub_tail.publish(tail)  # before the thrust: the lockstep protocol
         self.pub_thrust.publish(thrust)
         self.answers += 1

@@ -135,7 +135,7 @@ class PDGains:
     @classmethod
     def from_vector(cls, vector: np.ndarray, tail: bool, base: PDGains | None = None) -> PDGains:
         values = {n: float(v) for n, v in zip(tunable_names(tail), vector, strict=True)}
-        return replace(base or cls(), **values)
+        return replace(base or cls(), **values)  # type: ignore[arg-type]  # float fields by name
 
 
 def tunable_names(tail: bool) -> tuple[str, ...]:

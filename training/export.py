@@ -65,7 +65,7 @@ def export_policy(
     npz_path = Path(npz_path)
     npz_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = npz_path.with_name(npz_path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
+    np.savez(tmp, **arrays)  # type: ignore[arg-type]  # names of float arrays
     tmp.replace(npz_path)  # atomic: a reader never sees a half-written file
     description = {
         "format": FORMAT,
@@ -103,6 +103,7 @@ def export_checkpoint(zip_path: Path, npz_path: Path, training: dict[str, Any] |
 
     training = dict(training or {})
     model = PPO.load(zip_path, device="cpu")
+    assert model.action_space.shape is not None and model.observation_space.shape is not None
     tail = model.action_space.shape[0] == 3
     vehicle = VehicleParams.for_tail(tail)
     width = model.observation_space.shape[0]

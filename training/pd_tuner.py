@@ -176,7 +176,7 @@ class Evaluation:
 class Objective:
     """The tuning objective over a fixed, seeded set of starts; evaluates batches of candidates."""
 
-    def __init__(self, config: TunerConfig, base: PDGains, pool_map: Callable[..., list[float]] = map) -> None:
+    def __init__(self, config: TunerConfig, base: PDGains, pool_map: Callable[..., Any] = map) -> None:
         self.config = config
         self.base = base
         self.vehicle = VehicleParams.for_tail(config.tail)
@@ -195,7 +195,8 @@ class Objective:
 
     def to_gains(self, unit: np.ndarray) -> PDGains:
         x = self.lower + np.clip(unit, 0.0, 1.0) * (self.upper - self.lower)
-        return replace(self.base, **{n: float(v) for n, v in zip(self.config.names, x, strict=True)})
+        values = {n: float(v) for n, v in zip(self.config.names, x, strict=True)}
+        return replace(self.base, **values)  # type: ignore[arg-type]  # float fields by name
 
     @property
     def corners(self) -> list[np.ndarray]:

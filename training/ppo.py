@@ -239,7 +239,7 @@ def evaluate_deterministic(policy: Any, env: BirotorVecEnv, seed: int) -> float:
     alive = np.ones(env.num_envs, dtype=bool)
     while alive.any():
         actions, _ = policy.predict(obs, deterministic=True)
-        obs, _rewards, dones, infos = env.step(actions)
+        obs, _rewards, dones, infos = env.step(actions)  # type: ignore[assignment]  # a Box env
         for i in np.flatnonzero(dones & alive):
             total[i] = infos[int(i)]["episode"]["r"]
             alive[i] = False
@@ -337,7 +337,7 @@ class CurriculumCallback(BaseCallback):
         self.stage_log_std = stage_log_std
 
     def stage_at(self, timesteps: int) -> int:
-        return int(min(np.searchsorted(self.bounds, timesteps, side="right"), len(self.schedule) - 1))
+        return min(int(np.searchsorted(self.bounds, timesteps, side="right")), len(self.schedule) - 1)
 
     def _on_training_start(self) -> None:
         self.stage = self.stage_at(self.num_timesteps)
@@ -359,12 +359,12 @@ class CurriculumCallback(BaseCallback):
             # the Gaussian's std from 0.61 to 0.02 (ent_coef 0), and from there PPO never learned
             # the tilting a horizontal start needs: every later stage left the box from (2, 0).
             with torch.no_grad():
-                self.model.policy.log_std.fill_(self.stage_log_std)
+                self.model.policy.log_std.fill_(self.stage_log_std)  # type: ignore[operator]
         self.stage = stage
         p_max = self.schedule[stage][0]
         env = self.training_env
         env.env_method("set_p_max", p_max)
-        self.model._last_obs = env.reset()  # new episodes from the new stage's distribution
+        self.model._last_obs = env.reset()  # type: ignore[assignment]  # new episodes from the new stage's distribution
         self.model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
         self.best.restart(stage)
         print(f"[curriculum] steps={self.num_timesteps}: stage {stage}, p_max={p_max}", flush=True)
