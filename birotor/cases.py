@@ -429,10 +429,10 @@ def plan_case(options: CaseOptions, runs_dir: Path) -> Plan:
                     continue
                 choice = ControllerChoice("policy", tail, picked.path, picked.strategy)
                 preferred = POLICY_PREFERENCE[options.case][0]
-                if pf.strategy != preferred:
+                if picked.strategy != preferred:
                     plan.notes.append(
                         f"{choice.title}: the thesis uses a {preferred}-trained policy here; none is shipped "
-                        f"for this vehicle, so {pf.path.name} ({pf.strategy}) flies instead"
+                        f"for this vehicle, so {picked.path.name} ({picked.strategy}) flies instead"
                     )
             if options.case == 1:
                 eps = [Episode(1, 0, choice, _start_state(tail, starts[0]), duration,

@@ -197,3 +197,17 @@ def test_out_that_is_a_file_is_refused_and_kept(tmp_path, capsys):
     assert main(["cases", "1", "--out", str(target), "--policy-dir", str(tmp_path)]) == 1
     assert "is not a directory" in capsys.readouterr().err
     assert target.read_text() == "keep me"
+
+
+def test_the_shipped_policies_cover_every_case():
+    """Case 1 wants p2p policies, Case 2 vanilla ones (both vehicles), Case 3 vanilla and curriculum without tail."""
+    from controller_nodes.policy import POLICY_DIR, load_policy_controller
+    from sim_node.params import VehicleParams
+
+    shipped = cases.find_policies(POLICY_DIR)
+    have = {(p.tail, p.strategy) for p in shipped}
+    for tail in (False, True):
+        assert (tail, "p2p") in have and (tail, "vanilla") in have, have
+    assert (False, "curriculum") in have, have
+    for p in shipped:  # and each one loads (sha256, shapes, description)
+        load_policy_controller(p.path, VehicleParams.for_tail(p.tail))
