@@ -24,6 +24,7 @@
     exit_when_done: false      # exit after duration (the launch files end the launch with it)
     stop_on_exit: true         # end the run when the vehicle leaves the 10 m box (Eq. 4.20)
     diagnostics_period: 0.1    # sim seconds between /diagnostics reports
+    recorder_max_lag: 2.0      # lockstep: sim seconds the sim may run ahead of recorder/progress (0 = never wait)
 
 # One controller node per mux source, named after its controller (pd, policy).
 /**/pd:
