@@ -162,8 +162,10 @@ class SimNodeConfig:
             if not math.isfinite(v) or v < 0 or (v == 0 and name != "duration"):
                 raise ValueError(f"{name} must be a {'non-negative' if name == 'duration' else 'positive'} "
                                  f"finite number of seconds, got {v!r}")
-        if not (math.isfinite(self.settle_time) and self.settle_time >= 0):
-            raise ValueError(f"settle_time must be >= 0 s, got {self.settle_time!r}")
+        for name in ("settle_time", "recorder_max_lag"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be >= 0 s, got {v!r}")
         if not 0 <= self.realtime_priority <= 99:
             raise ValueError(f"realtime_priority must be in 0..99, got {self.realtime_priority}")
         if self.wait_for_subscribers < 0:

@@ -244,3 +244,12 @@ def test_stamp_of_a_clock_message_and_a_short_one() -> None:
     assert cdr.stamp_ns(cdr.clock(12_345_678_901)) == 12_345_678_901
     with pytest.raises(ValueError, match="too short"):
         cdr.stamp_ns(b"\x00\x01\x00\x00\x01")
+
+
+@pytest.mark.parametrize("name", ["settle_time", "recorder_max_lag"])
+def test_negative_or_infinite_waits_are_refused(name: str) -> None:
+    from sim_node.lockstep import SimNodeConfig
+
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match=f"{name} must be >= 0 s"):
+            SimNodeConfig(**{name: bad})
