@@ -32,7 +32,6 @@ import struct
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -90,6 +89,41 @@ def tag_from_label(label: str | None) -> int | None:
         return int(label[len(ANSWER_KEY):])
     except ValueError:
         return None
+
+
+class SampleRing:
+    """The last ``capacity`` float samples in one preallocated float64 array (8 B a sample, all
+    of it written once at construction, so resident: the memory the sim's statistics take is flat
+    from the first step, where a ``deque`` of Python floats grew by ~32 B a sample for the first
+    17 minutes at 100 Hz)."""
+
+    def __init__(self, capacity: int) -> None:
+        self._buf = np.full(capacity, np.nan)  # full, not empty: touch every page now
+        self._n = 0  # samples ever appended
+
+    def append(self, value: float) -> None:
+        self._buf[self._n % len(self._buf)] = value
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, len(self._buf))
+
+    def __getitem__(self, i: int) -> float:
+        """The i-th oldest sample still held."""
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        start = self._n - len(self)
+        return float(self._buf[(start + i) % len(self._buf)])
+
+    def last(self, n: int) -> np.ndarray:
+        """The newest ``n`` samples (fewer if fewer were appended), in any order."""
+        k = min(n, len(self))
+        idx = (self._n - 1 - np.arange(k)) % len(self._buf)
+        return self._buf[idx]
+
+    def values(self) -> np.ndarray:
+        """Every sample held, in any order."""
+        return self._buf[: len(self)]
 
 
 def percentile_ms(samples: Any, q: float) -> float:
@@ -302,8 +336,8 @@ class SimCore:
         self.problem_this_step = False
         self._next_diag_ns = 0
         self._pub_wall: dict[int, float] = {}
-        self.latency: deque[float] = deque(maxlen=100_000)  # the last ~17 min at 100 Hz
-        self.jitter: deque[float] = deque(maxlen=100_000)
+        self.latency = SampleRing(100_000)  # the last ~17 min at 100 Hz
+        self.jitter = SampleRing(100_000)
         self.wall_start: float | None = None
         self.wall_end: float | None = None
         self._last_tick: float | None = None
@@ -456,10 +490,10 @@ class SimCore:
         """The diagnostics values; the percentiles are over the whole run when ``final``, else over
         the last 1000 samples (cheap enough for every periodic report)."""
         c = self.count
-        lat: Any = self.latency
-        jit: Any = self.jitter
-        if not final:
-            lat, jit = list(islice(reversed(lat), 1000)), list(islice(reversed(jit), 1000))
+        if final:
+            lat, jit = self.latency.values(), self.jitter.values()
+        else:
+            lat, jit = self.latency.last(1000), self.jitter.last(1000)
         wall = (self.wall_end or time.perf_counter()) - self.wall_start if self.wall_start is not None else 0.0
         return {
             "mode": self.cfg.mode,

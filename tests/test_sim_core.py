@@ -253,3 +253,17 @@ def test_negative_or_infinite_waits_are_refused(name: str) -> None:
     for bad in (-1.0, math.inf, math.nan):
         with pytest.raises(ValueError, match=f"{name} must be >= 0 s"):
             SimNodeConfig(**{name: bad})
+
+
+def test_sample_ring_keeps_the_newest_samples_in_fixed_memory() -> None:
+    from sim_node.lockstep import SampleRing, percentile_ms
+
+    ring = SampleRing(4)
+    assert len(ring) == 0 and math.isnan(percentile_ms(ring.values(), 50))
+    for v in range(1, 7):  # 1..6: 1 and 2 fall out
+        ring.append(float(v))
+    assert len(ring) == 4 and [ring[i] for i in range(4)] == [3.0, 4.0, 5.0, 6.0]
+    assert sorted(ring.values().tolist()) == [3.0, 4.0, 5.0, 6.0]
+    assert sorted(ring.last(2).tolist()) == [5.0, 6.0] and len(ring.last(10)) == 4
+    with pytest.raises(IndexError):
+        ring[4]
