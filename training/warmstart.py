@@ -42,6 +42,7 @@ from torch import nn
 
 from controller_nodes.pd import PDController, PDGains
 from sim_node.params import VehicleParams
+from sim_node.task import normalized_action
 
 
 @dataclass(frozen=True)
@@ -56,19 +57,14 @@ class WarmStartConfig:
 
 def pd_action(pd: PDController, vehicle: VehicleParams, error: np.ndarray) -> np.ndarray:
     """The PD's command for one error state as a normalized action (inverse of ``action_to_command``)."""
-    cmd = np.asarray(pd.compute(error), dtype=float)
-    a = np.empty(vehicle.command_dim)
-    a[:2] = 2.0 * cmd[:2] / vehicle.f_max - 1.0  # f = f_max (a + 1) / 2
-    if vehicle.tail:
-        a[2] = cmd[2] / vehicle.tail_torque_max
-    return np.clip(a, -1.0, 1.0)
+    return np.clip(normalized_action(pd.compute(error), vehicle), -1.0, 1.0)
 
 
 def collect(env: Any, vehicle: VehicleParams, gains: PDGains, cfg: WarmStartConfig,
             gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(observations, PD actions, discounted returns) of PD rollouts with noisy applied actions."""
     rng = np.random.default_rng(cfg.seed)
-    pds = [PDController(vehicle, gains) for _ in range(env.num_envs)]
+    pd = PDController(vehicle, gains)  # memoryless: one serves every world
     n_state = vehicle.state_dim
     steps = max(1, cfg.samples // env.num_envs)
     obs = env.reset()
@@ -77,7 +73,7 @@ def collect(env: Any, vehicle: VehicleParams, gains: PDGains, cfg: WarmStartConf
     R = np.empty((steps, env.num_envs))
     D = np.empty((steps, env.num_envs), dtype=bool)
     for k in range(steps):
-        labels = np.stack([pd_action(pd, vehicle, o[:n_state]) for pd, o in zip(pds, obs, strict=True)])
+        labels = np.stack([pd_action(pd, vehicle, o[:n_state]) for o in obs])
         applied = np.clip(labels + rng.normal(0.0, cfg.noise, labels.shape), -1.0, 1.0)
         O[k], A[k] = obs, labels
         obs, rewards, dones, _infos = env.step(applied)
