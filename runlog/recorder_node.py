@@ -75,7 +75,6 @@ from sim_node.params import VehicleParams
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 JUMP_SLACK_NS = 500_000_000  # a /diagnostics stamp this far behind the latest step: sim time jumped back
 PROGRESS_EVERY = 10  # states written between two recorder/progress reports (the sim's RecorderPacer)
-cdr_stamp_ns = cdr.stamp_ns  # the leading builtin_interfaces/Time of a CDR message
 
 
 @dataclass(frozen=True)
@@ -173,12 +172,12 @@ class RecorderNode(Node):
         self.counts[topic] += 1
 
     def _stamped(self, topic: str, data: bytes) -> None:
-        t = cdr_stamp_ns(data)
+        t = cdr.stamp_ns(data)
         self._watch_time(topic, t)
         self._write(topic, data, t)
 
     def _on_clock(self, topic: str, data: bytes) -> None:
-        t = cdr_stamp_ns(data)
+        t = cdr.stamp_ns(data)
         self._watch_time(topic, t)
         self.last_step_ns = t
         self._write(topic, data, t)
@@ -187,7 +186,7 @@ class RecorderNode(Node):
         if data == self._last_state:  # state 0 re-published while the sim awaits its answer (sim_node.node)
             return
         self._last_state = bytes(data)
-        t = cdr_stamp_ns(data)
+        t = cdr.stamp_ns(data)
         self._watch_time(topic, t)
         self.last_state_ns = self.last_step_ns = t
         self._write(topic, data, t)
