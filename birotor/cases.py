@@ -830,12 +830,21 @@ def _rel(path: Path, base: Path) -> str:
         return str(path)
 
 
-def _case1(plan: Plan, ev: Evaluated, titles: dict[str, str], plots_dir: Path, options: CaseOptions):
+def _plot_single_runs(ev: Evaluated, plots_dir: Path) -> tuple[dict[str, Any], list]:
+    """Cases 1 and 3 (one run per controller): each run read back and plotted (runlog.plots.plot_run)."""
     from runlog.plots import plot_run
     from runlog.reader import read_run
 
-    rows, sse_rows, plots, data = [], [], [], {}
-    runs = {}
+    runs, plots = {}, []
+    for label, [res] in ev.results.items():
+        runs[label] = read_run(res.path)
+        plots += plot_run(runs[label], plots_dir)
+    return runs, plots
+
+
+def _case1(plan: Plan, ev: Evaluated, titles: dict[str, str], plots_dir: Path, options: CaseOptions):
+    rows, sse_rows, data = [], [], {}
+    runs, plots = _plot_single_runs(ev, plots_dir) if options.plots else ({}, [])
     for label, [res] in ev.results.items():
         choice = plan.choices[label]
         m = res.metrics
@@ -854,10 +863,6 @@ def _case1(plan: Plan, ev: Evaluated, titles: dict[str, str], plots_dir: Path, o
         data[label] = {"settling_time_x": ours, "thesis_settling_time_x": thesis, "settling_time": m["settling_time"],
                        "steady_state_error": sse, "thesis_steady_state_error": ref or None,
                        "total_reward": m["total_reward"], "terminated": m["terminated"]}
-        if options.plots:
-            run = read_run(res.path)
-            runs[label] = run
-            plots += plot_run(run, plots_dir)
     if options.plots and runs:
         plots.append(plot_case1_overlay(runs, titles, plots_dir / "case1_positions.png", CASE1_START[0]))
     sections = [
@@ -965,10 +970,8 @@ def _answer(plan: Plan, data: dict[str, dict[str, Any]], key: str, what: str, th
 
 
 def _case3(plan: Plan, ev: Evaluated, titles: dict[str, str], plots_dir: Path, options: CaseOptions):
-    from runlog.plots import plot_run
-    from runlog.reader import read_run
-
-    rows, data, plots, runs = [], {}, [], {}
+    rows, data = [], {}
+    runs, plots = _plot_single_runs(ev, plots_dir) if options.plots else ({}, [])
     for label, [res] in ev.results.items():
         choice = plan.choices[label]
         m = res.metrics
@@ -979,10 +982,6 @@ def _case3(plan: Plan, ev: Evaluated, titles: dict[str, str], plots_dir: Path, o
         data[label] = {"strategy": choice.strategy, "settling_time_x": m["settling_time_x"],
                        "settling_time": m["settling_time"], "steady_state_error": sse,
                        "total_reward": m["total_reward"], "terminated": m["terminated"]}
-        if options.plots:
-            run = read_run(res.path)
-            runs[label] = run
-            plots += plot_run(run, plots_dir)
     if options.plots and runs:
         plots.append(plot_case3(runs, titles, plots_dir / "case3_vanilla_vs_curriculum.png"))
     sections = ["### Vanilla vs curriculum (no tail) from (2, 0), thesis 6.4\n\n" + md_table(
