@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -144,3 +145,55 @@ def test_each_curriculum_stage_starts_with_fresh_exploration():
     assert cb.stage == 1
     assert torch.allclose(model.policy.log_std, torch.full_like(model.policy.log_std, config.log_std_init))
     assert env.distribution.px_high == config.schedule[1][0]
+
+
+def test_linear_lr_schedule_anneals_to_zero_and_survives_a_checkpoint(tmp_path):
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        TrainConfig(lr_schedule="cosine")
+    config = TrainConfig(strategy="vanilla", timesteps=1024, lr_schedule="linear", learning_rate=1e-3, **SMALL)
+    result = train(config, tmp_path / "a", progress=False)
+    optimizer_lr = result.model.policy.optimizer.param_groups[0]["lr"]
+    assert optimizer_lr == 0.0  # SB3 sets it before each update: the last one comes at progress 1
+    assert result.model.lr_schedule(1.0) == pytest.approx(1e-3) and result.model.lr_schedule(0.0) == 0.0
+    ckpt = sorted((tmp_path / "a" / "checkpoints").glob("*.zip"))[-1]
+    resumed = train(replace(config, timesteps=2048), tmp_path / "b", resume=ckpt, progress=False)  # pickled schedule
+    assert resumed.model.lr_schedule(0.5) == pytest.approx(5e-4)
+
+
+def test_validation_settling_times_match_the_case_2_evaluation():
+    """``--select settling`` scores what ``birotor cases 2`` measures: the 2 % settling time of
+    |p|/|p0| (runlog.metrics) of each deterministic episode, here for the PD on 6 vanilla starts."""
+    from controller_nodes.pd import PDController, PDGains
+    from controller_nodes.runner import run as run_loop
+    from runlog.metrics import settling_time
+    from training.ppo import deterministic_episodes, make_vec_env
+    from training.warmstart import pd_action
+
+    cfg = TrainConfig(strategy="vanilla", n_envs=6, batch_size=256)
+    pd = PDController(cfg.vehicle, PDGains.default(False))
+
+    class PDPolicy:  # the part of an SB3 policy deterministic_episodes calls
+        def predict(self, obs, deterministic=True):
+            return np.array([pd_action(pd, cfg.vehicle, o) for o in obs]), None
+
+    env = make_vec_env(cfg)
+    returns, settle = deterministic_episodes(PDPolicy(), env, seed=11)
+    env.seed(11)
+    first = env.reset()  # the same seeded starts again
+    assert np.isfinite(returns).all() and np.isfinite(settle).all()
+    for i, start in enumerate(first):
+        x0 = np.zeros(cfg.vehicle.state_dim)
+        x0[:2] = start[:2]
+        traj = run_loop(pd, x0, 4.0)
+        p = np.hypot(traj.errors[:, 0], traj.errors[:, 1])
+        assert settle[i] == pytest.approx(settling_time(traj.times, p / p[0], 0.02), abs=1e-9), i
+
+
+def test_settling_selection_keeps_the_fastest_settling_parameters(tmp_path):
+    cfg = TrainConfig(strategy="vanilla", timesteps=4096, select="settling", eval_episodes=4, eval_every=2048,
+                      **SMALL)
+    result = train(cfg, tmp_path / "run", progress=False)
+    desc = json.loads((tmp_path / "run" / "policy.json").read_text())
+    assert desc["training"]["selection"].startswith("minus the deterministic mean 2 % settling time")
+    score = desc["training"]["best_eval_minus_mean_settling_time_s"]
+    assert -8.0 <= score <= 0.0 and result.best_mean_return == score

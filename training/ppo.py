@@ -44,6 +44,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 from tqdm import tqdm
 
+from runlog.metrics import SETTLING_FRACTION
 from sim_node.params import VehicleParams
 from sim_node.task import hover_action
 from training.env import distribution_for
@@ -52,6 +53,17 @@ from training.observation import check_obs_mode
 from training.vec_env import BirotorVecEnv
 
 STRATEGIES = ("vanilla", "curriculum", "p2p")
+LR_SCHEDULES = ("constant", "linear")
+SELECTIONS = ("return20", "eval", "settling")
+SELECTION_TEXT = {
+    "return20": "mean return of the last 20 training episodes (thesis 5.2.2)",
+    "eval": "deterministic mean return over {n} validation starts",
+    "settling": "minus the deterministic mean 2 % settling time of |p|/|p0| over {n} validation starts "
+                "(never settled: 8 s; the return while the curriculum's p_max is 0)",
+}
+SELECTION_KEY = {"return20": "best_mean_return_last_20_episodes", "eval": "best_eval_mean_return",
+                 "settling": "best_eval_minus_mean_settling_time_s"}
+UNSETTLED_PENALTY_S = 8.0  # select="settling": an episode that never settles counts as twice its 4 s
 # Table 6.4: (p_max in m, steps)
 CURRICULUM_TABLE_6_4: tuple[tuple[float, int], ...] = (
     (0.0, 50_000_000),
@@ -109,6 +121,7 @@ class TrainConfig:
     batch_size: int = 2048
     n_epochs: int = 10
     learning_rate: float = 3e-4
+    lr_schedule: str = "constant"  # "linear": anneal to 0 over the run (CleanRL's PPO default, SB3 zoo's lin_)
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_range: float = 0.2
@@ -147,8 +160,10 @@ class TrainConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
-        if self.select not in ("return20", "eval"):
-            raise ValueError(f"select must be 'return20' or 'eval', got {self.select!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.select not in SELECTIONS:
+            raise ValueError(f"select must be one of {list(SELECTIONS)}, got {self.select!r}")
         if self.init not in ("none", "pd"):
             raise ValueError(f"init must be 'none' or 'pd', got {self.init!r}")
         if not isinstance(self.warm_start_samples, int) or self.warm_start_samples < 1:
@@ -233,17 +248,38 @@ class ProgressCallback(BaseCallback):
 
 def evaluate_deterministic(policy: Any, env: BirotorVecEnv, seed: int) -> float:
     """Mean (unscaled) return of one deterministic episode per world of ``env`` from seeded starts."""
+    return float(deterministic_episodes(policy, env, seed)[0].mean())
+
+
+def deterministic_episodes(policy: Any, env: BirotorVecEnv, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """One deterministic episode per world of ``env`` from seeded starts: the (unscaled) returns
+    and the 2 % settling times of ``|p(t)| / |p(0)|`` (SPEC section 5, Case 2; ``runlog.metrics``),
+    NaN where an episode never settles or leaves the box. The error position is the first two
+    entries of every observation layout (training.observation)."""
     env.seed(seed)
     obs = env.reset()
-    total = np.zeros(env.num_envs)
-    alive = np.ones(env.num_envs, dtype=bool)
+    dt = env.worlds[0].config.dt
+    n = env.num_envs
+    total = np.zeros(n)
+    settle = np.full(n, np.nan)
+    p0 = np.maximum(np.hypot(obs[:, 0], obs[:, 1]), 1e-9)
+    last_outside = np.zeros(n, dtype=int)  # index of the last sample outside the 2 % band (t = 0 is)
+    k = 0
+    alive = np.ones(n, dtype=bool)
     while alive.any():
         actions, _ = policy.predict(obs, deterministic=True)
         obs, _rewards, dones, infos = env.step(actions)  # type: ignore[assignment]  # a Box env
+        k += 1
+        now = np.array([infos[i]["terminal_observation"] if dones[i] else obs[i] for i in range(n)])
+        outside = np.hypot(now[:, 0], now[:, 1]) / p0 > SETTLING_FRACTION
+        last_outside[alive & outside] = k
         for i in np.flatnonzero(dones & alive):
             total[i] = infos[int(i)]["episode"]["r"]
             alive[i] = False
-    return float(total.mean())
+            truncated = bool(infos[int(i)].get("TimeLimit.truncated", False))
+            if truncated and last_outside[i] < k:
+                settle[i] = (last_outside[i] + 1) * dt  # runlog.metrics.settling_time: t[last + 1]
+    return total, settle
 
 
 class BestModelCallback(BaseCallback):
@@ -264,7 +300,7 @@ class BestModelCallback(BaseCallback):
         self.stage = 0
         self.eval_env: BirotorVecEnv | None = None
         self._last_eval = -math.inf
-        if config.select == "eval":
+        if config.select in ("eval", "settling"):
             self.eval_env = make_vec_env(replace(config, n_envs=config.eval_episodes))
 
     def restart(self, stage: int) -> None:
@@ -285,7 +321,12 @@ class BestModelCallback(BaseCallback):
                 return None
             self._last_eval = self.num_timesteps
             # Validation starts: their own seed, never the Case 2 starts (birotor.cases).
-            return evaluate_deterministic(self.model.policy, self.eval_env, self.config.seed + 100_003)
+            returns, settle = deterministic_episodes(self.model.policy, self.eval_env, self.config.seed + 100_003)
+            if self.config.select == "settling" and self.config.schedule[self.stage][0] > 0:
+                # Minus the mean settling time, an episode that never settles counting as
+                # UNSETTLED_PENALTY_S: Case 2's figure on validation starts.
+                return -float(np.mean(np.where(np.isnan(settle), UNSETTLED_PENALTY_S, settle)))
+            return float(returns.mean())
         buf = self.model.ep_info_buffer
         if buf is None or len(buf) < self.window:
             return None
@@ -311,11 +352,8 @@ class BestModelCallback(BaseCallback):
             "seed": self.config.seed,
             "command": self.config.command,
             "selected_at_timesteps": self.best_timesteps,
-            "selection": ("deterministic mean return over "
-                          f"{self.config.eval_episodes} validation starts" if self.config.select == "eval"
-                          else "mean return of the last 20 training episodes (thesis 5.2.2)"),
-            "best_mean_return_last_20_episodes" if self.config.select != "eval" else "best_eval_mean_return":
-                self.best_return,
+            "selection": SELECTION_TEXT[self.config.select].format(n=self.config.eval_episodes),
+            SELECTION_KEY[self.config.select]: self.best_return,
             "curriculum_stage": self.stage if self.config.strategy == "curriculum" else None,
             "versions": {"torch": torch.__version__, "stable_baselines3": _sb3_version()},
         }
@@ -384,11 +422,27 @@ def make_vec_env(config: TrainConfig) -> BirotorVecEnv:
     return env
 
 
+class LinearSchedule:
+    """SB3 schedule (progress_remaining 1 -> 0 over ``learn``): ``initial`` annealed linearly to 0.
+
+    A class, not a lambda: the saved model (checkpoints, ``--resume``) must pickle it."""
+
+    def __init__(self, initial: float) -> None:
+        self.initial = initial
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.initial * progress_remaining
+
+
+def learning_rate_schedule(config: TrainConfig) -> float | LinearSchedule:
+    return LinearSchedule(config.learning_rate) if config.lr_schedule == "linear" else config.learning_rate
+
+
 def make_model(config: TrainConfig, env: BirotorVecEnv, tensorboard_log: str | None) -> PPO:
     return PPO(
         TanhActorCriticPolicy,
         env,
-        learning_rate=config.learning_rate,
+        learning_rate=learning_rate_schedule(config),
         n_steps=config.n_steps,
         batch_size=config.batch_size,
         n_epochs=config.n_epochs,

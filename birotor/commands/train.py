@@ -56,9 +56,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-std-init", type=float, default=-0.5,
                         help="initial log std of the Gaussian policy, normalized units (default -0.5)")
     parser.add_argument("--learning-rate", type=float, default=3e-4, help="Adam step size (default 3e-4)")
-    parser.add_argument("--select", choices=["return20", "eval"], default="return20",
-                        help="best parameters by the last 20 training episodes' mean return (thesis 5.2.2, default) "
-                             "or by deterministic episodes from 50 fixed validation starts every 250k steps")
+    parser.add_argument("--lr-schedule", choices=["constant", "linear"], default="constant",
+                        help="linear: anneal the step size to 0 over the run (default constant)")
+    parser.add_argument("--select", choices=["return20", "eval", "settling"], default="return20",
+                        help="best parameters by the last 20 training episodes' mean return (thesis 5.2.2, default), "
+                             "or by deterministic episodes from 50 fixed validation starts every 250k steps: their "
+                             "mean return (eval) or mean 2 %% settling time of |p|/|p0| (settling, Case 2's figure)")
     parser.add_argument("--target-kl", type=float, default=None,
                         help="stop an update's epochs once the approximate KL exceeds 1.5x this (default: off)")
     parser.add_argument("--out", type=Path, default=None, help="output directory (default runs/train/<name>)")
@@ -81,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         init=args.init,
         log_std_init=args.log_std_init,
         learning_rate=args.learning_rate,
+        lr_schedule=args.lr_schedule,
         target_kl=args.target_kl,
         select=args.select,
         batch_size=min(2048, args.n_envs * 256),
