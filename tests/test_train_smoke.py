@@ -197,3 +197,17 @@ def test_settling_selection_keeps_the_fastest_settling_parameters(tmp_path):
     assert desc["training"]["selection"].startswith("minus the deterministic mean 2 % settling time")
     score = desc["training"]["best_eval_minus_mean_settling_time_s"]
     assert -8.0 <= score <= 0.0 and result.best_mean_return == score
+
+
+def test_the_curriculum_anneals_the_step_size_over_each_stage():
+    from training.ppo import StagedLinearSchedule, learning_rate_schedule
+
+    config = TrainConfig(strategy="curriculum", budget=0.1, lr_schedule="linear")
+    schedule = learning_rate_schedule(config)
+    assert isinstance(schedule, StagedLinearSchedule)
+    total = config.total_timesteps
+    at = {t: schedule(1.0 - t / total) for t in (0, 2_500_000, 5_000_000, 5_625_000, 9_750_000, total)}
+    assert at[0] == pytest.approx(3e-4) and at[2_500_000] == pytest.approx(1.5e-4)
+    assert at[5_000_000] == pytest.approx(3e-4)  # stage 1 starts afresh
+    assert at[5_625_000] == pytest.approx(1.5e-4) and at[9_750_000] == pytest.approx(3e-4) and at[total] == 0.0
+    assert learning_rate_schedule(replace(config, lr_schedule="constant")) == 3e-4

@@ -434,8 +434,31 @@ class LinearSchedule:
         return self.initial * progress_remaining
 
 
-def learning_rate_schedule(config: TrainConfig) -> float | LinearSchedule:
-    return LinearSchedule(config.learning_rate) if config.lr_schedule == "linear" else config.learning_rate
+class StagedLinearSchedule:
+    """The curriculum's linear schedule: ``initial`` annealed to 0 over each stage, as each stage is
+    a training run of its own from the previous stage's best parameters (thesis 6.3, Table 6.4).
+    ``bounds``: the cumulative step counts at the stages' ends; the last one is the run's total."""
+
+    def __init__(self, initial: float, bounds: list[int]) -> None:
+        self.initial = initial
+        self.bounds = [int(b) for b in bounds]
+
+    def __call__(self, progress_remaining: float) -> float:
+        t = round((1.0 - progress_remaining) * self.bounds[-1])
+        start = 0
+        for end in self.bounds:
+            if t < end:
+                return self.initial * (end - t) / (end - start)
+            start = end
+        return 0.0
+
+
+def learning_rate_schedule(config: TrainConfig) -> float | LinearSchedule | StagedLinearSchedule:
+    if config.lr_schedule != "linear":
+        return config.learning_rate
+    if config.strategy == "curriculum":
+        return StagedLinearSchedule(config.learning_rate, np.cumsum([n for _, n in config.schedule]).tolist())
+    return LinearSchedule(config.learning_rate)
 
 
 def make_model(config: TrainConfig, env: BirotorVecEnv, tensorboard_log: str | None) -> PPO:
