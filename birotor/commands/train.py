@@ -57,7 +57,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="initial log std of the Gaussian policy, normalized units (default -0.5)")
     parser.add_argument("--learning-rate", type=float, default=3e-4, help="Adam step size (default 3e-4)")
     parser.add_argument("--lr-schedule", choices=["constant", "linear"], default="constant",
-                        help="linear: anneal the step size to 0 over the run (the curriculum: over each stage); default constant")
+                        help="linear: anneal the step size to 0 over the run (the curriculum: over each stage); "
+                             "default constant")
     parser.add_argument("--select", choices=["return20", "eval", "settling"], default="return20",
                         help="best parameters by the last 20 training episodes' mean return (thesis 5.2.2, default), "
                              "or by deterministic episodes from 50 fixed validation starts every 250k steps: their "
