@@ -17,8 +17,8 @@ integer nanoseconds.
 
 Crash safety: the Python mcap writer keeps the open chunk in memory until it reaches its
 size (1 MiB by default: many seconds of a run). We close the current chunk and flush the file
-whenever ``flush_interval_ns`` of log time has passed since the chunk's first message, so a
-SIGKILL loses at most that much sim time (plus the message being written). The writer's
+before a message that would make the chunk span ``flush_interval_ns`` of log time or more, so
+a SIGKILL loses at most that much sim time (plus the message being written). The writer's
 memory stays flat: a chunk is at most one interval of messages; per closed chunk only its
 index entry (about 0.6 kB, i.e. ~2 MB per hour of sim time) is kept for the summary.
 """
@@ -145,7 +145,7 @@ class RunWriter:
         self._topic_info: dict[str, dict[str, Any]] = {}
         self._sequence: dict[int, int] = {}
         self._counts: dict[str, int] = {}
-        self._chunk_start_ns: int | None = None
+        self._chunk_span: tuple[int | None, int | None] = (None, None)  # log times in the open chunk
         self._first_ns: int | None = None
         self._last_ns: int | None = None
         self._closed = False
@@ -210,12 +210,17 @@ class RunWriter:
             raise ValueError(f"topic {topic!r} has no channel; add_channel() it first (known: {known})")
         log_time_ns = _time_ns(log_time_ns, "log_time_ns")
         publish_time_ns = log_time_ns if publish_time_ns is None else _time_ns(publish_time_ns, "publish_time_ns")
-        if self._chunk_start_ns is None:
-            self._chunk_start_ns = log_time_ns
-        elif log_time_ns - self._chunk_start_ns >= self.flush_interval_ns:
-            # Close the chunk holding the last interval before starting the next one.
+        lo, hi = self._chunk_span
+        if lo is None or hi is None:
+            self._chunk_span = (log_time_ns, log_time_ns)
+        elif max(hi, log_time_ns) - min(lo, log_time_ns) >= self.flush_interval_ns:
+            # Close the chunk holding the last interval before starting the next one. Its span, not
+            # its first message, decides: a late message stamped before the chunk's start (e.g. a
+            # /diagnostics report from before a restart of sim time) would otherwise stretch it.
             self._writer.flush()
-            self._chunk_start_ns = log_time_ns
+            self._chunk_span = (log_time_ns, log_time_ns)
+        else:
+            self._chunk_span = (min(lo, log_time_ns), max(hi, log_time_ns))
         self._writer.add_message(
             channel_id, log_time=log_time_ns, data=bytes(data), publish_time=publish_time_ns,
             sequence=self._sequence[channel_id],
@@ -230,7 +235,7 @@ class RunWriter:
         """Close the current chunk and flush the file (what is written survives a crash)."""
         self._check_open()
         self._writer.flush()
-        self._chunk_start_ns = None
+        self._chunk_span = (None, None)
 
     # --- closing --------------------------------------------------------------------------
     def rosbag2_metadata(self) -> dict[str, Any]:

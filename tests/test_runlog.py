@@ -373,3 +373,19 @@ def test_eval_json_is_valid(tmp_path):
     result = json.loads(out)
     for key in ("settling_time_x", "settling_time", "steady_state_error", "total_reward", "terminated", "duration"):
         assert key in result
+
+
+def test_a_late_message_stamped_before_the_chunk_does_not_stretch_it(tmp_path):
+    """The chunk closes by its span of log time: a message stamped 9.5 s after a jump back to 0
+    (a stale /diagnostics report, say) and the run's messages after it all stay in chunks < 1 s."""
+    path = tmp_path / "late.mcap"
+    with RunWriter(path, {"vehicle": NO_TAIL.to_dict()}) as w:
+        w.add_channel("/clock", rm.CLOCK_TYPE)
+        times = [k * 10_000_000 for k in range(50)] + [9_500_000_000] + [k * 10_000_000 for k in range(50, 250)]
+        for t in times:
+            w.write("/clock", serialize_message(rm.clock_msg(t)), t)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert all(c.message_end_time - c.message_start_time < 1_000_000_000 for c in chunks), \
+        [(c.message_start_time, c.message_end_time) for c in chunks]
+    assert len(chunks) >= 4  # 0-0.49 s, the late one alone, then 0.5-1.49 s and 1.5-2.49 s
