@@ -44,7 +44,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 from tqdm import tqdm
 
-from runlog.metrics import SETTLING_FRACTION
+from runlog.metrics import SETTLING_FRACTION, settling_time
 from sim_node.params import VehicleParams
 from sim_node.task import hover_action
 from training.env import distribution_for
@@ -59,7 +59,7 @@ SELECTION_TEXT = {
     "return20": "mean return of the last 20 training episodes (thesis 5.2.2)",
     "eval": "deterministic mean return over {n} validation starts",
     "settling": "minus the deterministic mean 2 % settling time of |p|/|p0| over {n} validation starts "
-                "(never settled: 8 s; the return while the curriculum's p_max is 0)",
+                "(never settled: {penalty:g} s; the return while the curriculum's p_max is 0)",
 }
 SELECTION_KEY = {"return20": "best_mean_return_last_20_episodes", "eval": "best_eval_mean_return",
                  "settling": "best_eval_minus_mean_settling_time_s"}
@@ -127,7 +127,7 @@ class TrainConfig:
     clip_range: float = 0.2
     ent_coef: float = 0.0
     stage_reset_std: bool = True  # curriculum: each stage starts with log_std_init again (CurriculumCallback)
-    select: str = "return20"  # "eval": best deterministic return on validation starts (BestModelCallback)
+    select: str = "return20"  # or "eval" / "settling": scored on validation starts (BestModelCallback)
     eval_episodes: int = 50
     eval_every: int = 250_000
     target_kl: float | None = None  # SB3: stop an update's epochs once the approximate KL exceeds 1.5x this
@@ -246,39 +246,34 @@ class ProgressCallback(BaseCallback):
             self._bar.close()
 
 
-def evaluate_deterministic(policy: Any, env: BirotorVecEnv, seed: int) -> float:
-    """Mean (unscaled) return of one deterministic episode per world of ``env`` from seeded starts."""
-    return float(deterministic_episodes(policy, env, seed)[0].mean())
-
-
 def deterministic_episodes(policy: Any, env: BirotorVecEnv, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """One deterministic episode per world of ``env`` from seeded starts: the (unscaled) returns
-    and the 2 % settling times of ``|p(t)| / |p(0)|`` (SPEC section 5, Case 2; ``runlog.metrics``),
-    NaN where an episode never settles or leaves the box. The error position is the first two
-    entries of every observation layout (training.observation)."""
+    and the 2 % settling times of ``|p(t)| / |p(0)|`` (SPEC section 5, Case 2), by
+    :func:`runlog.metrics.settling_time` as ``birotor cases`` computes them; NaN where an episode
+    never settles or leaves the box. The error position is the first two entries of every
+    observation layout (training.observation)."""
     env.seed(seed)
     obs = env.reset()
     dt = env.worlds[0].config.dt
     n = env.num_envs
     total = np.zeros(n)
     settle = np.full(n, np.nan)
-    p0 = np.maximum(np.hypot(obs[:, 0], obs[:, 1]), 1e-9)
-    last_outside = np.zeros(n, dtype=int)  # index of the last sample outside the 2 % band (t = 0 is)
-    k = 0
+    distance = [[float(np.hypot(o[0], o[1]))] for o in obs]  # |p(t)| of each episode from t = 0
     alive = np.ones(n, dtype=bool)
     while alive.any():
         actions, _ = policy.predict(obs, deterministic=True)
         obs, _rewards, dones, infos = env.step(actions)  # type: ignore[assignment]  # a Box env
-        k += 1
-        now = np.array([infos[i]["terminal_observation"] if dones[i] else obs[i] for i in range(n)])
-        outside = np.hypot(now[:, 0], now[:, 1]) / p0 > SETTLING_FRACTION
-        last_outside[alive & outside] = k
-        for i in np.flatnonzero(dones & alive):
-            total[i] = infos[int(i)]["episode"]["r"]
+        for i in np.flatnonzero(alive):
+            now = infos[i]["terminal_observation"] if dones[i] else obs[i]
+            distance[i].append(float(np.hypot(now[0], now[1])))
+            if not dones[i]:
+                continue
             alive[i] = False
-            truncated = bool(infos[int(i)].get("TimeLimit.truncated", False))
-            if truncated and last_outside[i] < k:
-                settle[i] = (last_outside[i] + 1) * dt  # runlog.metrics.settling_time: t[last + 1]
+            total[i] = infos[i]["episode"]["r"]
+            if infos[i].get("TimeLimit.truncated", False):  # one that left the box never settles
+                p = np.asarray(distance[i])
+                t = settling_time(np.arange(p.size) * dt, p / max(p[0], 1e-9), SETTLING_FRACTION)
+                settle[i] = np.nan if t is None else t
     return total, settle
 
 
@@ -286,8 +281,10 @@ class BestModelCallback(BaseCallback):
     """Keep (and export) the best parameters: by default those with the best mean return of the
     last 20 training episodes (5.2.2); with ``select="eval"`` those with the best mean return of
     deterministic episodes from ``eval_episodes`` fixed starts of the same distribution, every
-    ``eval_every`` steps (stable-baselines3's EvalCallback convention). The thesis's window is
-    cheap but noisy: 20 episodes from random starts whose returns differ by thousands."""
+    ``eval_every`` steps (stable-baselines3's EvalCallback convention), and with
+    ``select="settling"`` those with the shortest mean settling time of the same episodes
+    (:func:`deterministic_episodes`). The thesis's window is cheap but noisy: 20 episodes from
+    random starts whose returns differ by thousands."""
 
     def __init__(self, out_dir: Path, config: TrainConfig, window: int = BEST_WINDOW) -> None:
         super().__init__()
@@ -352,7 +349,8 @@ class BestModelCallback(BaseCallback):
             "seed": self.config.seed,
             "command": self.config.command,
             "selected_at_timesteps": self.best_timesteps,
-            "selection": SELECTION_TEXT[self.config.select].format(n=self.config.eval_episodes),
+            "selection": SELECTION_TEXT[self.config.select].format(n=self.config.eval_episodes,
+                                                                   penalty=UNSETTLED_PENALTY_S),
             SELECTION_KEY[self.config.select]: self.best_return,
             "curriculum_stage": self.stage if self.config.strategy == "curriculum" else None,
             "versions": {"torch": torch.__version__, "stable_baselines3": _sb3_version()},
