@@ -13,7 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from controller_nodes.base import Controller, error_state
+from controller_nodes.base import Controller
 from sim_node import cdr
 from sim_node import ros_messages as rm
 from sim_node.lockstep import ANSWER_KEY
@@ -46,9 +46,9 @@ class Answerer:
         self.goal = goal
         self._names = list(vehicle.coordinate_names)
         self._n = len(self._names)
-        self._q, self._v = ([0, 1, 2, 6], [3, 4, 5, 7]) if vehicle.tail else ([0, 1, 2], [3, 4, 5])
-        self._x = np.zeros(vehicle.state_dim)
+        self._dim = vehicle.command_dim
         self._last: bytes | None = None
+        self._decoder = cdr.JointStateDecoder()  # the sim's fixed layout, read without a full parse
 
     def repeat(self, data: bytes) -> bool:
         """True if ``data`` is the very state message answered last (the sim re-publishes an
@@ -60,31 +60,40 @@ class Answerer:
 
     def state(self, data: bytes) -> tuple[int, np.ndarray]:
         """The stamp (ns) and the SPEC state vector of a serialized JointState."""
+        t, x = self._values(data)
+        return t, np.array(x)
+
+    def _values(self, data: bytes) -> tuple[int, list[float]]:
+        """The stamp (ns) and the SPEC state as a list: the hot path builds no array until the
+        controller's input (one message a step on the lockstep loop's critical path)."""
         try:
-            t, names, position, velocity = cdr.joint_state(data)
+            t, names, position, velocity = self._decoder.decode(data)
         except ValueError as exc:
             raise BadState(str(exc), None) from exc
         if names == self._names and len(position) == self._n and len(velocity) == self._n:
-            x = self._x
-            x[self._q] = position
-            x[self._v] = velocity
-            if not math.isfinite(sum(position) + sum(velocity)):
-                raise BadState(f"JointState has a non-finite value: {x.tolist()}", t)
-            return t, x.copy()
+            if self.vehicle.tail:  # SPEC order [p_x, p_y, theta, v_x, v_y, omega, phi, phi_dot]
+                x = [*position[:3], *velocity[:3], position[3], velocity[3]]
+            else:
+                x = [*position, *velocity]
+            if not math.isfinite(sum(x)):
+                raise BadState(f"JointState has a non-finite value: {x}", t)
+            return t, x
         # anything else (other order, extra joints, a missing one): the general parser and its messages
         try:
             return t, rm.state_from_msg(self.vehicle, SimpleNamespace(name=names, position=position,
-                                                                      velocity=velocity))
+                                                                      velocity=velocity)).tolist()
         except ValueError as exc:
             raise BadState(str(exc), t) from exc
 
     def answer(self, data: bytes) -> tuple[int, bytes | None, bytes]:
-        t, x = self.state(data)
+        t, x = self._values(data)
         if t == 0:
             self.controller.reset()
-        cmd = np.asarray(self.controller.compute(error_state(x, self.goal)), dtype=float)
-        if cmd.shape != (self.vehicle.command_dim,) or not np.isfinite(cmd).all():
-            raise UnusableCommand(f"controller gave an unusable command {cmd.tolist()}: not sent", t)
+        x[0] -= self.goal[0]  # the error state (controller_nodes.base.error_state)
+        x[1] -= self.goal[1]
+        cmd = np.asarray(self.controller.compute(np.array(x)), dtype=float)
         c = cmd.tolist()
+        if cmd.shape != (self._dim,) or not all(map(math.isfinite, c)):
+            raise UnusableCommand(f"controller gave an unusable command {c}: not sent", t)
         tail = cdr.float64(c[2]) if self.vehicle.tail else None
         return t, tail, cdr.float64_array2(c[0], c[1], t, ANSWER_KEY)

@@ -149,12 +149,12 @@ class ControllerNode(Node):
             text = str(exc) if isinstance(exc, UnusableCommand) else f"ignoring state{at}: {exc}"
             self.get_logger().error(text, throttle_duration_sec=1.0)
             return
-        if self._sim_clock is not None:
-            self._sim_clock.set_ros_time_override(Time(nanoseconds=t, clock_type=ClockType.ROS_TIME))
         if tail is not None and self.pub_tail is not None:
             self.pub_tail.publish(tail)  # before the thrust: the lockstep protocol
         self.pub_thrust.publish(thrust)
         self.answers += 1
+        if self._sim_clock is not None:  # after the answer is out: off the loop's critical path
+            self._sim_clock.set_ros_time_override(Time(nanoseconds=t, clock_type=ClockType.ROS_TIME))
 
     def run(self) -> int:
         spin = self.executor_.spin_once

@@ -16,6 +16,7 @@ is kept behind ``PDGains.printed_eq_3_18`` so a test can show it diverging.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -153,17 +154,15 @@ class PDController:
     def __init__(self, vehicle: VehicleParams, gains: PDGains | None = None) -> None:
         self.vehicle = vehicle
         self.gains = gains if gains is not None else PDGains.default(vehicle.tail)
-        self._lo = np.array([0.0, 0.0] + ([-vehicle.tail_torque_max] if vehicle.tail else []))
-        self._hi = np.array([vehicle.f_max] * 2 + ([vehicle.tail_torque_max] if vehicle.tail else []))
 
     def reset(self) -> None:
         """The PD is memoryless."""
 
-    def outer_loop(self, error: np.ndarray) -> tuple[float, float]:
+    def outer_loop(self, error: np.ndarray | Sequence[float]) -> tuple[float, float]:
         """Total thrust f (3.17) and desired body angle theta_des (3.18/3.19, erratum) for ``error``."""
         k = self.gains
         v = self.vehicle
-        px, py, theta, vx, vy = error[:5]
+        px, py, theta, vx, vy = (float(e) for e in error[:5])
         fx_des = -(k.k_px * px + k.k_dx * vx)  # 3.15
         fy_des = v.total_mass * v.g - (k.k_py * py + k.k_dy * vy)  # 3.16, total mass
         # 3.17; beyond ~84 deg the projection is meaningless: hold the divisor at 0.1.
@@ -174,23 +173,30 @@ class PDController:
         return f, theta_des
 
     def compute(self, error: np.ndarray) -> np.ndarray:
+        # On Python floats, one array at the end: the law is a few dozen flops, and numpy's
+        # per-call overhead on 6-element arrays cost more than all of them (the graph's
+        # controller node runs this once a step on the lockstep loop's critical path).
+        e = error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
         k = self.gains
         v = self.vehicle
-        theta, omega = error[2], error[5]
-        f, theta_des = self.outer_loop(error)
+        theta, omega = e[2], e[5]
+        f, theta_des = self.outer_loop(e)
         tau = k.k_ptheta * (theta_des - theta) - k.k_dtheta * omega  # 3.20
-        out = list(self.mix(f, tau))
+        f_l, f_r = self.mix(f, tau)
+        f_max = v.f_max
+        # Actuator limits are known to the controller: saturate rather than ask the
+        # simulator for the impossible (which it would clip and count).
+        out = [min(max(f_l, 0.0), f_max), min(max(f_r, 0.0), f_max)]
         if v.tail:
-            phi, phi_dot = error[6], error[7]
+            phi, phi_dot = e[6], e[7]
             # 5.4: the joint torque reacts on the body with the opposite sign (4.15), so the
             # tail helps the body's attitude loop with -(PD on theta).
             tau_tail1 = -(k.k_ptheta_tail * (theta_des - theta) - k.k_dtheta_tail * omega)
             # 5.5: the tail's own PD, toward phi = -theta_des (hanging plumb at the desired tilt).
             tau_tail2 = k.k_pphi * (-theta_des - phi) - k.k_dphi * phi_dot
-            out.append(tau_tail1 + tau_tail2)  # 5.6
-        # Actuator limits are known to the controller: saturate rather than ask the
-        # simulator for the impossible (which it would clip and count).
-        return np.clip(np.array(out), self._lo, self._hi)
+            t_max = v.tail_torque_max
+            out.append(min(max(tau_tail1 + tau_tail2, -t_max), t_max))  # 5.6
+        return np.array(out)
 
     def mix(self, f: float, tau: float) -> tuple[float, float]:
         """Mixer 3.14, ``[f_l, f_r] = f/2 -+ tau/(2d)``, with attitude priority at saturation.

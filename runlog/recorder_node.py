@@ -40,12 +40,31 @@ at most 2 s), then close the file properly. Parameters (:func:`config_from_param
 :func:`runlog.metadata.run_metadata`) or ``metadata_json`` (the same as a string), ``tail``,
 ``wait_for_publishers`` (subscribe ``state`` only once every other topic has a publisher, so
 that the simulator, which waits for its state subscribers, starts when the recorder hears
-the whole graph).
+the whole graph), ``nice`` (below).
+
+Priority: the recorder is the one node off the loop's critical path (sim -> controller -> mux
+-> sim), yet every step wakes it about twice as the sim's messages arrive, on a machine with
+two cores and four busy processes. With ``nice`` > 0 it lowers its own scheduling priority
+to that niceness, for every thread of the process, the DDS middleware's receive threads
+included (Linux applies niceness per thread, :func:`lower_priority`). It then runs in the
+loop's idle moments and lags a few steps instead of taking a core from the node the loop
+waits for. ``birotor fly`` sets 10 in lockstep. Measured (30 s lockstep flights, 3 each,
+interleaved, on the 2-core machine): nice 0 1,009-1,232 steps/s, 5 1,189-1,254, 10
+1,291-1,404, 19 1,162-1,423; beside two busy loops at normal priority, one flight each:
+nice 0 478, 5 739, 10 567, 19 126 steps/s (at 19 the recorder gets too little CPU and the
+simulator waits for it). In lockstep nothing can be lost by the lag: the recorder's
+subscriptions hold 2000 messages per topic (``RECORDING``), the simulator waits whenever the
+recorder is more than ``recorder_max_lag`` behind (above), and at the end of the run until
+it has caught up. In realtime it leaves
+the default, 0 (unchanged): there the loop has time to spare, and a recorder behind any
+background load at normal priority would fall behind wall-clock time with nothing to
+pace it.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -63,6 +82,7 @@ from birotor.ros_util import (
     LeanExecutor,
     Stop,
     as_bool,
+    as_int,
     node_main,
     param,
 )
@@ -75,6 +95,7 @@ from sim_node.params import VehicleParams
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 JUMP_SLACK_NS = 500_000_000  # a /diagnostics stamp this far behind the latest step: sim time jumped back
 PROGRESS_EVERY = 10  # states written between two recorder/progress reports (the sim's RecorderPacer)
+DEFAULT_NICE = 0  # the recorder's scheduling niceness: unchanged (module doc, "Priority")
 
 
 @dataclass(frozen=True)
@@ -83,8 +104,11 @@ class RecorderConfig:
     metadata: dict[str, Any] = field(default_factory=dict)
     vehicle: VehicleParams = field(default_factory=VehicleParams.no_tail)
     wait_for_publishers: bool = True
+    nice: int = DEFAULT_NICE
 
     def __post_init__(self) -> None:
+        if not 0 <= self.nice <= 19:
+            raise ValueError(f"parameter nice must be 0 (unchanged) to 19, got {self.nice}")
         if not str(self.out):
             raise ValueError("parameter out (the run file) is required")
         if self.out.is_dir():
@@ -121,13 +145,33 @@ def config_from_parameters(node: Node) -> RecorderConfig:
     return RecorderConfig(
         out=Path(out), metadata=metadata, vehicle=vehicle,
         wait_for_publishers=as_bool(param(node, "wait_for_publishers", True), "wait_for_publishers"),
+        nice=as_int(param(node, "nice", DEFAULT_NICE), "nice"),
     )
+
+
+def lower_priority(nice: int) -> int:
+    """Raise the niceness of every thread of this process to at least ``nice``; returns how many
+    threads were changed. (``os.nice`` and ``setpriority(PRIO_PROCESS, 0)`` change the calling
+    thread only on Linux, and the DDS threads exist once the node does.)"""
+    if nice <= 0:
+        return 0
+    changed = 0
+    tids = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
+    for tid in tids:
+        try:
+            if os.getpriority(os.PRIO_PROCESS, tid) < nice:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+                changed += 1
+        except OSError:  # a thread that has just ended
+            pass
+    return changed
 
 
 class RecorderNode(Node):
     def __init__(self) -> None:
         super().__init__("recorder", namespace=DEFAULT_NAMESPACE, start_parameter_services=False)
         self.cfg = config_from_parameters(self)
+        lower_priority(self.cfg.nice)
         self.writer = RunWriter(self.cfg.out, self.cfg.metadata)
         self.last_state_ns = 0
         self.last_step_ns = 0  # the latest state or /clock stamp

@@ -222,6 +222,67 @@ def joint_state(data: bytes) -> tuple[int, list[str], tuple[float, ...], tuple[f
     return sec * 1_000_000_000 + nsec, names, position, velocity
 
 
+class JointStateDecoder:
+    """:func:`joint_state` for a stream of JointStates of one layout (the simulator's: the same
+    frame_id, names and array lengths every step), at a fraction of the cost.
+
+    The first message (and any that differs) is parsed in full; its constant bytes (encoding,
+    frame_id, names, the three array lengths) are remembered. A later message of the same size
+    whose constant bytes match is then read with two precompiled unpacks: no string is decoded
+    and no name list built (the names returned are the remembered list). A message that does
+    not match takes the full parse again, so the result is always :func:`joint_state`'s.
+    """
+
+    def __init__(self) -> None:
+        self._size = -1
+        self._const: tuple[tuple[int, int, bytes], ...] = ()
+        self._names: list[str] = []
+        self._pos = self._vel = 0
+        self._n: struct.Struct | None = None
+        self._stamp: struct.Struct | None = None
+
+    def decode(self, data: bytes) -> tuple[int, list[str], tuple[float, ...], tuple[float, ...]]:
+        if len(data) == self._size and all(data[a:b] == c for a, b, c in self._const):
+            sec, nsec = self._stamp.unpack_from(data, 4)  # type: ignore[union-attr]
+            n = self._n
+            return (sec * 1_000_000_000 + nsec, self._names, n.unpack_from(data, self._pos),  # type: ignore[union-attr]
+                    n.unpack_from(data, self._vel))  # type: ignore[union-attr]
+        t, names, position, velocity = joint_state(data)
+        self._learn(data, names, len(position), len(velocity))
+        return t, names, position, velocity
+
+    def _learn(self, data: bytes, names: list[str], n_pos: int, n_vel: int) -> None:
+        """Find the doubles' offsets of ``data`` (well-formed: joint_state parsed it) and remember
+        the bytes around them; only a layout with as many velocities as positions is learnt."""
+        self._size = -1
+        if n_pos != n_vel or n_pos == 0:
+            return
+        r = _Reader(data)
+        r.i32()
+        r.u32()
+        r.string()
+        for _ in range(r.u32()):
+            r.string()
+        r.u32()
+        r._align(8)
+        pos = 4 + r.pos  # _Reader offsets start after the 4-byte encapsulation
+        r.pos += 8 * n_pos
+        vel_count = 4 + r.pos
+        r.u32()
+        r._align(8)
+        vel = 4 + r.pos
+        r.pos += 8 * n_vel
+        effort_count = 4 + r.pos
+        o = r.o
+        self._const = ((0, 4, bytes(data[0:4])), (12, pos, bytes(data[12:pos])),
+                       (vel_count, vel, bytes(data[vel_count:vel])),
+                       (effort_count, effort_count + 4, bytes(data[effort_count:effort_count + 4])))
+        self._names, self._pos, self._vel = names, pos, vel
+        self._n = struct.Struct(f"{o}{n_pos}d")
+        self._stamp = struct.Struct(f"{o}iI")
+        self._size = len(data)
+
+
 def float64_array(data: bytes) -> tuple[str | None, tuple[float, ...]]:
     """A serialized std_msgs/Float64MultiArray -> (first dimension's label or None, data)."""
     try:

@@ -178,7 +178,10 @@ class SimNodeConfig:
     realtime_priority: int = 0
     exit_when_done: bool = False
     stop_on_exit: bool = True
-    diagnostics_period: float = 0.1
+    # 1 s: diagnostic_updater's default rate. A report (percentiles, /proc, a DiagnosticArray
+    # built and serialized by rclpy) takes ~0.7 ms of the sim's CPU; every 0.1 s it cost the
+    # lockstep loop one such stall every 10 steps.
+    diagnostics_period: float = 1.0
     recorder_max_lag: float = 2.0
 
     def __post_init__(self) -> None:
@@ -265,11 +268,13 @@ class RecorderPacer:
         self.progress_ns = t_ns
         self.progress_wall = wall
 
-    def behind(self, now_ns: int, wall: float) -> bool:
-        """True while the sim at ``now_ns`` must wait for the recorder."""
+    def behind(self, now_ns: int, wall: float, max_lag_ns: int | None = None) -> bool:
+        """True while the sim at ``now_ns`` must wait for the recorder (more than ``max_lag_ns``,
+        default the configured lag, behind it and not stalled)."""
         if self.max_lag_ns <= 0 or self.progress_ns is None:
             return False
-        return now_ns - self.progress_ns > self.max_lag_ns and wall - self.progress_wall < self.stall_s
+        lag = self.max_lag_ns if max_lag_ns is None else max_lag_ns
+        return now_ns - self.progress_ns > lag and wall - self.progress_wall < self.stall_s
 
 
 class StepMessages:
@@ -382,11 +387,16 @@ class SimCore:
             sent = self._pub_wall.pop(tag, None)
             if sent is not None:
                 self.latency.append((time.perf_counter() if wall is None else wall) - sent)
-        values = np.asarray(data, dtype=float).reshape(-1)
-        if values.shape != (2,) or not np.isfinite(values).all():
+        # The usual case without numpy (the decoded message's tuple of two floats): this runs once
+        # a step between the answer's arrival and the next state, on the loop's critical path.
+        if type(data) is tuple and len(data) == 2 and type(data[0]) is float and type(data[1]) is float:
+            values: Any = data
+        else:
+            values = np.asarray(data, dtype=float).reshape(-1)
+        if len(values) != 2 or not all(map(math.isfinite, values)):
             self.count.rejected_commands += 1
-            why = (f"thrust message must hold 2 values [f_l, f_r], got {values.size}" if values.shape != (2,)
-                   else f"thrust message has a non-finite value: {values.tolist()}")
+            why = (f"thrust message must hold 2 values [f_l, f_r], got {len(values)}" if len(values) != 2
+                   else f"thrust message has a non-finite value: {list(map(float, values))}")
             self.problem(f"rejected thrust command: {why}")
             if self.lockstep and tag is not None:
                 self.answered = True  # the answer came, unusable: hold the last command

@@ -13,7 +13,8 @@ wall-clock loop at 1/dt stepping with the latest command, optionally SCHED_FIFO
 (``realtime_priority``), reporting period jitter, missed steps and command latency.
 The command checks, the hold and the motor cut are :class:`~sim_node.lockstep.SimCore`'s.
 In lockstep the sim also listens to ``recorder/progress`` and waits while it is more than
-``recorder_max_lag`` sim seconds ahead of the recorder (:class:`~sim_node.lockstep.RecorderPacer`).
+``recorder_max_lag`` sim seconds ahead of the recorder (:class:`~sim_node.lockstep.RecorderPacer`),
+and once the run is over until the recorder is within ``END_SLACK_STEPS`` steps of its end.
 
 Start-up: a subscriber that matched the sim's publisher is not yet one the sim's state reaches
 (discovery completes on both sides at different moments), so state 0 can be lost. Until state 0
@@ -88,6 +89,7 @@ from sim_node.params import SimConfig, VehicleParams
 
 REPUBLISH_S = 0.05  # wall s between re-publications of an unanswered state 0
 START_WAIT_S = 10.0  # wall s the sim waits for state 0's answer before it goes ahead
+END_SLACK_STEPS = 20  # lockstep: the recorder may be this many steps behind at the end (2x its report interval)
 
 
 def vehicle_from_parameters(node: Node) -> VehicleParams:
@@ -198,6 +200,16 @@ class SimNode(Node):
             pacer.waits += 1
             while not Stop.requested and pacer.behind(core.now_ns, time.perf_counter()):
                 self.executor_.spin_once(0.05)
+
+    def _await_recorder(self) -> None:
+        """Lockstep, the run is over: wait until the recorder has caught up to the last
+        ``END_SLACK_STEPS`` steps (it may lag at low priority, runlog.recorder_node), so that its
+        drain at shutdown has little left to serve. Bounded like every pacer wait: a recorder
+        silent for the pacer's ``stall_s`` is not waited for."""
+        pacer, core = self.pacer, self.core
+        slack = END_SLACK_STEPS * self.cfg.step_ns
+        while not Stop.requested and pacer.behind(core.now_ns, time.perf_counter(), slack):
+            self.executor_.spin_once(0.05)
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._restart()
@@ -349,6 +361,8 @@ class SimNode(Node):
             next_tick += period
         if core.wall_end is None:
             core.wall_end = time.perf_counter()
+        if core.lockstep and not Stop.requested:
+            self._await_recorder()
         self.publish_diagnostics(final=True)
         r = core.report(final=True)
         self.get_logger().info(

@@ -275,3 +275,26 @@ def test_shipped_gains_load(tail: bool) -> None:
     assert PDGains.from_yaml(default_gains_path(tail)) == g
     if not tail:
         assert g.as_vector(True)[6:].tolist() == [0.0] * 4, "the tail-free vehicle ships no tail gains"
+
+
+@TAILS
+def test_compute_is_the_law_written_out_for_any_input_type(tail: bool) -> None:
+    """compute runs on Python floats (the graph's hot path): it must be SPEC section 3 exactly,
+    saturation included, whatever sequence type the error state comes as."""
+    pd = PDController(VehicleParams.for_tail(tail), PDGains.default(tail))
+    v, k = pd.vehicle, pd.gains
+    rng = np.random.default_rng(7)
+    for scale in (0.1, 1.0, 5.0):  # 5: both rotors and the tail saturate
+        for _ in range(50):
+            e = rng.normal(scale=scale, size=v.state_dim)
+            f, theta_des = pd.outer_loop(e)
+            tau = k.k_ptheta * (theta_des - e[2]) - k.k_dtheta * e[5]
+            want = [min(max(x, 0.0), v.f_max) for x in pd.mix(f, tau)]
+            if tail:
+                tt = (-(k.k_ptheta_tail * (theta_des - e[2]) - k.k_dtheta_tail * e[5])
+                      + k.k_pphi * (-theta_des - e[6]) - k.k_dphi * e[7])
+                want.append(min(max(tt, -v.tail_torque_max), v.tail_torque_max))
+            for given in (e, e.tolist(), tuple(e.tolist())):
+                got = pd.compute(given)  # type: ignore[arg-type]
+                assert isinstance(got, np.ndarray) and got.shape == (v.command_dim,)
+                assert got.tolist() == pytest.approx(want, abs=1e-12)

@@ -389,3 +389,29 @@ def test_a_late_message_stamped_before_the_chunk_does_not_stretch_it(tmp_path):
     assert all(c.message_end_time - c.message_start_time < 1_000_000_000 for c in chunks), \
         [(c.message_start_time, c.message_end_time) for c in chunks]
     assert len(chunks) >= 4  # 0-0.49 s, the late one alone, then 0.5-1.49 s and 1.5-2.49 s
+
+
+def test_the_recorder_lowers_the_priority_of_every_thread_of_its_process(tmp_path: Path) -> None:
+    """Linux applies niceness per thread: the DDS threads, started before the parameter is read,
+    must be lowered as well (runlog.recorder_node, "Priority"). In a child: never nice the tests."""
+    code = textwrap.dedent("""
+        import json, os, threading
+        from runlog.recorder_node import lower_priority
+        done = threading.Event()
+        threads = [threading.Thread(target=done.wait) for _ in range(3)]
+        for t in threads:
+            t.start()
+        changed = lower_priority(7)
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+        levels = sorted({os.getpriority(os.PRIO_PROCESS, t) for t in tids})
+        print(json.dumps([changed, len(tids), levels, lower_priority(7), lower_priority(0)]))
+        done.set()
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60)
+    changed, threads, levels, again, off = json.loads(out.stdout.strip().splitlines()[-1])
+    assert changed == threads >= 4 and levels == [7]
+    assert again == 0 and off == 0  # already there; 0 leaves the priority alone
+    from runlog.recorder_node import RecorderConfig
+
+    with pytest.raises(ValueError, match="nice"):
+        RecorderConfig(out=tmp_path / "x.mcap", nice=20)

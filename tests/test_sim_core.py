@@ -87,6 +87,40 @@ def test_thrust_codec_round_trips_with_the_tag(tag: int | None) -> None:
     assert values == (1.5, 2.5) and (label is None if tag is None else label == f"answers_ns={tag}")
 
 
+@pytest.mark.parametrize("tail", [False, True])
+def test_joint_state_decoder_gives_the_full_parse_for_any_message(tail: bool) -> None:
+    """The fast path (the sim's fixed layout) and everything that leaves it equal cdr.joint_state."""
+    v = VehicleParams.for_tail(tail)
+    msgs, dec = StepMessages(v), cdr.JointStateDecoder()
+    rng = np.random.default_rng(3)
+    n = v.state_dim // 2
+    for k in range(4):  # the first learns the layout, the rest take the fast path
+        data = msgs.state(10_000_000 * k + 3 * 10**9, rng.normal(size=v.state_dim), rng.normal(size=n))
+        assert dec.decode(data) == cdr.joint_state(data)
+    assert dec._size == len(data)  # the layout was learnt
+    other = rm.state_msg(v, 5, np.arange(float(v.state_dim)), np.zeros(n))
+    other.name = list(other.name)[::-1]  # same size, other names: a full parse
+    raw = serialize_message(other)
+    assert len(raw) == len(data) and dec.decode(raw) == cdr.joint_state(raw)
+    assert dec.decode(data) == cdr.joint_state(data)  # and back
+    other = rm.state_msg(v, 5, np.arange(float(v.state_dim)), np.zeros(n))
+    other.header.frame_id = "map"  # another frame: other constant bytes
+    raw = serialize_message(other)
+    assert dec.decode(raw) == cdr.joint_state(raw)
+    uneven = rm.state_msg(v, 5, np.zeros(v.state_dim), np.zeros(n))
+    uneven.velocity = [1.0]
+    raw = serialize_message(uneven)
+    assert dec.decode(raw) == cdr.joint_state(raw)
+    for cut in (len(data) - 1, len(data) // 2, 3):  # cut short: as the full parse (a ValueError inside q, q_dot)
+        try:
+            expected = cdr.joint_state(data[:cut])
+        except ValueError:
+            with pytest.raises(ValueError):
+                dec.decode(data[:cut])
+        else:
+            assert cut == len(data) - 1 and dec.decode(data[:cut]) == expected  # only the efforts are cut
+
+
 def test_decoders_reject_garbage_with_a_message() -> None:
     for bad in (b"", b"\x00\x01\x00\x00\x05", b"\x00\x01\x00\x00" + b"\xff" * 16):
         with pytest.raises(ValueError):
@@ -124,6 +158,20 @@ def test_lockstep_pairs_by_tag_counts_stale_rejects_and_clamps() -> None:
     core.late()
     assert core.count.late_steps == 1 and "late step 1" in core.count.last_problem
     assert core.report()["stale_replies"] == "2" and core.warn
+
+
+def test_thrust_values_of_any_sequence_type_are_checked_alike() -> None:
+    """The decoded tuple (the fast path), lists and arrays: the same checks and the same hold."""
+    for values in ((1.0, 2.0), [1.0, 2.0], np.array([1.0, 2.0])):
+        core = _core(start=(0.5, 0.0))
+        core.on_thrust(0, values)
+        assert core.answered and core.held.tolist() == [1.0, 2.0]
+    for bad, why in (((float("inf"), float("-inf")), "non-finite"), ((1.0, float("nan")), "non-finite"),
+                     ((1.0,), "2 values"), ((1.0, 2.0, 3.0), "2 values")):
+        core = _core(start=(0.5, 0.0))
+        core.on_thrust(0, bad)
+        assert core.count.rejected_commands == 1 and why in core.count.last_problem
+        assert core.held.tolist() == [0.0, 0.0]
 
 
 def test_tail_torque_is_clamped_and_a_silent_controller_cuts_the_motors() -> None:
@@ -238,6 +286,10 @@ def test_recorder_pacer_holds_the_sim_within_the_lag_until_the_recorder_is_gone(
     expected = RecorderPacer(max_lag_s=0.5, expected=True)
     expected.start(wall=5.0)  # a recorder is part of the graph: counted from sim time 0
     assert not expected.behind(500_000_000, 5.1) and expected.behind(510_000_000, 5.1)
+    # the end of a run: a tighter lag (the sim waits until the recorder is within a few steps)
+    assert expected.behind(200_000_000, 5.1, max_lag_ns=100_000_000)
+    assert not expected.behind(100_000_000, 5.1, max_lag_ns=100_000_000)
+    assert not expected.behind(200_000_000, 7.0, max_lag_ns=100_000_000)  # still bounded by stall_s
 
 
 def test_stamp_of_a_clock_message_and_a_short_one() -> None:

@@ -264,6 +264,8 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
             graph.start_node("mux", "mux", plan.mux_params())
             graph.start_node("recorder", "recorder", {
                 "use_sim_time": False, "out": str(part), "metadata_file": str(meta_file), "tail": plan.vehicle.tail,
+                # lockstep: the recorder yields the CPU to the loop (runlog.recorder_node, "Priority")
+                "nice": 10 if plan.mode == "lockstep" else 0,
             })
             graph.start_node("sim", "sim", plan.sim_params())
             others = [n for n in graph.procs if n != "sim"]

@@ -23,7 +23,7 @@
     settle_time: 0.0           # wall seconds the graph must stay matched before the first step
     exit_when_done: false      # exit after duration (the launch files end the launch with it)
     stop_on_exit: true         # end the run when the vehicle leaves the 10 m box (Eq. 4.20)
-    diagnostics_period: 0.1    # sim seconds between /diagnostics reports
+    diagnostics_period: 1.0    # sim seconds between /diagnostics reports
     recorder_max_lag: 2.0      # lockstep: sim seconds the sim may run ahead of recorder/progress (0 = never wait)
 
 # One controller node per mux source, named after its controller (pd, policy).
@@ -79,3 +79,4 @@
     metadata_file: ""          # JSON run description (runlog.metadata.run_metadata); the launch files pass metadata_json
     metadata_json: ""
     wait_for_publishers: true
+    nice: 0                    # >0: lower the recorder's CPU priority to this niceness (birotor fly: 10 in lockstep)
