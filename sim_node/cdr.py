@@ -238,15 +238,15 @@ class JointStateDecoder:
         self._const: tuple[tuple[int, int, bytes], ...] = ()
         self._names: list[str] = []
         self._pos = self._vel = 0
-        self._n: struct.Struct | None = None
-        self._stamp: struct.Struct | None = None
+        self._n = struct.Struct("<0d")  # the learnt layout's doubles (n of them) and stamp
+        self._stamp = struct.Struct("<iI")
 
     def decode(self, data: bytes) -> tuple[int, list[str], tuple[float, ...], tuple[float, ...]]:
         if len(data) == self._size and all(data[a:b] == c for a, b, c in self._const):
-            sec, nsec = self._stamp.unpack_from(data, 4)  # type: ignore[union-attr]
+            sec, nsec = self._stamp.unpack_from(data, 4)
             n = self._n
-            return (sec * 1_000_000_000 + nsec, self._names, n.unpack_from(data, self._pos),  # type: ignore[union-attr]
-                    n.unpack_from(data, self._vel))  # type: ignore[union-attr]
+            position, velocity = n.unpack_from(data, self._pos), n.unpack_from(data, self._vel)
+            return sec * 1_000_000_000 + nsec, self._names, position, velocity
         t, names, position, velocity = joint_state(data)
         self._learn(data, names, len(position), len(velocity))
         return t, names, position, velocity
