@@ -208,6 +208,12 @@ def stamp_ns(data: bytes) -> int:
 def joint_state(data: bytes) -> tuple[int, list[str], tuple[float, ...], tuple[float, ...]]:
     """A serialized sensor_msgs/JointState -> (stamp ns, names, positions, velocities); a
     truncated or garbled message is a ValueError."""
+    t, names, position, velocity, _ends = _joint_state(data)
+    return t, names, position, velocity
+
+
+def _joint_state(data: bytes) -> tuple[int, list[str], tuple[float, ...], tuple[float, ...], tuple[int, int]]:
+    """:func:`joint_state`, and the offsets in ``data`` where the positions and the velocities end."""
     try:
         r = _Reader(data)
         sec, nsec = r.i32(), r.u32()
@@ -216,10 +222,13 @@ def joint_state(data: bytes) -> tuple[int, list[str], tuple[float, ...], tuple[f
         if count > len(data):
             raise ValueError(f"{count} names in a message of {len(data)} bytes")
         names = [r.string() for _ in range(count)]
-        position, velocity = r.doubles(), r.doubles()
+        position = r.doubles()
+        position_end = 4 + r.pos  # _Reader offsets start after the 4-byte encapsulation
+        velocity = r.doubles()
+        velocity_end = 4 + r.pos
     except (struct.error, UnicodeDecodeError) as exc:
         raise ValueError(f"malformed JointState: {exc}") from exc
-    return sec * 1_000_000_000 + nsec, names, position, velocity
+    return sec * 1_000_000_000 + nsec, names, position, velocity, (position_end, velocity_end)
 
 
 class JointStateDecoder:
@@ -247,37 +256,26 @@ class JointStateDecoder:
             n = self._n
             position, velocity = n.unpack_from(data, self._pos), n.unpack_from(data, self._vel)
             return sec * 1_000_000_000 + nsec, self._names, position, velocity
-        t, names, position, velocity = joint_state(data)
-        self._learn(data, names, len(position), len(velocity))
+        t, names, position, velocity, ends = _joint_state(data)
+        self._learn(data, names, len(position), len(velocity), ends)
         return t, names, position, velocity
 
-    def _learn(self, data: bytes, names: list[str], n_pos: int, n_vel: int) -> None:
-        """Find the doubles' offsets of ``data`` (well-formed: joint_state parsed it) and remember
-        the bytes around them; only a layout with as many velocities as positions is learnt."""
+    def _learn(self, data: bytes, names: list[str], n_pos: int, n_vel: int, ends: tuple[int, int]) -> None:
+        """Remember the layout of ``data`` (well-formed: :func:`_joint_state` parsed it, ``ends``
+        are where its positions and velocities end); only one with as many velocities as
+        positions is learnt."""
         self._size = -1
         if n_pos != n_vel or n_pos == 0:
             return
-        r = _Reader(data)
-        r.i32()
-        r.u32()
-        r.string()
-        for _ in range(r.u32()):
-            r.string()
-        r.u32()
-        r._align(8)
-        pos = 4 + r.pos  # _Reader offsets start after the 4-byte encapsulation
-        r.pos += 8 * n_pos
-        vel_count = 4 + r.pos
-        r.u32()
-        r._align(8)
-        vel = 4 + r.pos
-        r.pos += 8 * n_vel
-        effort_count = 4 + r.pos
-        o = r.o
+        position_end, velocity_end = ends
+        pos, vel = position_end - 8 * n_pos, velocity_end - 8 * n_vel
+        # constant: the encoding; frame_id, names and the position count; the velocity count
+        # (and padding); the effort count
         self._const = ((0, 4, bytes(data[0:4])), (12, pos, bytes(data[12:pos])),
-                       (vel_count, vel, bytes(data[vel_count:vel])),
-                       (effort_count, effort_count + 4, bytes(data[effort_count:effort_count + 4])))
+                       (position_end, vel, bytes(data[position_end:vel])),
+                       (velocity_end, velocity_end + 4, bytes(data[velocity_end:velocity_end + 4])))
         self._names, self._pos, self._vel = names, pos, vel
+        o = "<" if data[1] & 1 else ">"
         self._n = struct.Struct(f"{o}{n_pos}d")
         self._stamp = struct.Struct(f"{o}iI")
         self._size = len(data)
