@@ -13,7 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from controller_nodes.base import Controller
+from controller_nodes.base import Controller, error_state
 from sim_node import cdr
 from sim_node import ros_messages as rm
 from sim_node.lockstep import ANSWER_KEY
@@ -89,9 +89,7 @@ class Answerer:
         t, x = self._values(data)
         if t == 0:
             self.controller.reset()
-        x[0] -= self.goal[0]  # the error state (controller_nodes.base.error_state)
-        x[1] -= self.goal[1]
-        cmd = np.asarray(self.controller.compute(np.array(x)), dtype=float)
+        cmd = np.asarray(self.controller.compute(error_state(np.array(x), self.goal)), dtype=float)
         c = cmd.tolist()
         if cmd.shape != (self._dim,) or not all(map(math.isfinite, c)):
             raise UnusableCommand(f"controller gave an unusable command {c}: not sent", t)

@@ -162,7 +162,7 @@ class PDController:
         """Total thrust f (3.17) and desired body angle theta_des (3.18/3.19, erratum) for ``error``."""
         k = self.gains
         v = self.vehicle
-        px, py, theta, vx, vy = (float(e) for e in error[:5])
+        px, py, theta, vx, vy = error[:5]
         fx_des = -(k.k_px * px + k.k_dx * vx)  # 3.15
         fy_des = v.total_mass * v.g - (k.k_py * py + k.k_dy * vy)  # 3.16, total mass
         # 3.17; beyond ~84 deg the projection is meaningless: hold the divisor at 0.1.
