@@ -55,10 +55,9 @@ nice 0 478, 5 739, 10 567, 19 126 steps/s (at 19 the recorder gets too little CP
 simulator waits for it). In lockstep nothing can be lost by the lag: the recorder's
 subscriptions hold 2000 messages per topic (``RECORDING``), the simulator waits whenever the
 recorder is more than ``recorder_max_lag`` behind (above), and at the end of the run until
-it has caught up. In realtime it leaves
-the default, 0 (unchanged): there the loop has time to spare, and a recorder behind any
-background load at normal priority would fall behind wall-clock time with nothing to
-pace it.
+it has caught up. In realtime it leaves the default, 0 (unchanged): there the loop has time
+to spare, and a recorder behind any background load at normal priority would fall behind
+wall-clock time with nothing to pace it.
 """
 
 from __future__ import annotations

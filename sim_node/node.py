@@ -194,21 +194,16 @@ class SimNode(Node):
             self.core.problem(f"ignored recorder/progress: {exc}")
 
     def _pace_recorder(self) -> None:
-        """Lockstep: wait while the recorder is more than ``recorder_max_lag`` behind (RecorderPacer)."""
-        pacer, core = self.pacer, self.core
-        if pacer.behind(core.now_ns, time.perf_counter()):
-            pacer.waits += 1
-            while not Stop.requested and pacer.behind(core.now_ns, time.perf_counter()):
-                self.executor_.spin_once(0.05)
+        """Lockstep: wait while the recorder is more than ``recorder_max_lag`` behind (RecorderPacer);
+        a step that waits is counted."""
+        if self.pacer.behind(self.core.now_ns, time.perf_counter()):
+            self.pacer.waits += 1
+            self._wait_for_recorder()
 
-    def _await_recorder(self) -> None:
-        """Lockstep, the run is over: wait until the recorder has caught up to the last
-        ``END_SLACK_STEPS`` steps (it may lag at low priority, runlog.recorder_node), so that its
-        drain at shutdown has little left to serve. Bounded like every pacer wait: a recorder
-        silent for the pacer's ``stall_s`` is not waited for."""
+    def _wait_for_recorder(self, max_lag_ns: int | None = None) -> None:
+        """Spin while the recorder is more than ``max_lag_ns`` (default ``recorder_max_lag``) behind."""
         pacer, core = self.pacer, self.core
-        slack = END_SLACK_STEPS * self.cfg.step_ns
-        while not Stop.requested and pacer.behind(core.now_ns, time.perf_counter(), slack):
+        while not Stop.requested and pacer.behind(core.now_ns, time.perf_counter(), max_lag_ns):
             self.executor_.spin_once(0.05)
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -362,7 +357,10 @@ class SimNode(Node):
         if core.wall_end is None:
             core.wall_end = time.perf_counter()
         if core.lockstep and not Stop.requested:
-            self._await_recorder()
+            # The run is over: let the recorder (it may lag at low priority, runlog.recorder_node)
+            # catch up to the last END_SLACK_STEPS steps, so that its drain at shutdown has little
+            # left to serve; bounded like every pacer wait (a silent recorder is not waited for).
+            self._wait_for_recorder(END_SLACK_STEPS * cfg.step_ns)
         self.publish_diagnostics(final=True)
         r = core.report(final=True)
         self.get_logger().info(
