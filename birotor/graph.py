@@ -9,13 +9,22 @@ otherwise (``ROS_AUTOMATIC_DISCOVERY_RANGE`` = ``LOCALHOST`` / ``SUBNET``).
 after timeouts; it is a context manager (an exception or Ctrl-C in the caller stops every
 node); and every child gets ``PR_SET_PDEATHSIG`` = SIGTERM, so even a SIGKILLed supervisor
 takes its nodes with it.
+
+A node that is killed (SIGKILL, a crash) cannot remove its Fast DDS shared-memory segment
+(``/dev/shm/fastrtps_<16 characters>``, about 0.5 MB, with its ``_el`` lock file). Nothing
+else removes it either, so on a machine that runs the fault tests again and again RAM fills
+with them (54 such segments, 30 MB, after a day of development here). :meth:`Graph.close`
+therefore removes *zombie* segments: those whose lock file nobody holds any more
+(:func:`clean_zombie_shm`, the criterion of Fast DDS's own ``fastdds shm clean``).
 """
 
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -33,6 +42,47 @@ from sim_node.lockstep import rss_mb as rss_mb  # re-exported: the supervisor sa
 # domain d listens for discovery unicast on 7410 + 250 d + 2 p and user traffic on 7411 + ...
 _PB, _DG, _PG = 7400, 250, 2
 MAX_DOMAIN_ID = 101  # the range ROS 2 recommends on Linux (ephemeral ports above)
+
+SHM_DIR = Path("/dev/shm")
+_SEGMENT_LOCK = re.compile(r"^fastrtps_[0-9a-z]{16}_el$")
+ZOMBIE_MIN_AGE_S = 5.0  # a lock file younger than this may belong to a participant still starting up
+
+
+def clean_zombie_shm(directory: Path = SHM_DIR, min_age_s: float = ZOMBIE_MIN_AGE_S) -> int:
+    """Remove the Fast DDS shared-memory segments of dead processes; returns how many.
+
+    A live participant holds a lock (``flock``) on its segment's ``_el`` file as long as it
+    runs; the kernel drops the lock when the process dies, however it dies. A segment whose
+    lock file can be locked here, and is older than ``min_age_s`` (Fast DDS creates the file
+    and then locks it), is a zombie: the segment and its lock file are removed while the
+    lock is held. Port files (``fastrtps_port<N>``, one set per domain and participant index,
+    reused by the next graph on that domain) are left to Fast DDS. Never raises: a file that
+    vanishes or cannot be opened is skipped.
+    """
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return 0
+    now = time.time()
+    removed = 0
+    for name in names:
+        if not _SEGMENT_LOCK.match(name):
+            continue
+        lock_path = Path(directory) / name
+        try:
+            with open(lock_path, "rb") as lock:
+                if now - os.fstat(lock.fileno()).st_mtime < min_age_s:
+                    continue
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:  # held: its participant is alive
+                    continue
+                (Path(directory) / name[: -len("_el")]).unlink(missing_ok=True)
+                lock_path.unlink(missing_ok=True)
+                removed += 1
+        except OSError:
+            continue
+    return removed
 
 
 def domain_ports_free(domain_id: int, participants: int = 6) -> bool:
@@ -189,6 +239,7 @@ class Graph:
         self.stop()
         for log in self._logs.values():
             log.close()
+        clean_zombie_shm()  # what killed nodes, this graph's or earlier ones, left in /dev/shm
 
     def __enter__(self) -> Graph:
         return self

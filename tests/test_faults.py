@@ -9,6 +9,8 @@ seconds of wall time. The figures these tests measure are the ones in docs/relia
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import signal
 import subprocess
 import sys
@@ -19,7 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from birotor.graph import Graph, free_domain_id, graph_env, sim_diagnostics
+from birotor.graph import SHM_DIR, Graph, clean_zombie_shm, free_domain_id, graph_env, sim_diagnostics
 from runlog.reader import read_run
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
@@ -349,3 +351,55 @@ def test_soak_rejects_bad_options() -> None:
                          ({"max_missed": 2.0}, "--max-missed"), ({"sample_period": float("nan")}, "--sample")):
         with pytest.raises(ValueError, match=word):
             SoakConfig(**kwargs)
+
+
+# --- 5. what killed nodes leave in /dev/shm --------------------------------------------------------
+def _segment(directory: Path, name: str, age_s: float) -> tuple[Path, Path]:
+    seg, lock = directory / f"fastrtps_{name}", directory / f"fastrtps_{name}_el"
+    seg.write_bytes(b"segment")
+    lock.write_bytes(b"")
+    then = time.time() - age_s
+    os.utime(lock, (then, then))
+    return seg, lock
+
+
+def test_clean_zombie_shm_removes_only_segments_nobody_holds(tmp_path: Path) -> None:
+    import fcntl
+
+    dead = _segment(tmp_path, "0123456789abcdef", 60.0)
+    live = _segment(tmp_path, "fedcba9876543210", 60.0)
+    young = _segment(tmp_path, "00000000aaaaaaaa", 0.0)  # may be a participant still starting
+    others = [tmp_path / n for n in ("fastrtps_port7411", "fastrtps_port7411_el", "sem.fastrtps_port7411_mutex",
+                                     "fastrtps_short_el", "notes_el")]
+    for p in others:
+        p.write_bytes(b"")
+    with open(live[1], "rb") as held:  # another open file description: flock conflicts as across processes
+        fcntl.flock(held, fcntl.LOCK_EX)
+        assert clean_zombie_shm(tmp_path) == 1
+    assert not dead[0].exists() and not dead[1].exists()
+    assert all(p.exists() for p in (*live, *young, *others))
+    assert clean_zombie_shm(tmp_path / "missing") == 0
+
+
+def test_a_killed_nodes_shared_memory_segment_is_removed_and_a_live_ones_kept(tmp_path: Path) -> None:
+    """Against real Fast DDS: the segment of a running node is held; once SIGKILLed, it is a zombie.
+    (Port files, ``fastrtps_port<N>``, are left alone and not looked at.)"""
+    def locks() -> set[str]:
+        return {n for n in os.listdir(SHM_DIR) if re.fullmatch(r"fastrtps_[0-9a-z]{16}_el", n)}
+
+    before = locks()
+    with _new_graph(tmp_path / "logs") as g:
+        g.start_node("pong", "pong", {})
+        deadline = time.monotonic() + 20.0
+        while not (locks() - before) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        mine = locks() - before
+        assert mine, "the node created no shared-memory segment"
+        clean_zombie_shm(min_age_s=0.0)
+        assert mine <= locks(), "a live participant's segment was removed"
+        g.procs["pong"].send_signal(signal.SIGKILL)
+        assert g.procs["pong"].wait(timeout=10) == -signal.SIGKILL
+        assert mine <= locks()  # nothing removes it by itself
+        clean_zombie_shm(min_age_s=0.0)
+        assert not (mine & locks())
+        assert not any((SHM_DIR / n[: -len("_el")]).exists() for n in mine)
