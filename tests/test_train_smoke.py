@@ -38,6 +38,32 @@ def test_2k_step_run_writes_a_policy_equal_to_the_torch_actor(tmp_path, tail, ob
     np.testing.assert_allclose(numpy_actions, torch_actions, atol=1e-6)
 
 
+def test_gsde_run_explores_with_state_dependent_noise_and_exports_its_mean(tmp_path):
+    """--sde: SB3's gSDE; the noise matrix acts on the actor's last hidden layer, the policy file is the mean."""
+    config = TrainConfig(strategy="vanilla", timesteps=2048, seed=5, use_sde=True, sde_sample_freq=4,
+                         log_std_init=-2.0, **SMALL)
+    result = train(config, tmp_path / "a", progress=False)
+    policy = result.model.policy
+    assert result.model.use_sde and result.model.sde_sample_freq == 4
+    assert tuple(policy.log_std.shape) == (64, 2)  # one noise scale per hidden unit and action
+    desc = json.loads((tmp_path / "a" / "policy.json").read_text())
+    assert desc["training"]["config"]["use_sde"] is True
+    ctrl = load_policy_controller(result.policy_path, config.vehicle)
+    obs_batch = np.random.default_rng(1).normal(0, 1.0, (32, 6)).astype(np.float32)
+    with torch.no_grad():
+        mean = policy._predict(torch.as_tensor(obs_batch), True).numpy()
+        policy.reset_noise(1)
+        near = policy.get_distribution(torch.zeros((1, 6))).distribution.stddev.numpy()
+        far = policy.get_distribution(torch.tensor([[3.0, 3.0, 0, 0, 0, 0]])).distribution.stddev.numpy()
+    np.testing.assert_allclose([ctrl.action(o) for o in obs_batch], mean, atol=1e-6)
+    assert not np.allclose(near, far)  # state-dependent
+    ckpt = sorted((tmp_path / "a" / "checkpoints").glob("*.zip"))[-1]
+    resumed = train(replace(config, timesteps=3072), tmp_path / "b", resume=ckpt, progress=False)
+    assert resumed.model.use_sde and resumed.timesteps >= 3072
+    with pytest.raises(ValueError, match="sde_sample_freq"):
+        TrainConfig(use_sde=True, sde_sample_freq=0)
+
+
 def test_curriculum_advances_through_the_scaled_table_6_4(tmp_path):
     config = TrainConfig(strategy="curriculum", timesteps=4096, **SMALL)
     assert [p for p, _ in config.schedule] == [p for p, _ in CURRICULUM_TABLE_6_4]
@@ -125,13 +151,15 @@ def test_eval_selection_scores_deterministic_validation_episodes(tmp_path):
         desc["training"]["best_eval_mean_return"]
 
 
-def test_each_curriculum_stage_starts_with_fresh_exploration():
-    """At a stage boundary the best parameters come back and the std is log_std_init again."""
+@pytest.mark.parametrize("use_sde", [False, True])
+def test_each_curriculum_stage_starts_with_fresh_exploration(use_sde):
+    """At a stage boundary the best parameters come back and the std (with gSDE: the noise
+    matrix's scales) is log_std_init again."""
     from types import SimpleNamespace
 
     from training.ppo import CurriculumCallback, make_model, make_vec_env
 
-    config = TrainConfig(strategy="curriculum", timesteps=4096, **SMALL)
+    config = TrainConfig(strategy="curriculum", timesteps=4096, use_sde=use_sde, **SMALL)
     env = make_vec_env(config)
     model = make_model(config, env, None)
     with torch.no_grad():

@@ -6,6 +6,10 @@
   by the env. The deterministic action is ``tanh(...)`` of the MLP, exactly what the
   numpy controller evaluates. (Squashing the samples too, as SAC does, would change
   the log-likelihood; SB3's PPO does not support it.)
+* **Exploration**: independent Gaussian noise per step around the mean (the default), or gSDE
+  (``use_sde``, ``birotor train --sde``): noise that is a linear function of the actor's last
+  hidden layer, with weights redrawn every ``sde_sample_freq`` steps, so that it varies with
+  the state and is smooth in time. Either way the policy file holds the mean only.
 * **Environment**: :class:`training.vec_env.BirotorVecEnv`, many worlds in one process.
 * **Best parameters** (5.2.2): after every rollout, the mean return of the last 20
   finished training episodes; when it beats the best so far, the parameters are kept
@@ -134,6 +138,13 @@ class TrainConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     log_std_init: float = -0.5
+    # gSDE (Raffin et al. 2022, "Smooth exploration for robotic reinforcement learning"; SB3's
+    # use_sde): the exploration noise is a linear function of the actor's last hidden layer,
+    # its weights drawn anew every ``sde_sample_freq`` steps (and at each rollout's start), instead
+    # of independent Gaussian noise at every step. ``log_std_init`` then scales that noise matrix
+    # (SB3 zoo's gSDE configurations use -2).
+    use_sde: bool = False
+    sde_sample_freq: int = 4
     reward_scale: float = 0.01
     checkpoint_every: int = 1_000_000
     init: str = "none"  # "pd": behaviour-clone the tuned PD first (training.warmstart)
@@ -168,6 +179,10 @@ class TrainConfig:
             raise ValueError(f"init must be 'none' or 'pd', got {self.init!r}")
         if not isinstance(self.warm_start_samples, int) or self.warm_start_samples < 1:
             raise ValueError(f"warm_start_samples must be a positive integer, got {self.warm_start_samples!r}")
+        if isinstance(self.sde_sample_freq, bool) or not isinstance(self.sde_sample_freq, int) \
+                or self.sde_sample_freq < -1 or self.sde_sample_freq == 0:
+            raise ValueError(f"sde_sample_freq must be -1 (once per rollout) or a positive integer, "
+                             f"got {self.sde_sample_freq!r}")
         if not math.isfinite(self.log_std_init):
             raise ValueError(f"log_std_init must be finite, got {self.log_std_init!r}")
         if self.target_kl is not None and not (math.isfinite(self.target_kl) and self.target_kl > 0):
@@ -474,6 +489,8 @@ def make_model(config: TrainConfig, env: BirotorVecEnv, tensorboard_log: str | N
         target_kl=config.target_kl,
         vf_coef=config.vf_coef,
         max_grad_norm=config.max_grad_norm,
+        use_sde=config.use_sde,
+        sde_sample_freq=config.sde_sample_freq,
         policy_kwargs={"log_std_init": config.log_std_init, "mean_init": hover_action(config.vehicle).tolist()},
         stats_window_size=BEST_WINDOW,
         tensorboard_log=tensorboard_log,

@@ -55,6 +55,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="pd: clone the tuned PD (behaviour cloning) before PPO (training.warmstart)")
     parser.add_argument("--log-std-init", type=float, default=-0.5,
                         help="initial log std of the Gaussian policy, normalized units (default -0.5)")
+    parser.add_argument("--sde", action="store_true",
+                        help="generalized state-dependent exploration (stable-baselines3's use_sde): noise that is "
+                             "a function of the state, redrawn every --sde-sample-freq steps; use with "
+                             "--log-std-init -2")
+    parser.add_argument("--sde-sample-freq", type=int, default=4,
+                        help="with --sde: steps between new noise weights, -1 once per rollout (default 4)")
     parser.add_argument("--learning-rate", type=float, default=3e-4, help="Adam step size (default 3e-4)")
     parser.add_argument("--lr-schedule", choices=["constant", "linear"], default="constant",
                         help="linear: anneal the step size to 0 over the run (the curriculum: over each stage); "
@@ -84,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
         gamma=args.gamma,
         init=args.init,
         log_std_init=args.log_std_init,
+        use_sde=args.sde,
+        sde_sample_freq=args.sde_sample_freq,
         learning_rate=args.learning_rate,
         lr_schedule=args.lr_schedule,
         target_kl=args.target_kl,
@@ -93,11 +101,14 @@ def run(args: argparse.Namespace) -> int:
     )
     out = args.out or Path("runs/train") / (
         f"{args.strategy}_{'tail' if args.tail else 'notail'}_{args.obs.replace('+', '_')}"
-        f"{'_pdinit' if args.init == 'pd' else ''}_s{args.seed}"
+        f"{'_pdinit' if args.init == 'pd' else ''}{'_sde' if args.sde else ''}_s{args.seed}"
     )
     print(f"training {config.strategy} {'with' if config.tail else 'without'} tail, obs={config.obs}, "
           f"{config.total_timesteps} steps, seed {config.seed} -> {out}", flush=True)
     result = train(config, out, resume=args.resume, progress=not args.no_progress)
-    print(f"done: {result.timesteps} steps; best mean return (last 20 episodes) {result.best_mean_return:.1f}; "
-          f"policy {result.policy_path}")
+    # The best score is what --select ranks by: a return, or minus a settling time in s.
+    score = {"return20": "best mean return of the last 20 episodes", "eval": "best validation mean return",
+             "settling": "best validation mean settling time"}[config.select]
+    value = -result.best_mean_return if config.select == "settling" else result.best_mean_return
+    print(f"done: {result.timesteps} steps; {score} {value:.3f}; policy {result.policy_path}")
     return 0
