@@ -60,6 +60,8 @@ def test_gsde_run_explores_with_state_dependent_noise_and_exports_its_mean(tmp_p
     ckpt = sorted((tmp_path / "a" / "checkpoints").glob("*.zip"))[-1]
     resumed = train(replace(config, timesteps=3072), tmp_path / "b", resume=ckpt, progress=False)
     assert resumed.model.use_sde and resumed.timesteps >= 3072
+    with pytest.raises(ValueError, match="trained with --sde"):
+        train(replace(config, timesteps=3072, use_sde=False), tmp_path / "c", resume=ckpt, progress=False)
     with pytest.raises(ValueError, match="sde_sample_freq"):
         TrainConfig(use_sde=True, sde_sample_freq=0)
 

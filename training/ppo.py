@@ -524,6 +524,10 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
             model = PPO.load(resume, env=env, device="cpu")
         except Exception as exc:  # SB3 raises many types for a bad or mismatched zip
             raise ValueError(f"cannot resume from {resume}: {exc} (do --tail and --obs match the checkpoint?)") from exc
+        if bool(model.use_sde) != config.use_sde:
+            env.close()
+            raise ValueError(f"checkpoint {resume} was trained {'with' if model.use_sde else 'without'} --sde; "
+                             f"resume it {'with' if model.use_sde else 'without'} --sde")
         model.tensorboard_log = str(out_dir / "tb")
     else:
         model = make_model(config, env, str(out_dir / "tb"))
