@@ -77,7 +77,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from training.ppo import TrainConfig, train
+    from training.ppo import SELECTION_KEY, TrainConfig, train
 
     config = TrainConfig(
         strategy=args.strategy,
@@ -106,9 +106,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"training {config.strategy} {'with' if config.tail else 'without'} tail, obs={config.obs}, "
           f"{config.total_timesteps} steps, seed {config.seed} -> {out}", flush=True)
     result = train(config, out, resume=args.resume, progress=not args.no_progress)
-    # The best score is what --select ranks by: a return, or minus a settling time in s.
-    score = {"return20": "best mean return of the last 20 episodes", "eval": "best validation mean return",
-             "settling": "best validation mean settling time"}[config.select]
-    value = -result.best_mean_return if config.select == "settling" else result.best_mean_return
-    print(f"done: {result.timesteps} steps; {score} {value:.3f}; policy {result.policy_path}")
+    # The score --select ranked by, under the name the policy file records it (training.ppo.SELECTION_KEY).
+    print(f"done: {result.timesteps} steps; {SELECTION_KEY[config.select]} {result.best_mean_return:.3f}; "
+          f"policy {result.policy_path}")
     return 0
