@@ -19,7 +19,9 @@ The cases:
   ``InitialStateDistribution.vanilla(3.0)`` with the fixed seed :data:`CASE2_SEED`; the same
   start positions for every vehicle and controller. Policies preferably vanilla-trained.
 * **Case 3** (thesis 6.4, Figs. 6.20, 6.22): the vanilla and the curriculum policy (no tail)
-  from (2, 0) for 5 s; both policy files must exist.
+  from (2, 0) for 5 s; both kinds must exist. Every vanilla policy without tail flies (the
+  shipped ones: Case 2's, and one trained with the curriculum's recipe, so that only the
+  strategy differs), each compared with the curriculum one; the table names each recipe.
 
 Decisions where the thesis is silent (documented in the report too):
 
@@ -30,7 +32,8 @@ Decisions where the thesis is silent (documented in the report too):
   normalized error is held to the end of the run, so every time step averages over all
   episodes (an escaped episode keeps counting as far away, not as vanished).
 * Policies are found by their description (``vehicle.tail``, ``training.config.strategy``),
-  not by their file names; among several of the same kind the first by name is used.
+  not by their file names; among several of the same kind the first by name is used (except
+  for Case 3's vanilla policies, above).
 """
 
 from __future__ import annotations
@@ -97,6 +100,7 @@ class ControllerChoice:
     tail: bool
     policy_path: Path | None = None
     strategy: str | None = None
+    name: str | None = None  # tells apart two policies of one strategy (Case 3's vanillas): the file's stem
 
     def __post_init__(self) -> None:
         if self.kind not in CONTROLLER_KINDS:
@@ -110,7 +114,9 @@ class ControllerChoice:
 
     @property
     def label(self) -> str:
-        """File-name friendly: ``pd_no_tail``, ``policy_vanilla_tail``."""
+        """File-name friendly: ``pd_no_tail``, ``policy_vanilla_tail`` (``policy_<name>`` when named)."""
+        if self.kind == "policy" and self.name:
+            return f"policy_{self.name}"
         middle = f"_{self.strategy}" if self.kind == "policy" and self.strategy else ""
         return f"{self.kind}{middle}_{vehicle_key(self.tail)}"
 
@@ -118,6 +124,8 @@ class ControllerChoice:
     def title(self) -> str:
         """Human readable: ``PD, no tail``, ``PPO (vanilla), tail``."""
         name = "PD" if self.kind == "pd" else f"PPO ({self.strategy or 'unknown training'})"
+        if self.kind == "policy" and self.name:
+            name = f"PPO ({self.strategy or 'unknown training'}, {self.name})"
         return f"{name}, {'tail' if self.tail else 'no tail'}"
 
     def build(self, config: SimConfig):  # -> Controller
@@ -138,6 +146,26 @@ class PolicyFile:
     path: Path
     tail: bool
     strategy: str | None
+    recipe: str = ""  # how it was trained, in a few words (:func:`recipe_text`)
+
+
+SELECTION_WORDS = {"return20": "best of the last 20 training episodes", "eval": "best validation return",
+                   "settling": "best validation settling time"}
+
+
+def recipe_text(config: dict) -> str:
+    """The training recipe of a policy description's ``training.config`` in a few words: what
+    sets two policies of one strategy apart (exploration, step size, selection, steps)."""
+    if not config:
+        return ""
+    words = ["gSDE" if config.get("use_sde") else "Gaussian noise",
+             "step size annealed" if config.get("lr_schedule") == "linear" else "constant step size"]
+    if config.get("select") in SELECTION_WORDS:
+        words.append(SELECTION_WORDS[config["select"]])
+    steps = config.get("total_timesteps") or config.get("timesteps")
+    if isinstance(steps, int | float) and steps > 0:
+        words.append(f"{steps / 1e6:g} M steps")
+    return ", ".join(words)
 
 
 def find_policies(policy_dir: Path) -> list[PolicyFile]:
@@ -161,8 +189,21 @@ def find_policies(policy_dir: Path) -> list[PolicyFile]:
         config: dict = training["config"] if isinstance(training.get("config"), dict) else {}
         strategy = config.get("strategy")
         npz = json_path.with_suffix(".npz")
-        found.append(PolicyFile(npz, bool(desc["vehicle"].get("tail", False)), strategy if strategy else None))
+        found.append(PolicyFile(npz, bool(desc["vehicle"].get("tail", False)), strategy if strategy else None,
+                                recipe_text(config)))
     return found
+
+
+def policy_recipe(npz_path: Path | None) -> str:
+    """:func:`recipe_text` of the policy file's description ("" if it cannot be read)."""
+    if npz_path is None:
+        return ""
+    try:
+        desc = json.loads(npz_path.with_suffix(".json").read_text())
+        config = desc["training"]["config"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        return ""
+    return recipe_text(config) if isinstance(config, dict) else ""
 
 
 def pick_policy(policies: Sequence[PolicyFile], tail: bool, preference: Sequence[str]) -> PolicyFile | None:
@@ -394,7 +435,7 @@ def plan_case(options: CaseOptions, runs_dir: Path) -> Plan:
     policies = find_policies(options.policies_dir) if "policy" in options.controllers else []
     duration = options.run_duration
     if options.case == 3:
-        chosen: dict[str, PolicyFile] = {}
+        chosen: dict[str, list[PolicyFile]] = {}
         for strategy in ("vanilla", "curriculum"):
             match = [p for p in policies if not p.tail and p.strategy == strategy]
             if not match:
@@ -404,12 +445,16 @@ def plan_case(options: CaseOptions, runs_dir: Path) -> Plan:
                     f"found {[p.path.name + f' ({vehicle_key(p.tail)}, {p.strategy})' for p in policies] or 'none'}. "
                     f"Train it with: birotor train --strategy {strategy}"
                 )
-            chosen[strategy] = match[0]
-        for strategy, pf in chosen.items():
-            choice = ControllerChoice("policy", False, pf.path, strategy)
-            path = runs_dir / f"{choice.label}.mcap"
-            plan.choices[choice.label] = choice
-            plan.groups[choice.label] = [Episode(3, 0, choice, _start_state(False, CASE3_START), duration, path, None)]
+            # Every vanilla policy flies (a second one named by its file: e.g. one trained with the
+            # curriculum's recipe, for a comparison of the strategies alone); the first curriculum one.
+            chosen[strategy] = match if strategy == "vanilla" else match[:1]
+        for strategy, pfs in chosen.items():
+            for k, pf in enumerate(pfs):
+                choice = ControllerChoice("policy", False, pf.path, strategy, pf.path.stem if k else None)
+                path = runs_dir / f"{choice.label}.mcap"
+                plan.choices[choice.label] = choice
+                plan.groups[choice.label] = [
+                    Episode(3, 0, choice, _start_state(False, CASE3_START), duration, path, None)]
         return plan
 
     starts = case2_starts(options.episodes, options.seed) if options.case == 2 else np.array([CASE1_START])
@@ -976,40 +1021,57 @@ def _case3(plan: Plan, ev: Evaluated, titles: dict[str, str], plots_dir: Path, o
         choice = plan.choices[label]
         m = res.metrics
         sse = m["steady_state_error"] or {}
-        rows.append([titles[label], f"`{res.path.name}`", fmt(m["settling_time_x"]), fmt(m["settling_time"]),
-                     fmt(sse.get("p_x")), fmt(sse.get("p_y")), fmt(sse.get("theta")), fmt(m["total_reward"], 1),
-                     fmt(m["terminated"]), THESIS_CASE3[choice.strategy or ""]])
-        data[label] = {"strategy": choice.strategy, "settling_time_x": m["settling_time_x"],
+        recipe = policy_recipe(choice.policy_path)
+        rows.append([titles[label], recipe or "-", f"`{res.path.name}`", fmt(m["settling_time_x"]),
+                     fmt(m["settling_time"]), fmt(_mm(sse.get("p_x")), 2), fmt(_mm(sse.get("p_y")), 2),
+                     fmt(sse.get("theta"), 4),
+                     fmt(m["total_reward"], 1), fmt(m["terminated"]), THESIS_CASE3[choice.strategy or ""]])
+        data[label] = {"strategy": choice.strategy, "title": titles[label], "recipe": recipe,
+                       "settling_time_x": m["settling_time_x"],
                        "settling_time": m["settling_time"], "steady_state_error": sse,
                        "total_reward": m["total_reward"], "terminated": m["terminated"]}
     if options.plots and runs:
         plots.append(plot_case3(runs, titles, plots_dir / "case3_vanilla_vs_curriculum.png"))
     sections = ["### Vanilla vs curriculum (no tail) from (2, 0), thesis 6.4\n\n" + md_table(
-        ["policy", "run file", "settling p_x [s]", "settling ‖p‖/‖p0‖ [s]", "steady p_x [m]", "steady p_y [m]",
-         "steady theta [rad]", "total reward", "left box", "thesis"], rows), _answer_case3(data)]
+        ["policy", "training", "run file", "settling p_x [s]", "settling ‖p‖/‖p0‖ [s]", "steady p_x [mm]",
+         "steady p_y [mm]", "steady theta [rad]", "total reward", "left box", "thesis"], rows), _answer_case3(data)]
     return sections, data, plots
 
 
+def _mm(metres: float | None) -> float | None:
+    return None if metres is None else 1000.0 * metres
+
+
 def _answer_case3(data: dict[str, dict[str, Any]]) -> str:
-    """Curriculum vs vanilla in one sentence each: settling and steady-state position error."""
-    by = {d["strategy"]: d for d in data.values()}
+    """Curriculum vs each vanilla policy: settling and steady-state position error, one line each."""
     lines = ["### Curriculum or vanilla, and by how much"]
-    v, c = by.get("vanilla"), by.get("curriculum")
-    if v is None or c is None:
+    vanillas = [d for d in data.values() if d["strategy"] == "vanilla"]
+    c = next((d for d in data.values() if d["strategy"] == "curriculum"), None)
+    if not vanillas or c is None:
         return "\n".join([*lines, "- only one policy ran, no comparison."])
 
     def offset(d: dict[str, Any]) -> float | None:
         sse = d["steady_state_error"] or {}
         return None if "p_x" not in sse else float(math.hypot(sse["p_x"], sse.get("p_y", 0.0)))
 
-    for name, d in (("vanilla", v), ("curriculum", c)):
+    for d in (*vanillas, c):
         state = "leaves the 10 m box" if d["terminated"] else (
             f"settles (p_x) in {fmt(d['settling_time_x'])} s" if d["settling_time_x"] is not None else "never settles")
-        lines.append(f"- {name}: {state}; steady-state position error {fmt(offset(d))} m.")
-    a, b = v["settling_time_x"], c["settling_time_x"]
-    if a is not None and b is not None:
-        better = "curriculum" if b < a else "vanilla"
-        lines.append(f"- {better} settles faster by {fmt(abs(a - b))} s.")
+        lines.append(f"- {d.get('title', d['strategy'])}: {state}; steady-state position error "
+                     f"{fmt(_mm(offset(d)), 2)} mm.")
+    for v in vanillas:
+        parts = []
+        a, b = v["settling_time_x"], c["settling_time_x"]
+        if a is not None and b is not None and a != b:
+            parts.append(f"settles {'faster' if b < a else 'slower'} by {fmt(abs(a - b))} s")
+        oa, ob = offset(v), offset(c)
+        if oa is not None and ob is not None and oa != ob:
+            parts.append(f"{'less' if ob < oa else 'more'} steady-state position error "
+                         f"({fmt(_mm(ob), 2)} against {fmt(_mm(oa), 2)} mm)")
+        both = a is not None and b is not None and b < a and oa is not None and ob is not None and ob < oa
+        verdict = "beats it on both" if both else "does not beat it on both"
+        lines.append(f"- Curriculum against {v.get('title', 'vanilla')}: " + (", ".join(parts) or "no difference")
+                     + f"; {verdict}.")
     lines.append("- Thesis: curriculum settles in less than 1 s with much less steady-state error than vanilla.")
     return "\n".join(lines)
 

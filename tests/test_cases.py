@@ -121,6 +121,34 @@ def test_case3_compares_vanilla_and_curriculum(tmp_path, capsys):
     assert "settles in less than 1 s" in report
 
 
+def test_case3_flies_every_vanilla_policy_against_the_curriculum(tmp_path, capsys):
+    _policy(tmp_path, "v", False, "vanilla", seed=1)
+    _policy(tmp_path, "v_same_recipe", False, "vanilla", seed=4)  # a second one: named by its file
+    _policy(tmp_path, "c", False, "curriculum", seed=2)
+    out = tmp_path / "c3"
+    assert main(["cases", "3", "--out", str(out), "--policy-dir", str(tmp_path), "--duration", "0.5",
+                 "--no-plots"]) == 0
+    capsys.readouterr()
+    names = sorted(p.name for p in (out / "runs").glob("*.mcap"))
+    assert names == ["policy_curriculum_no_tail.mcap", "policy_v_same_recipe.mcap", "policy_vanilla_no_tail.mcap"]
+    report = (out / "report.md").read_text()
+    assert "- Curriculum against PPO (vanilla), no tail:" in report
+    assert "- Curriculum against PPO (vanilla, v_same_recipe), no tail:" in report
+    assert "Gaussian noise, constant step size" in report  # the training column (the description's config)
+
+
+def test_recipe_text_names_what_sets_two_policies_of_one_strategy_apart():
+    from birotor.cases import recipe_text
+
+    assert recipe_text({"use_sde": True, "lr_schedule": "linear", "select": "settling",
+                        "total_timesteps": 10_000_000}) == \
+        "gSDE, step size annealed, best validation settling time, 10 M steps"
+    assert recipe_text({"strategy": "curriculum", "lr_schedule": "constant", "select": "return20",
+                        "total_timesteps": 10_750_000}) == \
+        "Gaussian noise, constant step size, best of the last 20 training episodes, 10.75 M steps"
+    assert recipe_text({}) == ""
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
@@ -209,5 +237,7 @@ def test_the_shipped_policies_cover_every_case():
     for tail in (False, True):
         assert (tail, "p2p") in have and (tail, "vanilla") in have, have
     assert (False, "curriculum") in have, have
+    # Two vanilla policies without tail: Case 2 flies vanilla_no_tail (first by name), Case 3 both.
+    assert cases.pick_policy(shipped, False, cases.POLICY_PREFERENCE[2]).path.name == "vanilla_no_tail.npz"
     for p in shipped:  # and each one loads (sha256, shapes, description)
         load_policy_controller(p.path, VehicleParams.for_tail(p.tail))
