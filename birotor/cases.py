@@ -146,7 +146,6 @@ class PolicyFile:
     path: Path
     tail: bool
     strategy: str | None
-    recipe: str = ""  # how it was trained, in a few words (:func:`recipe_text`)
 
 
 SELECTION_WORDS = {"return20": "best of the last 20 training episodes", "eval": "best validation return",
@@ -189,8 +188,7 @@ def find_policies(policy_dir: Path) -> list[PolicyFile]:
         config: dict = training["config"] if isinstance(training.get("config"), dict) else {}
         strategy = config.get("strategy")
         npz = json_path.with_suffix(".npz")
-        found.append(PolicyFile(npz, bool(desc["vehicle"].get("tail", False)), strategy if strategy else None,
-                                recipe_text(config)))
+        found.append(PolicyFile(npz, bool(desc["vehicle"].get("tail", False)), strategy if strategy else None))
     return found
 
 
