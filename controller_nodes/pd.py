@@ -29,6 +29,15 @@ from sim_node.params import VehicleParams
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 
 
+def yaml_error_line(exc: yaml.YAMLError) -> str:
+    """PyYAML's multi-line report as one line: ``line L, column C: problem`` (1-based, as editors count)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+    context = getattr(exc, "context", None)
+    where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+    return f"{where}{problem}" + (f" ({context})" if context else "")
+
+
 @dataclass(frozen=True)
 class PDGains:
     """Gains of the cascaded PD (Table 6.1 names). Tail gains are used only with tail.
@@ -102,7 +111,7 @@ class PDGains:
         try:
             data = yaml.safe_load(path.read_text())
         except yaml.YAMLError as exc:
-            raise ValueError(f"{path}: not valid YAML: {exc}") from exc
+            raise ValueError(f"{path}: not valid YAML: {yaml_error_line(exc)}") from exc
         except (OSError, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: cannot read gains file: {exc}") from exc
         if not isinstance(data, dict):

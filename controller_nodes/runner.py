@@ -7,6 +7,7 @@ file records.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,8 @@ from controller_nodes.base import Controller, error_state
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import normalized_action, out_of_box, reward
 from sim_node.world import World
+
+PROGRESS_EVERY = 1000  # steps between progress calls
 
 
 @dataclass
@@ -49,8 +52,12 @@ def run(
     config: SimConfig | None = None,
     world: World | None = None,
     stop_on_exit: bool = True,
+    progress: Callable[[int], None] | None = None,
 ) -> Trajectory:
-    """Fly ``controller`` from ``start`` for ``duration`` seconds (or until it leaves the box)."""
+    """Fly ``controller`` from ``start`` for ``duration`` seconds (or until it leaves the box).
+
+    ``progress(k)``, if given, is called every ``PROGRESS_EVERY`` steps (a progress bar).
+    """
     vehicle = controller.vehicle
     world = world or World(vehicle, config)
     n = round(duration / world.config.dt)
@@ -70,6 +77,8 @@ def run(
         commands[k] = world.last_command
         thrust[k] = world.rotor_thrust
         forces[k] = world.last_forces
+        if progress is not None and k % PROGRESS_EVERY == 0:
+            progress(k)
         if stop_on_exit and out_of_box(error_state(state, goal)):
             terminated = True
             break

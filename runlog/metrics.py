@@ -148,6 +148,35 @@ def step_rewards(vehicle: VehicleParams, errors: np.ndarray, commands: np.ndarra
     return reward(errors, normalized_action(commands, vehicle), vehicle)
 
 
+def _describe_one(desc: Any) -> str:
+    if not isinstance(desc, dict):
+        return "unknown"
+    kind = str(desc.get("type", "unknown"))
+    if kind == "policy" and desc.get("file"):
+        return f"policy {str(desc['file']).rsplit('.', 1)[0]}"
+    return kind
+
+
+def controller_label(metadata: dict[str, Any]) -> str:
+    """Which controller flew, for people: ``pd``, ``policy vanilla_no_tail``, or with a live swap
+    ``pd, then policy p2p_no_tail from 1 s`` (the run metadata's ``controller`` and ``swap``)."""
+    label = _describe_one(metadata.get("controller"))
+    swap = metadata.get("swap")
+    if isinstance(swap, dict):
+        at = swap.get("at")
+        when = f" from {at:g} s" if isinstance(at, (int, float)) else ""
+        label += f", then {_describe_one(swap.get('controller'))}{when}"
+    return label
+
+
+def _swap_summary(swap: Any) -> dict[str, Any] | None:
+    if not isinstance(swap, dict):
+        return None
+    desc = swap.get("controller")
+    return {"at": swap.get("at"), "to": swap.get("to"),
+            "controller": desc.get("type") if isinstance(desc, dict) else None}
+
+
 def evaluate(run: Run) -> dict[str, Any]:
     """The ``birotor eval --json`` object of one run (see the module docstring)."""
     problems = list(run.problems)
@@ -156,6 +185,8 @@ def evaluate(run: Run) -> dict[str, Any]:
     out: dict[str, Any] = {
         "file": str(run.path),
         "controller": run.controller,
+        "controller_detail": controller_label(run.metadata),
+        "swap": _swap_summary(run.metadata.get("swap")),
         "vehicle": None if vehicle is None else ("tail" if vehicle.tail else "no_tail"),
         "partial": run.partial,
         "settling_time_x": None,
@@ -181,6 +212,11 @@ def evaluate(run: Run) -> dict[str, Any]:
     out["start"] = [float(v) for v in states[0]]
     out["settling_time_x"] = settling_time_x(t, states[:, 0], goal[0])
     out["settling_time"] = settling_time_normalized(t, states[:, :2], goal)
+    # Bands relative to a zero offset are empty: say why the figures are null, not "never settles".
+    if states[0, 0] == goal[0]:
+        problems.append("p_x starts at the goal: settling_time_x is undefined (a band of 2 % of 0 m)")
+    if states[0, 0] == goal[0] and states[0, 1] == goal[1]:
+        problems.append("the start is the goal: settling_time is undefined (|p(0) - g| = 0)")
     out["steady_state_error"] = steady_state_error(t, errors, vehicle.state_names)
     out["terminated"] = bool(np.any(out_of_box(errors)))
     if len(run.cmd_thrust) == 0:

@@ -16,8 +16,11 @@ if TYPE_CHECKING:
     from runlog.reader import Run
 
 
-def plot_run(run: Run, out_dir: str | Path) -> list[Path]:
-    """Write ``<stem>_states.png``, ``<stem>_angles.png``, ``<stem>_commands.png``; return their paths."""
+def plot_run(run: Run, out_dir: str | Path, stem: str | None = None) -> list[Path]:
+    """Write ``<stem>_states.png``, ``<stem>_angles.png``, ``<stem>_commands.png``; return their paths.
+
+    ``stem`` defaults to the run file's stem; ``birotor eval`` passes a longer one when two runs
+    given together share a file name (``exp1/pd.mcap`` and ``exp2/pd.mcap``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -25,7 +28,7 @@ def plot_run(run: Run, out_dir: str | Path) -> list[Path]:
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    stem = run.path.stem
+    stem = stem or run.path.stem
     written: list[Path] = []
     vehicle = run.vehicle
     if vehicle is None or len(run.state) == 0:

@@ -310,7 +310,7 @@ def test_bad_policy_files_fail_before_any_process(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("text", "message"), [
-    ("k_px: [1.0, 2.0\n", "not valid YAML"),
+    ("k_px: [1.0, 2.0\n", "not valid YAML: line 2, column 1: expected ',' or ']'"),
     ("k_pz: 1.0\n", "unknown PD gain"),
     ("- 1\n- 2\n", "expected a mapping"),
     ("k_px: fast\n", "k_px"),
@@ -319,8 +319,9 @@ def test_bad_gains_files_fail_before_any_process(tmp_path: Path, text: str, mess
     gains = tmp_path / "gains.yaml"
     gains.write_text(text)
     plan = fly_cmd.plan_from_args(fly_args(gains=gains, out=tmp_path / "x.mcap"))
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=message) as err:
         fly_cmd.fly(plan, tmp_path / "work")
+    assert "\n" not in str(err.value)
     assert not list((tmp_path / "work").glob("*.log")) if (tmp_path / "work").exists() else True
     assert not (tmp_path / "x.mcap").exists()
 
@@ -330,6 +331,12 @@ def test_bad_gains_files_fail_before_any_process(tmp_path: Path, text: str, mess
     ({"duration": math.inf}, "--duration"),
     ({"start": (math.nan, 0.0)}, "--start"),
     ({"swap_at": 1.0, "swap_to": "policy"}, "--swap-policy"),
+    ({"swap_at": 1.0, "swap_to": "policy", "swap_policy": "p2p_no_tail", "swap_gains": Path("g.yaml")},
+     "--swap-gains applies to --swap-to pd"),
+    ({"controller": "policy", "policy": "p2p_no_tail", "gains": Path("g.yaml")}, "--gains applies to --controller pd"),
+    ({"seed": -5}, "--seed must be a non-negative integer"),
+    ({"duration": 0.001}, "shorter than one step"),
+    ({"start": (5.5, 0.0)}, r"outside the box of \+-5 m in x and in y"),
 ])
 def test_out_of_range_fly_options_are_errors(overrides: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):

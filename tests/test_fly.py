@@ -97,7 +97,11 @@ def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None
     )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result["graph"]["late_steps"] == "0" and result["steps"] == 200
+    graph = result["graph"]
+    assert graph["late_steps"] == 0 and graph["steps"] == 200 and graph["rejected_commands"] == 0
+    assert result["steps"] == 200 and result["controller"] == "pd"
+    assert result["controller_detail"] == "pd, then pd from 1 s"
+    assert result["swap"] == {"at": 1.0, "to": "pd_2", "controller": "pd"}
     run = read_run(out)
     assert run.metadata["swap"]["at"] == 1.0 and run.metadata["swap"]["controller"]["gains"]["k_px"] == 1.5
     gains_a = PDGains.from_dict(run.metadata["controller"]["gains"])
@@ -117,7 +121,7 @@ def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None
         ({"swap_at": 9.0, "swap_to": "pd"}, "--swap-at must be within"),
         ({"controller": "policy"}, "--policy"),
         ({"gains": Path("/nonexistent.yaml")}, "no such file"),
-        ({"start": (9.0, 0.0)}, "more than 5"),
+        ({"start": (9.0, 0.0)}, "outside the box of"),
     ],
 )
 def test_bad_fly_options_are_one_line_errors(overrides: dict, message: str) -> None:

@@ -153,7 +153,7 @@ def test_rollout_bad_input_is_a_one_line_error(tmp_path, capsys):
         (["--controller", "policy"], "needs --policy"),
         (["--controller", "policy", "--policy", str(tmp_path / "none.npz")], ""),
         (["--controller", "pd", "--duration", "0"], "--duration"),
-        (["--controller", "pd", "--start", "9", "0"], "more than 5.0 m"),
+        (["--controller", "pd", "--start", "9", "0"], "outside the box of"),
         (["--controller", "pd", "--start", "nan", "0"], "finite"),
         (["--controller", "pd", "--gains", str(tmp_path / "missing.yaml")], "cannot read gains"),
     ]

@@ -36,6 +36,7 @@ import json
 import math
 import sys
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -512,24 +513,29 @@ class TrainResult:
 def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progress: bool = True) -> TrainResult:
     """Train per ``config``; write TensorBoard logs, checkpoints, ``final_model.zip`` and the best policy."""
     torch.set_num_threads(1)
+    # A bad --resume is refused before anything is written to out_dir.
     if resume is not None and not Path(resume).is_file():
-        raise ValueError(f"checkpoint {resume} does not exist")  # before anything is written
+        raise ValueError(f"checkpoint {resume} does not exist")
+    if resume is not None and not zipfile.is_zipfile(resume):
+        raise ValueError(f"{resume} is not a stable-baselines3 checkpoint (a .zip from checkpoints/ or "
+                         "final_model.zip of a `birotor train` run)")
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     env = make_vec_env(config)
     if resume is not None:
         resume = Path(resume)
         try:
             model = PPO.load(resume, env=env, device="cpu")
         except Exception as exc:  # SB3 raises many types for a bad or mismatched zip
+            env.close()
             raise ValueError(f"cannot resume from {resume}: {exc} (do --tail and --obs match the checkpoint?)") from exc
         if bool(model.use_sde) != config.use_sde:
             env.close()
             raise ValueError(f"checkpoint {resume} was trained {'with' if model.use_sde else 'without'} --sde; "
                              f"resume it {'with' if model.use_sde else 'without'} --sde")
         model.tensorboard_log = str(out_dir / "tb")
-    else:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    if resume is None:
         model = make_model(config, env, str(out_dir / "tb"))
         if config.init == "pd":
             from controller_nodes.pd import PDGains

@@ -35,16 +35,39 @@ def _fmt(value: Any, unit: str = "") -> str:
     return f"{value}{unit}"
 
 
+def distinct_names(paths: list[Path]) -> list[str]:
+    """Short names that tell the runs apart: the file name, or where two runs share it, as many
+    trailing path parts as it takes (``exp1/pd.mcap``, ``exp2/pd.mcap``); the same file given
+    twice gets ``#2``."""
+    parts = [Path(p).resolve().parts for p in paths]
+    depth = [1] * len(paths)
+    while True:
+        names = ["/".join(pp[-d:]) for pp, d in zip(parts, depth, strict=True)]
+        clash = [i for i, n in enumerate(names) if depth[i] < len(parts[i])
+                 and any(m == n and parts[j] != parts[i] for j, m in enumerate(names))]
+        if not clash:
+            break
+        for i in clash:
+            depth[i] += 1
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        seen[n] = seen.get(n, 0) + 1
+        out.append(n if seen[n] == 1 else f"{n}#{seen[n]}")
+    return out
+
+
 def table(results: list[dict[str, Any]]) -> str:
     """A readable table: one row per metric, one column per run."""
+    labels = distinct_names([Path(r["file"]) for r in results])
     names: list[str] = []
     for r in results:
         for n in (r.get("steady_state_error") or {}):
             if n not in names:
                 names.append(n)
     rows: list[tuple[str, list[str]]] = [
-        ("run", [Path(r["file"]).name + (" (partial)" if r["partial"] else "") for r in results]),
-        ("controller", [_fmt(r["controller"]) for r in results]),
+        ("run", [name + (" (partial)" if r["partial"] else "") for name, r in zip(labels, results, strict=True)]),
+        ("controller", [_fmt(r.get("controller_detail") or r["controller"]) for r in results]),
         ("vehicle", [_fmt(r["vehicle"]) for r in results]),
         ("start [p_x, p_y]", [_fmt(None if r["start"] is None else f"({r['start'][0]:.3g}, {r['start'][1]:.3g})")
                               for r in results]),
@@ -66,9 +89,9 @@ def table(results: list[dict[str, Any]]) -> str:
         lines.append("  ".join([label.ljust(width), *(c.rjust(w) for c, w in zip(cells, cols, strict=True))]))
         if label == "run":
             lines.append("-" * len(lines[0]))
-    for r in results:
+    for name, r in zip(labels, results, strict=True):
         for p in r["problems"]:
-            lines.append(f"! {Path(r['file']).name}: {p}")
+            lines.append(f"! {name}: {p}")
     return "\n".join(lines)
 
 
@@ -89,14 +112,15 @@ def run(args: argparse.Namespace) -> int:
 
     results: list[dict[str, Any]] = []
     failed = 0
-    for path in args.runs:
+    stems = [name.rsplit(".", 1)[0].replace("/", "_") for name in distinct_names(args.runs)]
+    for path, stem in zip(args.runs, stems, strict=True):
         try:
             run_data = read_run(path)
             result = evaluate(run_data)
             if args.plots is not None:
                 from runlog.plots import plot_run
 
-                result["plots"] = [str(p) for p in plot_run(run_data, args.plots)]
+                result["plots"] = [str(p) for p in plot_run(run_data, args.plots, stem=stem)]
         except (ValueError, OSError) as exc:
             print(f"birotor eval: error: {path}: {exc}" if str(path) not in str(exc) else f"birotor eval: error: {exc}",
                   file=sys.stderr)

@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 
 from sim_node.params import SimConfig, VehicleParams
-from sim_node.task import BOX_HALF_WIDTH
+
+from .checks import check_duration, check_positions, check_seed
 
 HELP = "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"
 DEFAULT_START = (2.0, 0.0)
@@ -149,17 +150,15 @@ def _policy_path(value: str | None) -> str:
 
 def plan_from_args(args: argparse.Namespace) -> FlyPlan:
     """Validate the command line into a :class:`FlyPlan` (ValueError names what is wrong)."""
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")
-    for name, pair in (("--start", args.start), ("--goal", args.goal)):
-        if not all(math.isfinite(v) for v in pair):
-            raise ValueError(f"{name} must be finite numbers, got {list(pair)}")
-    if max(abs(args.start[0] - args.goal[0]), abs(args.start[1] - args.goal[1])) > BOX_HALF_WIDTH:
-        raise ValueError(f"the start is more than {BOX_HALF_WIDTH} m from the goal: the run would end at once (4.20)")
+    check_duration(args.duration, SimConfig().dt)
+    check_positions(args.start, args.goal)
+    check_seed(args.seed)
     if args.controller == "policy" and not args.policy:
         raise ValueError("--controller policy needs --policy FILE")
     if args.controller == "pd" and args.policy:
         raise ValueError("--policy applies to --controller policy")
+    if args.controller == "policy" and args.gains:
+        raise ValueError("--gains applies to --controller pd")
     if (args.swap_at is None) != (args.swap_to is None):
         raise ValueError("--swap-at and --swap-to go together")
     if args.swap_at is not None and not (math.isfinite(args.swap_at) and 0 <= args.swap_at < args.duration):
@@ -170,6 +169,8 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
         raise ValueError("--swap-to policy needs --swap-policy FILE")
     if args.swap_to == "pd" and args.swap_policy:
         raise ValueError("--swap-policy applies to --swap-to policy")
+    if args.swap_to == "policy" and args.swap_gains:
+        raise ValueError("--swap-gains applies to --swap-to pd")
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         raise ValueError(f"--domain-id must be in 0..232, got {args.domain_id}")
     vehicle = VehicleParams.for_tail(args.tail)
@@ -309,6 +310,28 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
                      rss_mb=peak, pids=pids)
 
 
+_COUNTS = ("steps", "late_steps", "stale_replies", "rejected_commands", "clamped_commands", "motor_cut_steps",
+           "missed_steps")
+_FIGURES = ("steps_per_second", "latency_p50_ms", "latency_p99_ms", "jitter_p50_ms", "jitter_p99_ms")
+
+
+def graph_summary(final: dict[str, str], mode: str, result: FlyResult) -> dict[str, Any]:
+    """The sim's last ``/diagnostics`` report (strings, as diagnostic_msgs carries them) as JSON
+    numbers: counts as ints, rates and percentiles as floats, None where the report lacks one."""
+
+    def number(key: str, kind: type) -> Any:
+        try:
+            return kind(final[key])
+        except (KeyError, ValueError):
+            return None
+
+    out: dict[str, Any] = {"mode": mode, "domain_id": result.domain_id}
+    out.update({k: number(k, int) for k in _COUNTS})
+    out.update({k: number(k, float) for k in _FIGURES})
+    out["wall_time"] = round(result.wall_time, 3)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     from birotor.graph import sim_diagnostics
     from runlog.metrics import evaluate
@@ -328,11 +351,7 @@ def run(args: argparse.Namespace) -> int:
     diags = sim_diagnostics(result.out)
     final = diags[-1] if diags else {}
     evaluation = evaluate(read_run(result.out))
-    evaluation["graph"] = {
-        "mode": plan.mode, "domain_id": result.domain_id, "steps": final.get("steps"),
-        "late_steps": final.get("late_steps"), "rejected_commands": final.get("rejected_commands"),
-        "steps_per_second": final.get("steps_per_second"), "wall_time": round(result.wall_time, 3),
-    }
+    evaluation["graph"] = graph_summary(final, plan.mode, result)
     if args.json:
         from birotor.commands.evaluate import _json_safe
 
@@ -341,8 +360,11 @@ def run(args: argparse.Namespace) -> int:
     from birotor.commands.evaluate import table
 
     g = evaluation["graph"]
-    print(f"fly {plan.mode} on ROS_DOMAIN_ID {result.domain_id}: {g['steps']} steps, {g['late_steps']} late, "
-          f"{g['rejected_commands']} rejected commands, {g['steps_per_second']} steps/s; "
-          f"{result.wall_time:.1f} s wall -> {result.out}", file=sys.stderr)
+    timing = (f"{g['missed_steps']} missed, jitter p99 {g['jitter_p99_ms']} ms, latency p99 {g['latency_p99_ms']} ms"
+              if plan.mode == "realtime" else f"{g['late_steps']} late")
+    swap = f", swapped to {plan.swap_to} at {plan.swap_at:g} s" if plan.swap_to else ""
+    print(f"fly {plan.mode} on ROS_DOMAIN_ID {result.domain_id}: {g['steps']} steps, {timing}, "
+          f"{g['rejected_commands']} rejected commands, {g['motor_cut_steps']} motor-cut steps, "
+          f"{g['steps_per_second']} steps/s{swap}; {result.wall_time:.1f} s wall -> {result.out}", file=sys.stderr)
     print(table([evaluation]))
     return 0

@@ -14,16 +14,18 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import math
 from pathlib import Path
 
 import numpy as np
 
 from sim_node.params import SimConfig, VehicleParams
-from sim_node.task import BOX_HALF_WIDTH, InitialStateDistribution
+from sim_node.task import InitialStateDistribution
+
+from .checks import MAX_ROLLOUT_S, check_duration, check_in_box, check_positions, check_seed
 
 HELP = "a run in one process, no ROS graph; writes a run file"
 DEFAULT_START = (2.0, 0.0)
+PROGRESS_BAR_STEPS = 6000  # runs longer than a minute of sim time show a progress bar
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -32,7 +34,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", nargs=2, type=float, metavar=("PX", "PY"), help="start position, m (default 2 0)")
     parser.add_argument("--goal", nargs=2, type=float, metavar=("GX", "GY"), default=(0.0, 0.0),
                         help="goal position, m (default 0 0)")
-    parser.add_argument("--duration", type=float, default=4.0, help="seconds of sim time (default %(default)s)")
+    parser.add_argument("--duration", type=float, default=4.0,
+                        help=f"seconds of sim time (default %(default)s, at most {MAX_ROLLOUT_S:g})")
     parser.add_argument("--out", type=Path, metavar="RUN.mcap",
                         help="run file to write (default runs/<controller>_<tail|no_tail>.mcap)")
     parser.add_argument("--gains", type=Path, metavar="YAML", help="PD gains file (default: the shipped gains)")
@@ -79,24 +82,30 @@ def run(args: argparse.Namespace) -> int:
     from runlog.metrics import settling_time_x
     from runlog.rollout import write_trajectory
 
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        raise ValueError(f"--duration must be a positive number of seconds, got {args.duration}")
-    for name, pair in (("--start", args.start), ("--goal", args.goal)):
-        if pair is not None and not all(math.isfinite(v) for v in pair):
-            raise ValueError(f"{name} must be finite numbers, got {list(pair)}")
-    vehicle = VehicleParams.for_tail(args.tail)
     config = SimConfig()
+    check_duration(args.duration, config.dt, MAX_ROLLOUT_S)
+    check_positions(args.start, args.goal)
+    check_seed(args.seed)
+    vehicle = VehicleParams.for_tail(args.tail)
     start = _start(args, vehicle)
     goal = (float(args.goal[0]), float(args.goal[1]))
-    if max(abs(start[0] - goal[0]), abs(start[1] - goal[1])) > BOX_HALF_WIDTH:
-        raise ValueError(f"the start is more than {BOX_HALF_WIDTH} m from the goal: the run would end at once (4.20)")
+    check_in_box((float(start[0]), float(start[1])), goal)
     out = args.out or Path("runs") / f"{args.controller}_{'tail' if vehicle.tail else 'no_tail'}.mcap"
     if out.is_dir():
         raise ValueError(f"{out} is a directory")
     controller = _controller(args, vehicle, config)  # bad gains / policy file: error before any work
     out.parent.mkdir(parents=True, exist_ok=True)
 
-    traj = run_loop(controller, start, duration=args.duration, goal=goal, config=config)
+    steps = round(args.duration / config.dt)
+    if steps >= PROGRESS_BAR_STEPS:
+        from tqdm import tqdm
+
+        with tqdm(total=steps, unit="step", desc="rollout", disable=None) as bar:  # None: off when not a tty
+            traj = run_loop(controller, start, duration=args.duration, goal=goal, config=config,
+                            progress=lambda k: bar.update(k - bar.n))
+            bar.update(len(traj.times) - 1 - bar.n)
+    else:
+        traj = run_loop(controller, start, duration=args.duration, goal=goal, config=config)
     metadata = run_metadata(
         vehicle, controller.describe(), start, goal, seed=args.seed, mode="rollout", config=config,
         duration=args.duration,

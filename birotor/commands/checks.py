@@ -1,0 +1,48 @@
+"""Command-line checks shared by ``birotor rollout`` and ``birotor fly``.
+
+Each raises ``ValueError`` with a message naming the option, which ``birotor`` prints as one
+line (``birotor <cmd>: error: ...``): a bad value is refused before any work or process starts.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from sim_node.task import BOX_HALF_WIDTH
+
+# An in-process rollout holds its whole trajectory in memory (about 120 bytes a step) and writes
+# it at the end; an hour of sim time is 360,000 steps, some 45 MB, and a few minutes of CPU.
+# Longer runs are `birotor fly`'s job: its recorder streams to the file.
+MAX_ROLLOUT_S = 3600.0
+
+
+def check_duration(duration: float, dt: float, maximum: float | None = None) -> None:
+    if not (math.isfinite(duration) and duration > 0):
+        raise ValueError(f"--duration must be a positive number of seconds, got {duration}")
+    if round(duration / dt) < 1:
+        raise ValueError(f"--duration {duration} s is shorter than one step ({dt} s)")
+    if maximum is not None and duration > maximum:
+        raise ValueError(f"--duration {duration:g} s is more than a rollout holds ({maximum:g} s, kept in memory); "
+                         "fly longer runs with `birotor fly`, whose recorder streams to the file")
+
+
+def check_positions(start: Sequence[float] | None, goal: Sequence[float]) -> None:
+    for name, pair in (("--start", start), ("--goal", goal)):
+        if pair is not None and not all(math.isfinite(v) for v in pair):
+            raise ValueError(f"{name} must be finite numbers, got {list(pair)}")
+    if start is not None:
+        check_in_box(start, goal)
+
+
+def check_in_box(start: Sequence[float], goal: Sequence[float]) -> None:
+    """Thesis Eq. 4.20 ends a run once |p_x - g_x| or |p_y - g_y| exceeds the half-width."""
+    if max(abs(start[0] - goal[0]), abs(start[1] - goal[1])) > BOX_HALF_WIDTH:
+        raise ValueError(
+            f"the start ({start[0]:g}, {start[1]:g}) is outside the box of +-{BOX_HALF_WIDTH:g} m in x and in y "
+            f"around the goal ({goal[0]:g}, {goal[1]:g}), where a run ends at once (thesis Eq. 4.20)")
+
+
+def check_seed(seed: int | None) -> None:
+    if seed is not None and seed < 0:
+        raise ValueError(f"--seed must be a non-negative integer, got {seed}")
