@@ -9,8 +9,13 @@ small. A policy is two files (written by :mod:`training.export`):
   observation layout, the action layout, the vehicle, the training record.
 
 ``load_policy_controller(path, vehicle)`` accepts either file's path. Every defect
-(missing description, bad JSON, hash mismatch, corrupt or truncated or pickled
-weights, wrong shapes, a policy for the other vehicle) is a ``ValueError`` naming it.
+(missing files, bad JSON, hash mismatch, corrupt or truncated or pickled weights, a
+policy for the other vehicle) is a one-line ``ValueError`` naming the file and what is
+wrong. The description is the contract, so a description that disagrees with the
+weights, or asks for what this controller does not do (another network, observation,
+action clip or scaling, or weights file), is refused too. A training vehicle with other
+parameters (mass, ...) is flown, with a :class:`PolicyVehicleWarning`: flying a policy
+on a perturbed vehicle is a legitimate robustness experiment.
 
 The network: ``a = tanh(relu(relu(x w0 + b0) w1 + b1) w2 + b2)``, evaluated in
 float64 (the weights are float32), then clipped to [-1, 1] and scaled to SI: rotor
@@ -30,21 +35,35 @@ the hover action after ``reset()``, exactly as the training env does.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import warnings
 import zipfile
+import zlib
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
 from sim_node.motor import MotorModel
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import hover_action
-from training.observation import OBS_MODES, action_to_command, build_observation, observation_dim
+from training.observation import OBS_MODES, action_names, action_to_command, build_observation, observation_layout
 
 FORMAT = "birotor-policy/1"
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 _LAYERS = 3
+# What PolicyController.action evaluates (and training.export writes): the description must say so.
+_HIDDEN, _OUTPUT = "relu", "tanh"
+# action_to_command always clips to [-1, 1] and scales with fixed formulas (the vehicle's f_max / tau_max), so a
+# description that asks for another clip or scaling cannot be honoured. The formulas as training.export.action_layout
+# words them, before its ", f_max = ... N" (that number follows the vehicle, compared below as a vehicle parameter).
+_CLIP = [-1.0, 1.0]
+_TO_SI = {"a_l": "thrust = f_max (a + 1) / 2", "a_r": "thrust = f_max (a + 1) / 2", "a_tail": "tau_tail = a tau_max"}
+
+
+class PolicyVehicleWarning(UserWarning):
+    """A policy flown on a vehicle whose parameters differ from its training vehicle (allowed: robustness runs)."""
 
 
 def _paths(path: Path) -> tuple[Path, Path]:
@@ -66,10 +85,103 @@ def _read_description(json_path: Path) -> dict[str, Any]:
     if not isinstance(desc, dict) or desc.get("format") != FORMAT:
         got = desc.get("format") if isinstance(desc, dict) else type(desc).__name__
         raise ValueError(f"policy description {json_path} has format {got!r}, expected {FORMAT!r}")
-    for key in ("sha256", "observation", "vehicle"):
+    for key in ("weights", "sha256", "network", "observation", "action", "vehicle"):
         if key not in desc:
             raise ValueError(f"policy description {json_path} lacks the {key!r} entry")
     return desc
+
+
+def _refuse(json_path: Path, problem: str) -> NoReturn:
+    raise ValueError(f"policy description {json_path}: {problem}")
+
+
+def _entry(desc: dict[str, Any], key: str, json_path: Path) -> dict[str, Any]:
+    value = desc[key]
+    if not isinstance(value, dict):
+        _refuse(json_path, f"{key} must be a mapping, got {value!r}")
+    return value
+
+
+def _layout(entries: Any, field: str, json_path: Path) -> list[dict[str, Any]]:
+    """A layout list (observation.layout, action.layout): entries with a ``name`` each."""
+    if not isinstance(entries, list) or not all(isinstance(e, dict) and "name" in e for e in entries):
+        _refuse(json_path, f"{field} must be a list of entries with a 'name', got {entries!r}")
+    return entries
+
+
+def _check_network(network: dict[str, Any], json_path: Path) -> list[tuple[int, int]]:
+    """The described layer shapes [(inputs, outputs)] x 3, if the numpy actor can evaluate that network."""
+    for field, implemented in (("hidden_activation", _HIDDEN), ("output_activation", _OUTPUT)):
+        if network.get(field) != implemented:
+            _refuse(json_path, f"network.{field} is {network.get(field)!r}, the numpy actor implements only "
+                               f"{implemented!r}")
+    layers = network.get("layers")
+    if not (
+        isinstance(layers, list)
+        and len(layers) == _LAYERS
+        and all(isinstance(s, list) and len(s) == 2 and all(type(n) is int and n > 0 for n in s) for s in layers)
+    ):
+        _refuse(json_path, f"network.layers is {layers!r}, expected {_LAYERS} [inputs, outputs] pairs")
+    for i in range(1, _LAYERS):
+        if layers[i][0] != layers[i - 1][1]:
+            _refuse(json_path, f"network.layers[{i}] takes {layers[i][0]} inputs, network.layers[{i - 1}] gives "
+                               f"{layers[i - 1][1]}")
+    return [(n_in, n_out) for n_in, n_out in layers]
+
+
+def _check_layouts(desc: dict[str, Any], shapes: list[tuple[int, int]], vehicle: VehicleParams, json_path: Path) -> str:
+    """The observation mode, if both layouts are what this controller feeds and applies; else ValueError."""
+    observation = _entry(desc, "observation", json_path)
+    obs = observation.get("mode")
+    if obs not in OBS_MODES:
+        _refuse(json_path, f"unknown observation mode {obs!r}")
+    got = [e["name"] for e in _layout(observation.get("layout"), "observation.layout", json_path)]
+    want = [e["name"] for e in observation_layout(vehicle, obs)]
+    if got != want:
+        _refuse(json_path, f"observation.layout lists {len(got)} entries {got}, observation mode {obs!r} gives "
+                           f"{len(want)}: {want}")
+    if shapes[0][0] != len(want):
+        _refuse(json_path, f"network.layers[0] takes {shapes[0][0]} inputs, observation.layout has {len(want)}")
+
+    action = _entry(desc, "action", json_path)
+    layout = _layout(action.get("layout"), "action.layout", json_path)
+    got = [e["name"] for e in layout]
+    want = list(action_names(vehicle))
+    if got != want:
+        _refuse(json_path, f"action.layout lists {got}, the vehicle's actions are {want}")
+    if shapes[-1][1] != len(want):
+        _refuse(json_path, f"network.layers[{_LAYERS - 1}] gives {shapes[-1][1]} actions, action.layout has "
+                           f"{len(want)}")
+    if action.get("clip") != _CLIP:
+        _refuse(json_path, f"action.clip is {action.get('clip')!r}, the controller always clips to {_CLIP}")
+    for i, (name, entry) in enumerate(zip(got, layout, strict=True)):
+        if entry.get("range") != _CLIP:
+            _refuse(json_path, f"action.layout[{i}].range is {entry.get('range')!r}, the controller always uses "
+                               f"{_CLIP}")
+        to_si = entry.get("to_si")
+        if not isinstance(to_si, str) or to_si.split(",")[0].strip() != _TO_SI[name]:
+            _refuse(json_path, f"action.layout[{i}].to_si is {to_si!r}, the controller always applies "
+                               f"{_TO_SI[name]!r}")
+    return obs
+
+
+def _vehicle_differences(desc: dict[str, Any], vehicle: VehicleParams, json_path: Path) -> dict[str, list[Any]]:
+    """{parameter: [trained, flown]} where the training vehicle differs; another tail is refused."""
+    trained_on = _entry(desc, "vehicle", json_path)
+    tail = trained_on.get("tail", False)
+    if not isinstance(tail, bool):
+        _refuse(json_path, f"vehicle.tail must be true or false, got {tail!r}")
+    if tail != vehicle.tail:
+        raise ValueError(
+            f"policy {json_path} was trained {'with' if tail else 'without'} tail, "
+            f"the vehicle is {'with' if vehicle.tail else 'without'} tail"
+        )
+    try:
+        trained = VehicleParams.from_dict(trained_on).to_dict()
+    except ValueError as exc:
+        _refuse(json_path, f"vehicle: {exc}")
+    flown = vehicle.to_dict()
+    return {k: [v, flown[k]] for k, v in trained.items() if v != flown[k]}
 
 
 def _read_weights(npz_path: Path, expected_sha: str) -> dict[str, np.ndarray]:
@@ -82,37 +194,46 @@ def _read_weights(npz_path: Path, expected_sha: str) -> dict[str, np.ndarray]:
             f"policy weights {npz_path} have sha256 {sha[:12]}..., the description says {str(expected_sha)[:12]}...: "
             "the file is corrupt, truncated or not the one described"
         )
+    # Never unpickle: a pickle can run any code while it loads. Pickle protocols 2+ begin with the PROTO opcode.
+    if data.startswith(b"\x80"):
+        raise ValueError(f"policy weights {npz_path} are a Python pickle, refused (unpickling can run code; "
+                         "birotor train writes a plain .npz)")
     if not data.startswith(b"PK"):
         raise ValueError(f"policy weights {npz_path} are not an .npz archive (a pickle or another format is refused)")
     try:
-        with np.load(npz_path, allow_pickle=False) as npz:
-            arrays = {name: npz[name] for name in npz.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as exc:
-        raise ValueError(f"policy weights {npz_path} cannot be read without pickle: {exc}") from exc
-    return arrays
+        # From the bytes just hashed (not the path again): the arrays are the ones verified, and no file is left open.
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            return {name: npz[name] for name in npz.files}
+    except ValueError as exc:
+        # numpy's refusal of an object array ("Object arrays cannot be loaded when allow_pickle=False")
+        if "allow_pickle" in str(exc):
+            raise ValueError(f"policy weights {npz_path} hold an object array, which cannot be read without pickle "
+                             "(refused)") from exc
+        problem: Exception = exc
+    except (OSError, zipfile.BadZipFile, zlib.error, EOFError, KeyError) as exc:
+        problem = exc
+    raise ValueError(f"policy weights {npz_path} cannot be read: not a valid .npz archive (truncated or not written "
+                     f"by birotor train): {problem}") from problem
 
 
-def _check_shapes(arrays: dict[str, np.ndarray], obs_dim: int, act_dim: int, where: Path) -> list[tuple]:
+def _check_weights(arrays: dict[str, np.ndarray], shapes: list[tuple[int, int]], where: Path) -> list[tuple]:
+    """The layers as float64 (w, b), if the arrays are exactly the described network; else ValueError."""
     expected = {f"{k}{i}" for i in range(_LAYERS) for k in ("w", "b")}
     if set(arrays) != expected:
         raise ValueError(f"policy weights {where} hold arrays {sorted(arrays)}, expected {sorted(expected)}")
     layers = []
-    n_in = obs_dim
-    for i in range(_LAYERS):
+    for i, shape in enumerate(shapes):
         w, b = arrays[f"w{i}"], arrays[f"b{i}"]
         if w.dtype.kind != "f" or b.dtype.kind != "f":
             raise ValueError(f"policy weights {where}: w{i}/b{i} must be float arrays, got {w.dtype}/{b.dtype}")
-        if w.ndim != 2 or w.shape[0] != n_in or b.shape != (w.shape[1],):
+        if w.shape != shape or b.shape != shape[1:]:
             raise ValueError(
                 f"policy weights {where}: layer {i} has w{i} {w.shape} and b{i} {b.shape}, "
-                f"expected w{i} ({n_in}, n) and b{i} (n,)"
+                f"network.layers[{i}] in {where.with_suffix('.json').name} says {list(shape)}"
             )
         if not (np.all(np.isfinite(w)) and np.all(np.isfinite(b))):
             raise ValueError(f"policy weights {where}: layer {i} holds non-finite values")
         layers.append((w.astype(np.float64), b.astype(np.float64)))
-        n_in = w.shape[1]
-    if n_in != act_dim:
-        raise ValueError(f"policy weights {where}: the output layer gives {n_in} actions, the vehicle needs {act_dim}")
     return layers
 
 
@@ -128,8 +249,10 @@ class PolicyController:
         path: Path,
         sha256: str,
         config: SimConfig | None = None,
+        vehicle_differs: dict[str, list[Any]] | None = None,
     ) -> None:
         self.vehicle = vehicle
+        self.vehicle_differs = vehicle_differs or {}  # {parameter: [trained, flown]}
         self.layers = layers
         self.obs = obs
         self.description = description
@@ -167,7 +290,7 @@ class PolicyController:
 
     def describe(self) -> dict[str, Any]:
         training = self.description.get("training", {})
-        return {
+        out: dict[str, Any] = {
             "type": "policy",
             "file": self.path.name,
             "path": str(self.path),
@@ -177,27 +300,39 @@ class PolicyController:
             "seed": training.get("seed"),
             "command": training.get("command"),
         }
+        if self.vehicle_differs:  # only then: an unperturbed run's description (and controller_hash) is unchanged
+            out["vehicle_differs"] = self.vehicle_differs
+        return out
 
 
 def load_policy_controller(
     path: str | Path, vehicle: VehicleParams, config: SimConfig | None = None
 ) -> PolicyController:
-    """Load a policy file (``.npz`` or its ``.json``) for ``vehicle``; ValueError says what is wrong."""
+    """Load a policy file (``.npz`` or its ``.json``) for ``vehicle``; ValueError says what is wrong.
+
+    The description is the contract: it is checked against the weights and against what this
+    controller does (network, observation fed, action clip and scaling), all before flying. A
+    training vehicle that differs from ``vehicle`` only in its parameters is flown (a robustness
+    run) with a :class:`PolicyVehicleWarning`, and ``describe()`` records the differences.
+    """
     json_path, npz_path = _paths(Path(path))
+    if not json_path.is_file() and not npz_path.is_file():
+        raise ValueError(f"policy file {path} not found")
     desc = _read_description(json_path)
-    obs_desc = desc["observation"]
-    obs = obs_desc.get("mode") if isinstance(obs_desc, dict) else None
-    if obs not in OBS_MODES:
-        raise ValueError(f"policy description {json_path}: unknown observation mode {obs!r}")
-    tail = bool(desc["vehicle"].get("tail", False)) if isinstance(desc["vehicle"], dict) else None
-    if tail != vehicle.tail:
-        raise ValueError(
-            f"policy {json_path.name} was trained {'with' if tail else 'without'} tail, "
-            f"the vehicle is {'with' if vehicle.tail else 'without'} tail"
-        )
-    arrays = _read_weights(npz_path, str(desc["sha256"]))
-    layers = _check_shapes(arrays, observation_dim(vehicle, obs), vehicle.command_dim, npz_path)
-    return PolicyController(vehicle, layers, obs, desc, npz_path, str(desc["sha256"]), config)
+    # The weights are always the .npz beside the description, and the sha256 ties them to it: a pair renamed
+    # together (`mv a.npz b.npz; mv a.json b.json`) still loads, whatever name its `weights` entry kept.
+    if not (isinstance(desc["weights"], str) and desc["weights"].endswith(".npz")):
+        _refuse(json_path, f"weights is {desc['weights']!r}, expected the name of an .npz file")
+    differs = _vehicle_differences(desc, vehicle, json_path)
+    shapes = _check_network(_entry(desc, "network", json_path), json_path)
+    obs = _check_layouts(desc, shapes, vehicle, json_path)
+    sha = str(desc["sha256"])
+    layers = _check_weights(_read_weights(npz_path, sha), shapes, npz_path)
+    if differs:
+        listed = ", ".join(f"{k} {trained!r} (flown: {flown!r})" for k, (trained, flown) in differs.items())
+        warnings.warn(f"policy {npz_path} was trained on another vehicle: {listed}; flying it as given",
+                      PolicyVehicleWarning, stacklevel=2)
+    return PolicyController(vehicle, layers, obs, desc, npz_path, sha, config, differs)
 
 
 def shipped_policy(name: str) -> Path:

@@ -133,31 +133,37 @@ def test_bad_policy_files_are_refused(tmp_path):
     with pytest.raises(ValueError, match="sha256"):
         load_policy_controller(trunc, v)
     _rewrite_sha(trunc)
-    with pytest.raises(ValueError, match="cannot be read"):
+    with pytest.raises(ValueError, match=r"cannot be read: not a valid \.npz archive \(truncated or not written by "
+                       r"birotor train\): File is not a zip file") as err:
         load_policy_controller(trunc, v)
+    assert "pickle" not in str(err.value)  # enabling pickle would not help: do not suggest it
 
     # a pickle in place of the weights, hash matching
     pick, _ = _write(tmp_path, name="pick")
     pick.write_bytes(pickle.dumps(arrays))
     _rewrite_sha(pick)
-    with pytest.raises(ValueError, match=r"not an .npz archive"):
+    with pytest.raises(ValueError, match=r"pick\.npz are a Python pickle, refused"):
+        load_policy_controller(pick, v)
+    pick.write_bytes(b"not an archive at all")
+    _rewrite_sha(pick)
+    with pytest.raises(ValueError, match=r"not an \.npz archive"):
         load_policy_controller(pick, v)
 
     # an npz holding an object array (needs pickle to load)
     obj, _ = _write(tmp_path, name="obj")
     np.savez(obj, **{**arrays, "w0": np.array([arrays["w0"], "x"], dtype=object)})
     _rewrite_sha(obj)
-    with pytest.raises(ValueError, match="cannot be read without pickle"):
+    with pytest.raises(ValueError, match="hold an object array, which cannot be read without pickle"):
         load_policy_controller(obj, v)
 
     # wrong shapes: a tailed vehicle's observation width for a vehicle without tail
     wrong = _arrays(observation_dim(v, "state") + 2, 2)
     shaped, _ = _write(tmp_path, arrays=wrong, name="shape")
-    with pytest.raises(ValueError, match="layer 0 has w0 \\(8, 64\\)"):
+    with pytest.raises(ValueError, match=r"network.layers\[0\] takes 8 inputs, observation.layout has 6"):
         load_policy_controller(shaped, v)
     out3 = _arrays(6, 3)
     shaped3, _ = _write(tmp_path, arrays=out3, name="out3")
-    with pytest.raises(ValueError, match="gives 3 actions, the vehicle needs 2"):
+    with pytest.raises(ValueError, match=r"network.layers\[2\] gives 3 actions, action.layout has 2"):
         load_policy_controller(shaped3, v)
     missing = dict(arrays)
     del missing["b2"]
