@@ -1,11 +1,31 @@
 """Read a run file back into numpy arrays, with no ROS installation (``mcap`` + ``mcap_ros2``).
 
-:func:`read_run` reads the file front to back with mcap's non-seeking record reader, so an
-intact file and a truncated one (a recorder killed mid-run: no summary, no footer, maybe half
+:func:`read_run` reads the file front to back with :class:`RecordScanner` (no index: a killed
+recorder leaves none), so an intact file and a truncated one (no summary, no footer, maybe half
 a chunk at the end) go through the same code: every record before the damage is used, the
-damage ends the read, and the :class:`Run` says ``partial=True`` with a message. Other
-defects (a missing topic, a missing ``birotor_run`` record, messages that do not decode or
-fail validation) are listed in ``Run.problems`` and evaluation goes on with what there is.
+first damage ends the read (``birotor recover`` is the tool that reads past it), and the
+:class:`Run` says ``partial=True`` with a message. Other defects (a missing topic, a missing
+``birotor_run`` record, messages that do not decode or fail validation) are listed in
+``Run.problems`` and evaluation goes on with what there is. Metadata records of other names
+are kept in ``Run.other_metadata`` and otherwise ignored.
+
+``partial`` means: data of the run is known to be missing from what was read, so figures such
+as a settling time of ``None`` ("never settled") or the total reward may be artefacts of the
+loss. It is set when
+
+* the file is damaged (the read stopped before the footer);
+* the file is a ``birotor recover`` copy (``birotor_recovery`` record) from which damaged
+  chunks in the middle were cut out: the states have a hole;
+* the states span less than the run was meant to last (``duration`` of the run record, known
+  and finite) by more than 1.5 control steps (``sim_config.dt``), unless the run ended by
+  leaving the 10 m box (:func:`sim_node.task.out_of_box`): then its last state, and only its
+  last, is outside the box, which is how the simulator ends such a run early.
+
+A recovered copy always says so in ``problems`` (``recovered from a damaged file (...)``). One
+whose source was only cut at its end is partial through the duration check when the intended
+duration is known; a run of open duration (``duration`` null: flown until stopped) or without a
+run record has no end it could fall short of, so losing its last second leaves it a complete,
+shorter run, and only the problem line tells.
 
 A file that is not MCAP at all raises ``ValueError``; a missing file raises ``OSError``.
 
@@ -16,23 +36,48 @@ simulator step that ends at the first state time after ``t``.
 
 from __future__ import annotations
 
+import math
+import mmap
+import struct
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
-from mcap.records import Channel, Chunk, Footer, Header, McapRecord, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
 from runlog.metadata import vehicle_from_metadata
 from runlog.writer import ROSBAG2_RECORD, RUN_RECORD, decode_metadata
 from sim_node import ros_messages as rm
-from sim_node.params import VehicleParams
+from sim_node.params import SimConfig, VehicleParams
+from sim_node.task import out_of_box
 
 NS_PER_S = 1_000_000_000
+SHORTFALL_STEPS = 1.5  # control steps a run's states may fall short of its duration unflagged
 
 
 @dataclass
@@ -66,6 +111,7 @@ class Run:
     metadata: dict[str, Any] = field(default_factory=dict)
     rosbag2: dict[str, Any] | None = None
     other_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    recoveries: list[dict[str, Any]] = field(default_factory=list)  # birotor_recovery records, decoded
     channels: dict[str, str] = field(default_factory=dict)  # topic -> type
     message_counts: dict[str, int] = field(default_factory=dict)
     vehicle: VehicleParams | None = None
@@ -118,32 +164,146 @@ class Run:
 
 
 # --- record scanning ------------------------------------------------------------------------
-class _StrictStream:
-    """A read-only stream whose short reads raise: a truncated record is damage, not data."""
+RECOVERY_RECORD = "birotor_recovery"
 
-    def __init__(self, raw: IO[bytes]) -> None:
-        self._raw = raw
+_CHUNK_FIXED = 40  # bytes of a chunk record's fields besides the compression name and the data
+_RECORD_READERS: dict[int, Callable[[ReadDataStream], McapRecord]] = {
+    Opcode.HEADER: Header.read,
+    Opcode.FOOTER: Footer.read,
+    Opcode.SCHEMA: Schema.read,
+    Opcode.CHANNEL: Channel.read,
+    Opcode.CHUNK: Chunk.read,
+    Opcode.MESSAGE_INDEX: MessageIndex.read,
+    Opcode.CHUNK_INDEX: ChunkIndex.read,
+    Opcode.ATTACHMENT: Attachment.read,
+    Opcode.ATTACHMENT_INDEX: AttachmentIndex.read,
+    Opcode.STATISTICS: Statistics.read,
+    Opcode.METADATA: Metadata.read,
+    Opcode.METADATA_INDEX: MetadataIndex.read,
+    Opcode.SUMMARY_OFFSET: SummaryOffset.read,
+    Opcode.DATA_END: DataEnd.read,
+}
+
+
+class _StrictBytes:
+    """One record's bytes read like a file, whose short reads raise: a field that claims more
+    bytes than its record holds is damage (mcap's own stream silently returns less)."""
+
+    def __init__(self, data: bytes) -> None:
+        self._data = data
         self.position = 0
 
     def read(self, n: int = -1) -> bytes:
-        data = self._raw.read(n)
-        if n is not None and n >= 0 and len(data) != n:
-            raise EOFError(f"file ends inside a record (wanted {n} bytes at offset {self.position}, got {len(data)})")
-        self.position += len(data)
-        return data
+        end = len(self._data) if n < 0 else self.position + n
+        if end > len(self._data):
+            raise EOFError(f"a field runs past the end of its record ({n} bytes wanted at {self.position} "
+                           f"of {len(self._data)})")
+        out = self._data[self.position:end]
+        self.position = end
+        return out
+
+
+def _parse_record(opcode: int, body: bytes) -> tuple[McapRecord | None, bool]:
+    """The record in ``body`` (``None`` for an opcode MCAP readers skip) and whether its fields
+    fill the record exactly (for a chunk: its own lengths agree with the record length)."""
+    stream = ReadDataStream(_StrictBytes(body))  # type: ignore[arg-type]
+    if opcode == Opcode.MESSAGE:
+        record: McapRecord = Message.read(stream, len(body))
+    elif opcode in _RECORD_READERS:
+        record = _RECORD_READERS[opcode](stream)
+    else:
+        return None, True
+    return record, stream.count == len(body)
+
+
+class _Damage(Exception):
+    """The record at some offset cannot be used. ``chunk``: a chunk whose framing is consistent
+    (only its content is bad), so reading can go on right after it, at ``end``."""
+
+    def __init__(self, reason: str, truncated: bool = False, chunk: Chunk | None = None, end: int = 0,
+                 crc: bool = False) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.truncated = truncated
+        self.chunk = chunk
+        self.end = end
+        self.crc = crc  # the chunk decompressed but its CRC does not match
+
+
+@dataclass
+class SkippedSpan:
+    """Bytes ``[start, end)`` of a file that a resynchronising scan skipped, and what was lost.
+
+    ``chunk_times``: the skipped chunk's own message time range (its header, whose lengths were
+    consistent) when the damage was one chunk; otherwise the loss is bounded by the messages read
+    around it: ``before_ns`` (latest log time before the damage), ``after_ns`` (first after it).
+    """
+
+    start: int
+    end: int
+    reason: str
+    chunk_times: tuple[int, int] | None = None
+    before_ns: int | None = None
+    after_ns: int | None = None
+
+    def describe(self) -> str:
+        def s(ns: int) -> str:
+            return f"{ns / NS_PER_S:.2f}"
+
+        if self.chunk_times is not None:
+            lo, hi = self.chunk_times
+            return f"chunk at byte {self.start} {self.reason}: skipped (messages {s(lo)}-{s(hi)} s lost)"
+        if self.before_ns is not None and self.after_ns is not None:
+            lost = f"messages logged between {s(self.before_ns)} s and {s(self.after_ns)} s lost"
+        elif self.before_ns is not None:
+            lost = f"messages logged after {s(self.before_ns)} s lost"
+        elif self.after_ns is not None:
+            lost = f"messages logged before {s(self.after_ns)} s lost"
+        else:
+            lost = "no message read on either side"
+        return (f"damaged record at byte {self.start} ({self.reason}): skipped {self.end - self.start} bytes "
+                f"to the intact chunk at byte {self.end} ({lost})")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"start_byte": self.start, "end_byte": self.end, "reason": self.reason,
+                "lost_from_ns": self.chunk_times[0] if self.chunk_times else self.before_ns,
+                "lost_to_ns": self.chunk_times[1] if self.chunk_times else self.after_ns}
 
 
 class RecordScanner:
-    """Iterates over the intact records of an MCAP file, chunks opened, stopping at damage.
+    """Iterates over the intact records of an MCAP file, front to back, chunks opened.
 
-    After iteration: ``complete`` (footer reached), ``damage`` (a message if not),
-    ``damage_offset`` (bytes of the file that were usable), ``chunks`` (intact chunks read).
+    No index is used (a killed recorder leaves none): records are framed by their own length
+    fields, and a chunk is used only once it decompresses and its CRC verifies, so a damaged
+    chunk contributes nothing rather than garbage.
+
+    At the first damage (a record that does not parse, a chunk that fails, the file ending
+    inside a record) the plain scanner stops: what ``birotor eval`` reads. With
+    ``resync=True`` (``birotor recover``) it skips the damage and goes on:
+
+    * a chunk whose framing is consistent (its compression-name and data lengths add up to its
+      record length: random damage hardly keeps two independent lengths in agreement) but whose
+      content fails (CRC, decompression, records) is skipped exactly, and reading goes on right
+      after it;
+    * any other damage: reading goes on at the next offset that holds a chunk record with
+      consistent lengths that decompresses and whose CRC verifies (a false match would need a
+      CRC-32 collision on top of the length checks). Non-chunk records in the skipped bytes are
+      lost (between chunks there are only message indexes and metadata records such as
+      ``time_jump``), and so is anything after the last intact chunk if the summary is damaged.
+      A file written without chunk CRCs cannot be resynchronised: the scan then stops.
+
+    After iteration: ``complete`` (the footer was reached and nothing was damaged), ``damage``
+    (every skipped span and the damage that ended the read, as one message; ``None`` if none),
+    ``skipped`` (:class:`SkippedSpan` list), ``damage_offset`` (where reading ended), ``chunks``
+    (intact chunks read).
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, resync: bool = False) -> None:
         self.path = Path(path)
+        self.resync = resync
         self.complete = False
-        self.damage: str | None = None
+        self.end_damage: str | None = None
+        self.skipped: list[SkippedSpan] = []
         self.damage_offset = 0
         self.chunks = 0
         self.size = self.path.stat().st_size
@@ -152,34 +312,126 @@ class RecordScanner:
         if magic != MCAP0_MAGIC:
             raise ValueError(f"{self.path}: not an MCAP file (it does not start with the MCAP magic bytes)")
 
+    @property
+    def damage(self) -> str | None:
+        parts = [s.describe() for s in self.skipped] + ([self.end_damage] if self.end_damage else [])
+        return "; ".join(parts) or None
+
     def __iter__(self) -> Iterator[McapRecord]:
-        with open(self.path, "rb", buffering=1 << 16) as raw:
-            stream = _StrictStream(raw)
-            reader = StreamReader(stream, emit_chunks=True, validate_crcs=True)  # type: ignore[arg-type]
-            records = reader.records
+        with open(self.path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            self.size = len(data)  # a file still being written may have grown since __init__
+            pos = len(MCAP0_MAGIC)
+            last_ns: int | None = None  # latest message log time read, to bound what a skip lost
             while True:
-                start = stream.position
                 try:
-                    record = next(records)
-                    inner = _open_chunk(record) if isinstance(record, Chunk) else [record]
-                except StopIteration:
-                    self.complete = True
-                    self.damage_offset = stream.position
-                    return
-                except Exception as exc:  # any defect of a damaged file ends the read here
-                    self.damage_offset = start
-                    if isinstance(exc, EOFError):
-                        self.damage = f"the file ends inside a record at byte {start} of {self.size}"
-                    else:
-                        self.damage = f"damaged record at byte {start}: {type(exc).__name__}: {exc}"
-                    return
+                    record, end, records = self._read_at(data, pos)
+                except _Damage as damage:
+                    resume = self._skip(data, pos, damage, last_ns)
+                    if resume is None:
+                        self.damage_offset = pos
+                        return
+                    pos = resume
+                    continue
                 if isinstance(record, Chunk):
                     self.chunks += 1
-                yield from inner
+                for inner in records:
+                    if isinstance(inner, Message):
+                        if self.skipped and self.skipped[-1].after_ns is None:
+                            self.skipped[-1].after_ns = inner.log_time
+                        last_ns = inner.log_time if last_ns is None else max(last_ns, inner.log_time)
+                    yield inner
+                pos = end
                 if isinstance(record, Footer):
-                    self.complete = True
-                    self.damage_offset = stream.position
+                    self.complete = not self.skipped
+                    self.damage_offset = pos
                     return
+
+    def _read_at(self, data: mmap.mmap, pos: int) -> tuple[McapRecord | None, int, list[McapRecord]]:
+        """The record at ``pos``, the offset after it and the records it yields (a chunk's, opened)."""
+        size = len(data)
+        if pos + 9 > size:
+            raise _Damage("the file ends", truncated=True)
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        end = pos + 9 + length
+        if end > size:
+            raise _Damage(f"its length ({length} bytes) runs past the end of the file", truncated=True)
+        try:
+            record, exact = _parse_record(opcode, data[pos + 9:end])
+        except Exception as exc:  # any field of a damaged record may be anything
+            raise _Damage(f"{type(exc).__name__}: {exc}") from exc
+        if isinstance(record, DataEnd) and record.data_section_crc != 0:
+            # Written by writers with data CRCs on (not ours): catches damage outside the chunks.
+            actual = zlib.crc32(data[:pos])
+            if actual != record.data_section_crc:
+                raise _Damage(f"CRCValidationError: crc validation failed in DataEnd, expected: "
+                              f"{record.data_section_crc}, calculated: {actual}")
+        if isinstance(record, Chunk):
+            try:
+                return record, end, _open_chunk(record)
+            except Exception as exc:  # CRC, decompression, or the records inside do not parse
+                raise _Damage(f"{type(exc).__name__}: {exc}", chunk=record if exact else None, end=end,
+                              crc=isinstance(exc, CRCValidationError)) from exc
+        return record, end, [] if record is None else [record]
+
+    def _skip(self, data: mmap.mmap, pos: int, damage: _Damage, last_ns: int | None) -> int | None:
+        """Where reading goes on after the damage at ``pos`` (``None``: it ends, ``end_damage`` says why)."""
+        # Where intact records go on: right after a chunk whose framing is consistent, else at the
+        # next intact chunk. Looked for also without resync when a record runs past the end of the
+        # file: that is the file ending, unless an intact chunk follows (then a length is damaged).
+        resume: int | None = None
+        if self.resync or damage.truncated:
+            resume = damage.end if damage.chunk is not None else _find_chunk(data, pos + 1)
+        if damage.truncated and resume is None:
+            where = "inside a record" if pos < len(data) else "before its footer"
+            self.end_damage = f"the file ends {where} at byte {pos} of {len(data)}"
+            return None
+        if resume is None or not self.resync:
+            self.end_damage = f"damaged record at byte {pos}: {damage.reason}"
+            if self.resync:
+                self.end_damage += " (no intact chunk after it)"
+            return None
+        if damage.chunk is not None:
+            reason = "failed its CRC" if damage.crc else f"does not open ({damage.reason})"
+            times = (damage.chunk.message_start_time, damage.chunk.message_end_time)
+            self.skipped.append(SkippedSpan(pos, resume, reason, chunk_times=times, before_ns=last_ns))
+        else:
+            self.skipped.append(SkippedSpan(pos, resume, damage.reason, before_ns=last_ns))
+        return resume
+
+
+def _find_chunk(data: mmap.mmap, start: int) -> int | None:
+    """Offset of the first chunk record at or after ``start`` that proves intact (see RecordScanner)."""
+    opcode = bytes([Opcode.CHUNK])
+    pos = data.find(opcode, start)
+    while pos != -1:
+        if _chunk_verifies(data, pos):
+            return pos
+        pos = data.find(opcode, pos + 1)
+    return None
+
+
+def _chunk_verifies(data: mmap.mmap, pos: int) -> bool:
+    # Cheap length checks first, on the mapped bytes: almost every candidate fails them.
+    size = len(data)
+    if pos + 9 + _CHUNK_FIXED > size:
+        return False
+    (length,) = struct.unpack_from("<Q", data, pos + 1)
+    if length < _CHUNK_FIXED or pos + 9 + length > size:
+        return False
+    start_ns, end_ns, _usize, crc, name_len = struct.unpack_from("<QQQII", data, pos + 9)
+    if crc == 0 or name_len > 8 or start_ns > end_ns or _CHUNK_FIXED + name_len > length:
+        return False
+    (data_len,) = struct.unpack_from("<Q", data, pos + 9 + 32 + name_len)
+    if _CHUNK_FIXED + name_len + data_len != length:
+        return False
+    try:
+        record, exact = _parse_record(Opcode.CHUNK, data[pos + 9:pos + 9 + length])
+        if not isinstance(record, Chunk) or not exact:
+            return False
+        _open_chunk(record)
+    except Exception:  # decompression or CRC failed: not an intact chunk
+        return False
+    return True
 
 
 def _open_chunk(chunk: Chunk) -> list[McapRecord]:
@@ -233,6 +485,8 @@ def read_run(path: str | Path) -> Run:
                     run.problems.append(f"run metadata: {exc}")
             elif record.name == ROSBAG2_RECORD:
                 run.rosbag2 = _parse_rosbag2(record.metadata, run.problems)
+            elif record.name == RECOVERY_RECORD:  # a copy of a recovered copy has one per recovery
+                run.recoveries.append(decode_metadata(record.metadata))
             else:
                 run.other_metadata[record.name] = dict(record.metadata)
         elif isinstance(record, Schema):
@@ -304,14 +558,27 @@ def read_run(path: str | Path) -> Run:
     run.odom_count = sum(n for c, n in counts.items() if roles.get(c) == "odom")
 
     # --- problems ---------------------------------------------------------------------------
+    # What makes the run partial comes first, in this order: the file's damage, its recovery, a
+    # shortfall against the intended duration.
+    first: list[str] = []
     if not scanner.complete:
         run.partial = True
         last = f"{run.state.t[-1]:.2f} s" if len(run.state) else "no state"
-        run.problems.insert(
-            0,
+        first.append(
             f"partial file: {scanner.damage}; read {run.messages_read} messages in {scanner.chunks} intact "
-            f"chunk(s), states up to {last}. `birotor recover` writes a complete copy.",
+            f"chunk(s), states up to {last}. `birotor recover` copies every intact chunk, also those after "
+            f"the damage, into a complete file."
         )
+    for recovery in run.recoveries:
+        if recovery.get("damage"):
+            first.append(f"recovered from a damaged file ({recovery['damage']})")
+        if recovery.get("skipped"):
+            run.partial = True  # chunks cut out of the middle: a hole in the states
+    shortfall = _shortfall(run)
+    if shortfall is not None:
+        run.partial = True
+        first.append(shortfall)
+    run.problems[0:0] = first
     if run.profile != "ros2":
         run.problems.append(f"header profile is {run.profile!r}, expected 'ros2'")
     if not run.metadata:
@@ -319,7 +586,7 @@ def read_run(path: str | Path) -> Run:
             f"no '{RUN_RECORD}' metadata record: controller unknown, goal assumed (0, 0)"
             + (", vehicle inferred from the joint names with default parameters" if inferred_vehicle else "")
         )
-    if run.rosbag2 is None and not run.partial:
+    if run.rosbag2 is None and scanner.complete:  # rosbag2 writes it on close: a damaged file has none
         run.problems.append(f"no '{ROSBAG2_RECORD}' metadata record")
     expected = ["state", "rotor_thrust", "odom", "cmd/thrust", "clock"]
     if vehicle is not None and vehicle.tail:
@@ -335,6 +602,44 @@ def read_run(path: str | Path) -> Run:
     if vehicle is None and state_coll.t == [] and "state" in present:
         run.problems.append("no decodable state message")
     return run
+
+
+def _shortfall(run: Run) -> str | None:
+    """``recorded X s of the Y s the run was meant to last``, or ``None`` (see the module docstring).
+
+    1.5 steps of tolerance: a run of duration D has round(D / dt) steps, up to half a step off D,
+    and a run of whole seconds ends in a chunk of its own holding only its last step (the writer
+    closes a chunk every second of sim time): one missing step changes no figure noticeably.
+    """
+    duration = _positive_number(run.metadata.get("duration"))
+    if duration is None:
+        return None  # not recorded, or null: flown until stopped
+    sim = run.metadata.get("sim_config")
+    dt = _positive_number(sim.get("dt") if isinstance(sim, dict) else None) or SimConfig().dt
+    t = run.state.t
+    span = float(t[-1] - t[0]) if len(t) else 0.0
+    if duration - span <= SHORTFALL_STEPS * dt or _ended_out_of_the_box(run):
+        return None
+    return f"recorded {span:.2f} s of the {duration:g} s the run was meant to last"
+
+
+def _positive_number(value: Any) -> float | None:
+    """``value`` as a float if it is a finite number > 0 (a JSON value: anything may be there)."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
+        return float(value)
+    return None
+
+
+def _ended_out_of_the_box(run: Run) -> bool:
+    """The run was ended by leaving the box: its last state, and no earlier one, is outside it.
+
+    The simulator (and the in-process runner) stop at the first state outside the box; a run
+    flown with that check off that was cut short has earlier states outside too.
+    """
+    if len(run.state) == 0:
+        return False
+    outside = np.asarray(out_of_box(run.state.values[:, :2] - np.asarray(run.goal)))
+    return bool(outside[-1]) and not bool(np.any(outside[:-1]))
 
 
 def _namespace(metadata: dict[str, Any]) -> str:
@@ -384,4 +689,4 @@ def _parse_rosbag2(record: dict[str, str], problems: list[str]) -> dict[str, Any
     return data if isinstance(data, dict) else {}
 
 
-__all__ = ["RecordScanner", "Run", "Series", "read_run"]
+__all__ = ["RECOVERY_RECORD", "RecordScanner", "Run", "Series", "SkippedSpan", "read_run"]

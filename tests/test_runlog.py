@@ -257,7 +257,10 @@ def test_truncated_file_partial_and_recover(tmp_path):
     report = recover(cut, fixed)
     assert report.messages == run.messages_read and not report.complete_source
     again = read_run(fixed)
-    assert not again.partial and all(p.startswith("missing topic") for p in again.problems)  # not written
+    # not written ("missing topic"), and the copy says it was recovered
+    assert not again.partial and all(p.startswith(("missing topic", "recovered from a damaged file"))
+                                     for p in again.problems)
+    assert any(p.startswith("recovered from a damaged file") for p in again.problems)
     np.testing.assert_array_equal(again.state.values, run.state.values)
     assert again.metadata == run.metadata and again.rosbag2["message_count"] == report.messages
     with open(fixed, "rb") as f:

@@ -1,9 +1,10 @@
 """``birotor recover``: rewrite a run file whose recorder was killed as a complete, indexed one.
 
-Every intact message is kept (all complete chunks; a recorder closes a chunk every second
-of sim time, so at most about the last second is lost). The source file is never modified;
-the output defaults to ``<name>.recovered.mcap`` beside it and is not overwritten without
-``--force``.
+Every intact message is kept: all complete chunks, also those after a damaged one (a recorder
+closes a chunk every second of sim time, so a killed recorder loses at most about the last
+second, and a damaged chunk about one second). The source file is never modified; the output
+defaults to ``<name>.recovered.mcap`` beside it (``RUN.mcap.part`` gives ``RUN.recovered.mcap``)
+and is not overwritten without ``--force``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def default_output(path: Path) -> Path:
+    """``<name>.recovered.mcap`` beside the input.
+
+    ``RUN.mcap.part`` (what a killed ``birotor fly`` leaves) and ``RUN.part`` give
+    ``RUN.recovered.mcap``: an output ending in ``.mcap`` is what ``*.mcap`` globs and Foxglove
+    look for. Otherwise the input's own suffix is kept (``RUN.mcap``, a suffix-less ``RUN``: ``.mcap``).
+    """
+    name = path.name
+    if name.lower().endswith(".part") and len(name) > len(".part"):
+        stem = name[: -len(".part")]
+        if stem.lower().endswith(".mcap") and len(stem) > len(".mcap"):
+            stem = stem[: -len(".mcap")]
+        return path.with_name(f"{stem}.recovered.mcap")
     return path.with_name(f"{path.stem}.recovered{path.suffix or '.mcap'}")
 
 
