@@ -11,6 +11,7 @@ import argparse
 import importlib
 import importlib.util
 import os
+import select
 import sys
 
 from birotor import __version__
@@ -31,6 +32,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def _available() -> dict[str, tuple[str, str]]:
     return {n: c for n, c in COMMANDS.items() if importlib.util.find_spec(c[0]) is not None}
+
+
+def _stdout_closed() -> bool:
+    """Whether stdout is a pipe whose reader has gone (poll reports POLLERR on its write end)."""
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in poller.poll(0))
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,15 +65,21 @@ def main(argv: list[str] | None = None) -> int:
     module.configure(parser)
     args = parser.parse_args(argv[1:])
     try:
-        return int(module.run(args) or 0)
+        rc = int(module.run(args) or 0)
+        sys.stdout.flush()  # here, not at interpreter exit: a closed pipe must end up below
+        return rc
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        # The reader of our output went away (`birotor eval ... | head`): stop quietly, as Unix
-        # tools do; stdout goes to /dev/null so that the interpreter's final flush cannot fail.
+    except BrokenPipeError as exc:
+        if not _stdout_closed():
+            print(f"birotor {name}: error: {exc}", file=sys.stderr)
+            return 1
+        # The reader of our output went away (`birotor eval ... | head`): stop without a message,
+        # as Unix tools do, with the exit status of a process ended by SIGPIPE (128 + 13); stdout
+        # goes to /dev/null so that the interpreter's final flush cannot fail again.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+        return 141
     except (ValueError, OSError) as exc:
         # User-facing errors (bad file, bad parameter) end with a message, not a traceback.
         print(f"birotor {name}: error: {exc}", file=sys.stderr)

@@ -144,6 +144,7 @@ def rss_mb(pid: int | None = None) -> float:
 
 # --- configuration --------------------------------------------------------------------------
 MODES = ("lockstep", "realtime")
+MAX_DURATION_S = 1e9  # s: a run's sim time in nanoseconds stays well inside int64 (9.2e9 s)
 
 
 @dataclass(frozen=True)
@@ -199,6 +200,9 @@ class SimNodeConfig:
             if not math.isfinite(v) or v < 0 or (v == 0 and name != "duration"):
                 raise ValueError(f"{name} must be a {'non-negative' if name == 'duration' else 'positive'} "
                                  f"finite number of seconds, got {v!r}")
+        if self.duration > MAX_DURATION_S:
+            raise ValueError(f"duration must be at most {MAX_DURATION_S:g} s (sim time in int64 nanoseconds; 0 runs "
+                             f"forever), got {self.duration!r}")
         for name in ("settle_time", "recorder_max_lag"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):

@@ -336,6 +336,7 @@ def test_bad_gains_files_fail_before_any_process(tmp_path: Path, text: str, mess
     ({"controller": "policy", "policy": "p2p_no_tail", "gains": Path("g.yaml")}, "--gains applies to --controller pd"),
     ({"seed": -5}, "--seed must be a non-negative integer"),
     ({"duration": 0.001}, "shorter than one step"),
+    ({"duration": 1e308}, "more than a run's sim time can count"),
     ({"start": (5.5, 0.0)}, r"outside the box of \+-5 m in x and in y"),
 ])
 def test_out_of_range_fly_options_are_errors(overrides: dict, message: str) -> None:

@@ -5,6 +5,7 @@ No ROS graph is started here."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -31,6 +32,7 @@ def _rollout(tmp_path: Path, *extra: str, name: str = "r.mcap") -> Path:
 @pytest.mark.parametrize(("argv", "message"), [
     (["--duration", "1e9"], "is more than a rollout holds"),
     (["--duration", "0.001"], "shorter than one step"),
+    (["--duration", "1e308"], "is more than a rollout holds"),
     (["--seed", "-5"], "--seed must be a non-negative integer, got -5"),
     (["--start", "4.99", "5.01"], "outside the box of +-5 m in x and in y around the goal"),
     (["--start", "0", "0", "--goal", "nan", "0"], "--goal must be finite"),
@@ -97,15 +99,31 @@ def test_fly_json_graph_figures_are_numbers(tmp_path: Path) -> None:
     assert graph_summary({}, "lockstep", result)["steps"] is None
 
 
-def test_a_closed_pipe_ends_eval_quietly(tmp_path: Path) -> None:
+@pytest.mark.parametrize("unbuffered", ["", "1"])
+def test_a_closed_pipe_ends_eval_quietly(tmp_path: Path, unbuffered: str) -> None:
     runs = [str(_rollout(tmp_path, name=f"r{i}.mcap")) for i in range(3)]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    if unbuffered:
+        env["PYTHONUNBUFFERED"] = unbuffered
     proc = subprocess.Popen([sys.executable, "-m", "birotor.cli", "eval", *runs], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE)
+                            stderr=subprocess.PIPE, env=env)
     assert proc.stdout is not None and proc.stderr is not None
     proc.stdout.close()  # as `| head -0` does
     err = proc.stderr.read().decode()
-    assert proc.wait(timeout=60) == 0
-    assert "Broken pipe" not in err and "Traceback" not in err
+    assert proc.wait(timeout=60) == 141  # as a process ended by SIGPIPE
+    assert err == ""
+
+
+def test_a_broken_pipe_elsewhere_is_still_an_error(monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from birotor.commands import evaluate as evaluate_cmd
+
+    def broken(_args: object) -> int:
+        raise BrokenPipeError(32, "Broken pipe (a socket of the command's own)")
+
+    monkeypatch.setattr(evaluate_cmd, "run", broken)
+    assert cli.main(["eval", "x.mcap"]) == 1
+    assert "birotor eval: error:" in capsys.readouterr().err
 
 
 def test_train_resume_from_a_non_checkpoint_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

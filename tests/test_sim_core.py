@@ -307,6 +307,14 @@ def test_negative_or_infinite_waits_are_refused(name: str) -> None:
             SimNodeConfig(**{name: bad})
 
 
+def test_a_duration_beyond_what_sim_time_counts_is_refused() -> None:
+    from sim_node.lockstep import MAX_DURATION_S, SimNodeConfig
+
+    assert SimNodeConfig(duration=MAX_DURATION_S).steps == round(MAX_DURATION_S / 0.01)
+    with pytest.raises(ValueError, match="duration must be at most 1e"):
+        SimNodeConfig(duration=1e308)
+
+
 def test_sample_ring_keeps_the_newest_samples_in_fixed_memory() -> None:
     from sim_node.lockstep import SampleRing, percentile_ms
 

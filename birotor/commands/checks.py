@@ -17,14 +17,18 @@ from sim_node.task import BOX_HALF_WIDTH
 MAX_ROLLOUT_S = 3600.0
 
 
-def check_duration(duration: float, dt: float, maximum: float | None = None) -> None:
+def check_duration(duration: float, dt: float, maximum: float, streams: bool = False) -> None:
+    """``streams``: the run goes to its file as it flies (``fly``), so only sim time bounds it; else
+    (``rollout``) the whole trajectory is held in memory."""
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"--duration must be a positive number of seconds, got {duration}")
-    if round(duration / dt) < 1:
-        raise ValueError(f"--duration {duration} s is shorter than one step ({dt} s)")
-    if maximum is not None and duration > maximum:
+    if duration > maximum:
+        if streams:
+            raise ValueError(f"--duration {duration:g} s is more than a run's sim time can count ({maximum:g} s)")
         raise ValueError(f"--duration {duration:g} s is more than a rollout holds ({maximum:g} s, kept in memory); "
                          "fly longer runs with `birotor fly`, whose recorder streams to the file")
+    if duration < dt / 2:  # rounds to no step at all (compared, not divided: 1e308 / dt overflows round())
+        raise ValueError(f"--duration {duration} s is shorter than one step ({dt} s)")
 
 
 def check_positions(start: Sequence[float] | None, goal: Sequence[float]) -> None:

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from sim_node.lockstep import MAX_DURATION_S
 from sim_node.params import SimConfig, VehicleParams
 
 from .checks import check_duration, check_positions, check_seed
@@ -150,7 +151,7 @@ def _policy_path(value: str | None) -> str:
 
 def plan_from_args(args: argparse.Namespace) -> FlyPlan:
     """Validate the command line into a :class:`FlyPlan` (ValueError names what is wrong)."""
-    check_duration(args.duration, SimConfig().dt)
+    check_duration(args.duration, SimConfig().dt, MAX_DURATION_S, streams=True)
     check_positions(args.start, args.goal)
     check_seed(args.seed)
     if args.controller == "policy" and not args.policy:
