@@ -14,8 +14,11 @@ as a settling time of ``None`` ("never settled") or the total reward may be arte
 loss. It is set when
 
 * the file is damaged (the read stopped before the footer);
-* the file is a ``birotor recover`` copy (``birotor_recovery`` record) from which damaged
-  chunks in the middle were cut out: the states have a hole;
+* the file is a ``birotor recover`` copy (``birotor_recovery`` record) from which messages in
+  the middle were cut out: the states have a hole. That is decided per skipped span, from what
+  it lost (:attr:`SkippedSpan.lost`, the ``lost`` key of its entry): a damaged chunk loses its
+  messages, a damaged message index or metadata record between chunks loses none (a copy
+  recovered before spans had a ``lost`` key: any skipped span);
 * the states span less than the run was meant to last (``duration`` of the run record, known
   and finite) by more than 1.5 control steps (``sim_config.dt``), unless the run ended by
   leaving the 10 m box (:func:`sim_node.task.out_of_box`): then its last state, and only its
@@ -42,8 +45,9 @@ import struct
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -78,6 +82,7 @@ from sim_node.task import out_of_box
 
 NS_PER_S = 1_000_000_000
 SHORTFALL_STEPS = 1.5  # control steps a run's states may fall short of its duration unflagged
+GAP_STEPS = 1.5  # message steps the times either side of a skipped span may be apart with nothing lost
 
 
 @dataclass
@@ -167,6 +172,7 @@ class Run:
 RECOVERY_RECORD = "birotor_recovery"
 
 _CHUNK_FIXED = 40  # bytes of a chunk record's fields besides the compression name and the data
+_FOOTER_LENGTH = 20  # a footer's fields: summary start, summary offset start (u64 each), summary CRC (u32)
 _RECORD_READERS: dict[int, Callable[[ReadDataStream], McapRecord]] = {
     Opcode.HEADER: Header.read,
     Opcode.FOOTER: Footer.read,
@@ -183,6 +189,8 @@ _RECORD_READERS: dict[int, Callable[[ReadDataStream], McapRecord]] = {
     Opcode.SUMMARY_OFFSET: SummaryOffset.read,
     Opcode.DATA_END: DataEnd.read,
 }
+# What may stand between two chunks, or after the last one, in a chunked file (see _chains_to).
+_BETWEEN_CHUNKS = frozenset(_RECORD_READERS) - {Opcode.HEADER, Opcode.FOOTER, Opcode.CHUNK}
 
 
 class _StrictBytes:
@@ -203,17 +211,18 @@ class _StrictBytes:
         return out
 
 
-def _parse_record(opcode: int, body: bytes) -> tuple[McapRecord | None, bool]:
-    """The record in ``body`` (``None`` for an opcode MCAP readers skip) and whether its fields
-    fill the record exactly (for a chunk: its own lengths agree with the record length)."""
+def _parse_record(opcode: int, body: bytes) -> tuple[McapRecord | None, int]:
+    """The record in ``body`` (``None`` for an opcode MCAP readers skip) and how many of its bytes
+    its fields take: ``len(body)`` when they fill it exactly (for a chunk: its own lengths agree
+    with the record length). Raises when a field runs past the end of the record."""
     stream = ReadDataStream(_StrictBytes(body))  # type: ignore[arg-type]
     if opcode == Opcode.MESSAGE:
         record: McapRecord = Message.read(stream, len(body))
     elif opcode in _RECORD_READERS:
         record = _RECORD_READERS[opcode](stream)
     else:
-        return None, True
-    return record, stream.count == len(body)
+        return None, len(body)
+    return record, stream.count
 
 
 class _Damage(Exception):
@@ -234,25 +243,72 @@ class _Damage(Exception):
 class SkippedSpan:
     """Bytes ``[start, end)`` of a file that a resynchronising scan skipped, and what was lost.
 
-    ``chunk_times``: the skipped chunk's own message time range (its header, whose lengths were
-    consistent) when the damage was one chunk; otherwise the loss is bounded by the messages read
-    around it: ``before_ns`` (latest log time before the damage), ``after_ns`` (first after it).
+    ``kind``:
+
+    * ``"chunk"``: one chunk whose framing was consistent but whose content failed. Its messages
+      are lost; ``chunk_times`` is their time range (from its header).
+    * ``"record"``: one record that is not a chunk (a message index, a metadata record) whose
+      length field proved right (the records after it follow on, record by record, up to the
+      next intact chunk), only its content damaged. No message is lost: a message index only
+      points into the chunk before it, which was read (or skipped on its own account).
+    * ``"span"``: the damaged record's length cannot be trusted, so the scan went on at the next
+      intact chunk (``end``). Whether messages went with the skipped bytes is judged, in this
+      order: bytes that hold what looks like a chunk (``holds_chunk``: the damaged record's own
+      opcode or lengths, or a chunk header further on) lost its messages; else the message times
+      either side tell: ``before_ns`` (the latest log time before the span) and ``after_ns`` (the
+      earliest in the first chunk after it) more than 1.5 steps apart, ``step_ns`` being the
+      smallest spacing of distinct log times in the chunks either side (the control step in a
+      run file, where every topic is logged every step), means at least one step is missing.
+      Without both times (and a step) the loss is assumed.
+
+    ``lost`` is the verdict; :func:`read_run` marks a recovered copy partial only for spans that lost
+    messages (the ``lost`` key of :meth:`to_dict`).
     """
 
     start: int
     end: int
     reason: str
+    kind: Literal["chunk", "record", "span"] = "span"  # see above
+    what: str = "record"  # the damaged record's type as its opcode byte says (it may be damaged too)
     chunk_times: tuple[int, int] | None = None
+    holds_chunk: bool = False
     before_ns: int | None = None
     after_ns: int | None = None
+    step_ns: int | None = None
+
+    @property
+    def lost(self) -> bool:
+        """Whether messages were lost with the skipped bytes (see the class docstring)."""
+        if self.kind == "chunk" or self.holds_chunk:
+            return True
+        if self.kind == "record":
+            return False
+        if self.before_ns is None or self.after_ns is None or self.step_ns is None:
+            return True  # nothing to tell by: assume the worst
+        return self.after_ns - self.before_ns > GAP_STEPS * self.step_ns
+
+    def note_after(self, records: list[McapRecord]) -> None:
+        """Take ``after_ns`` and the step after the span from the first chunk read after it (one
+        holding messages: until then ``after_ns`` stays ``None``)."""
+        times = _log_times(records)
+        if times:
+            self.after_ns = times[0]
+            steps = [s for s in (self.step_ns, _smallest_step(times)) if s is not None]
+            self.step_ns = min(steps) if steps else None
 
     def describe(self) -> str:
         def s(ns: int) -> str:
             return f"{ns / NS_PER_S:.2f}"
 
-        if self.chunk_times is not None:
+        if self.kind == "chunk" and self.chunk_times is not None:
             lo, hi = self.chunk_times
             return f"chunk at byte {self.start} {self.reason}: skipped (messages {s(lo)}-{s(hi)} s lost)"
+        if self.kind == "record":
+            return f"damaged {self.what} at byte {self.start} ({self.reason}): skipped (no messages lost)"
+        head = (f"damaged {self.what} at byte {self.start} ({self.reason}): skipped {self.end - self.start} bytes "
+                f"to the intact chunk at byte {self.end}")
+        if not self.lost and self.before_ns is not None and self.after_ns is not None:
+            return f"{head} (no messages lost: those either side are {s(self.after_ns - self.before_ns)} s apart)"
         if self.before_ns is not None and self.after_ns is not None:
             lost = f"messages logged between {s(self.before_ns)} s and {s(self.after_ns)} s lost"
         elif self.before_ns is not None:
@@ -261,13 +317,13 @@ class SkippedSpan:
             lost = f"messages logged before {s(self.after_ns)} s lost"
         else:
             lost = "no message read on either side"
-        return (f"damaged record at byte {self.start} ({self.reason}): skipped {self.end - self.start} bytes "
-                f"to the intact chunk at byte {self.end} ({lost})")
+        return f"{head} ({lost})"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"start_byte": self.start, "end_byte": self.end, "reason": self.reason,
-                "lost_from_ns": self.chunk_times[0] if self.chunk_times else self.before_ns,
-                "lost_to_ns": self.chunk_times[1] if self.chunk_times else self.after_ns}
+        lost = self.lost
+        lo, hi = self.chunk_times if self.chunk_times is not None else (self.before_ns, self.after_ns)
+        return {"start_byte": self.start, "end_byte": self.end, "reason": self.reason, "lost": lost,
+                "lost_from_ns": lo if lost else None, "lost_to_ns": hi if lost else None}
 
 
 class RecordScanner:
@@ -278,24 +334,40 @@ class RecordScanner:
     chunk contributes nothing rather than garbage.
 
     At the first damage (a record that does not parse, a chunk that fails, the file ending
-    inside a record) the plain scanner stops: what ``birotor eval`` reads. With
-    ``resync=True`` (``birotor recover``) it skips the damage and goes on:
+    inside a record) the plain scanner stops: what ``birotor eval`` reads. It accepts records
+    with bytes to spare after their fields, and skips records of unknown opcodes, as the MCAP
+    specification asks of readers (later versions may add fields and records).
 
+    With ``resync=True`` (``birotor recover``) it skips the damage and goes on. There a length
+    field is what the whole scan hangs on, so it is checked: a record whose fields do not fill it
+    exactly, an unknown opcode, or a message outside any chunk of a chunked file (what a message
+    index turns into when its opcode byte is hit) is damage, not data to step over by its
+    length (a wrong length would land inside a later chunk and lose it). The run files recover
+    reads are written by the mcap library, which writes records exactly. Then:
+
+    * a chunk whose record length disagrees with its own fields (compression name and data
+      lengths) but which verifies by those fields (decompresses, CRC matches) is used, and the
+      scan goes on where its fields end (noted in ``repaired``, nothing lost): the CRC covers
+      the data those fields delimit, so it is the record length that is damaged;
     * a chunk whose framing is consistent (its compression-name and data lengths add up to its
       record length: random damage hardly keeps two independent lengths in agreement) but whose
       content fails (CRC, decompression, records) is skipped exactly, and reading goes on right
       after it;
-    * any other damage: reading goes on at the next offset that holds a chunk record with
-      consistent lengths that decompresses and whose CRC verifies (a false match would need a
-      CRC-32 collision on top of the length checks). Non-chunk records in the skipped bytes are
-      lost (between chunks there are only message indexes and metadata records such as
-      ``time_jump``), and so is anything after the last intact chunk if the summary is damaged.
-      A file written without chunk CRCs cannot be resynchronised: the scan then stops.
+    * any other damage: reading goes on at the next offset after the damaged record's start
+      that holds a chunk record with consistent lengths that decompresses and whose CRC verifies
+      (a false match would need a CRC-32 collision on top of the length checks); never at the
+      damaged record's claimed end, unless the records from there on are intact and lead
+      exactly to that chunk (then only the damaged record is skipped). Non-chunk records in the
+      skipped bytes are lost (between chunks there are only message indexes and metadata
+      records such as ``time_jump``), and so is anything after the last intact chunk if the
+      summary is damaged. :class:`SkippedSpan` tells whether messages were lost. A file written
+      without chunk CRCs cannot be resynchronised: the scan then stops.
 
     After iteration: ``complete`` (the footer was reached and nothing was damaged), ``damage``
-    (every skipped span and the damage that ended the read, as one message; ``None`` if none),
-    ``skipped`` (:class:`SkippedSpan` list), ``damage_offset`` (where reading ended), ``chunks``
-    (intact chunks read).
+    (every skipped span, repaired chunk and the damage that ended the read, as one message;
+    ``None`` if none), ``skipped`` (:class:`SkippedSpan` list), ``repaired`` (offset and
+    message per chunk read by its own fields), ``damage_offset`` (where reading ended),
+    ``chunks`` (intact chunks read).
     """
 
     def __init__(self, path: str | Path, resync: bool = False) -> None:
@@ -304,6 +376,7 @@ class RecordScanner:
         self.complete = False
         self.end_damage: str | None = None
         self.skipped: list[SkippedSpan] = []
+        self.repaired: list[tuple[int, str]] = []
         self.damage_offset = 0
         self.chunks = 0
         self.size = self.path.stat().st_size
@@ -314,7 +387,8 @@ class RecordScanner:
 
     @property
     def damage(self) -> str | None:
-        parts = [s.describe() for s in self.skipped] + ([self.end_damage] if self.end_damage else [])
+        notes = sorted([(s.start, s.describe()) for s in self.skipped] + self.repaired)
+        parts = [text for _, text in notes] + ([self.end_damage] if self.end_damage else [])
         return "; ".join(parts) or None
 
     def __iter__(self) -> Iterator[McapRecord]:
@@ -322,11 +396,12 @@ class RecordScanner:
             self.size = len(data)  # a file still being written may have grown since __init__
             pos = len(MCAP0_MAGIC)
             last_ns: int | None = None  # latest message log time read, to bound what a skip lost
+            last_chunk: list[McapRecord] = []  # the latest intact chunk's records: the message step before a skip
             while True:
                 try:
                     record, end, records = self._read_at(data, pos)
                 except _Damage as damage:
-                    resume = self._skip(data, pos, damage, last_ns)
+                    resume = self._skip(data, pos, damage, last_ns, last_chunk)
                     if resume is None:
                         self.damage_offset = pos
                         return
@@ -334,15 +409,16 @@ class RecordScanner:
                     continue
                 if isinstance(record, Chunk):
                     self.chunks += 1
+                    last_chunk = records
+                    if self.skipped and self.skipped[-1].after_ns is None:
+                        self.skipped[-1].note_after(records)
                 for inner in records:
                     if isinstance(inner, Message):
-                        if self.skipped and self.skipped[-1].after_ns is None:
-                            self.skipped[-1].after_ns = inner.log_time
                         last_ns = inner.log_time if last_ns is None else max(last_ns, inner.log_time)
                     yield inner
                 pos = end
                 if isinstance(record, Footer):
-                    self.complete = not self.skipped
+                    self.complete = not self.skipped and not self.repaired
                     self.damage_offset = pos
                     return
 
@@ -352,13 +428,20 @@ class RecordScanner:
         if pos + 9 > size:
             raise _Damage("the file ends", truncated=True)
         opcode, length = struct.unpack_from("<BQ", data, pos)
+        if self.resync and opcode == Opcode.CHUNK:
+            inner = _chunk_length_by_fields(data, pos)
+            if inner is not None and inner != length:
+                repaired = self._chunk_by_its_fields(data, pos, length, inner)
+                if repaired is not None:
+                    return repaired
         end = pos + 9 + length
         if end > size:
             raise _Damage(f"its length ({length} bytes) runs past the end of the file", truncated=True)
         try:
-            record, exact = _parse_record(opcode, data[pos + 9:end])
+            record, used = _parse_record(opcode, data[pos + 9:end])
         except Exception as exc:  # any field of a damaged record may be anything
             raise _Damage(f"{type(exc).__name__}: {exc}") from exc
+        exact = used == length
         if isinstance(record, DataEnd) and record.data_section_crc != 0:
             # Written by writers with data CRCs on (not ours): catches damage outside the chunks.
             actual = zlib.crc32(data[:pos])
@@ -371,9 +454,35 @@ class RecordScanner:
             except Exception as exc:  # CRC, decompression, or the records inside do not parse
                 raise _Damage(f"{type(exc).__name__}: {exc}", chunk=record if exact else None, end=end,
                               crc=isinstance(exc, CRCValidationError)) from exc
+        if self.resync:  # see the class docstring: in a resynchronising scan these are damage
+            if not exact:
+                raise _Damage(f"its fields take {used} of the {length} bytes its length gives")
+            if record is None:
+                raise _Damage(f"unknown opcode 0x{opcode:02x}")
+            if isinstance(record, Message) and (self.chunks or self.skipped):
+                raise _Damage("a message outside any chunk in a chunked file")
         return record, end, [] if record is None else [record]
 
-    def _skip(self, data: mmap.mmap, pos: int, damage: _Damage, last_ns: int | None) -> int | None:
+    def _chunk_by_its_fields(self, data: mmap.mmap, pos: int, length: int,
+                             inner: int) -> tuple[Chunk, int, list[McapRecord]] | None:
+        """The chunk at ``pos`` read by its own fields (``inner`` bytes) instead of its record length
+        (``length``), if it verifies that way (CRC written and matching); else ``None``."""
+        end = pos + 9 + inner
+        if end > len(data):
+            return None
+        try:
+            record, used = _parse_record(Opcode.CHUNK, data[pos + 9:end])
+            if not isinstance(record, Chunk) or used != inner or record.uncompressed_crc == 0:
+                return None
+            records = _open_chunk(record)
+        except Exception:  # it does not verify: damaged beyond its record length
+            return None
+        self.repaired.append((pos, f"chunk at byte {pos}: its record length ({length} bytes) disagrees with its "
+                                   f"fields ({inner} bytes); read by its fields, whose CRC verifies (nothing lost)"))
+        return record, end, records
+
+    def _skip(self, data: mmap.mmap, pos: int, damage: _Damage, last_ns: int | None,
+              last_chunk: list[McapRecord]) -> int | None:
         """Where reading goes on after the damage at ``pos`` (``None``: it ends, ``end_damage`` says why)."""
         # Where intact records go on: right after a chunk whose framing is consistent, else at the
         # next intact chunk. Looked for also without resync when a record runs past the end of the
@@ -393,10 +502,27 @@ class RecordScanner:
         if damage.chunk is not None:
             reason = "failed its CRC" if damage.crc else f"does not open ({damage.reason})"
             times = (damage.chunk.message_start_time, damage.chunk.message_end_time)
-            self.skipped.append(SkippedSpan(pos, resume, reason, chunk_times=times, before_ns=last_ns))
-        else:
-            self.skipped.append(SkippedSpan(pos, resume, damage.reason, before_ns=last_ns))
-        return resume
+            self.skipped.append(SkippedSpan(pos, resume, reason, kind="chunk", what="chunk", chunk_times=times,
+                                            before_ns=last_ns))
+            return resume
+        span = SkippedSpan(pos, resume, damage.reason, what=_record_name(data[pos]), before_ns=last_ns,
+                           step_ns=_smallest_step(_log_times(last_chunk)))
+        span.holds_chunk = _holds_chunk(data, pos, resume)
+        if not span.holds_chunk and pos + 9 <= resume:
+            (length,) = struct.unpack_from("<Q", data, pos + 1)
+            if _chains_to(data, pos + 9 + length, resume):  # the length was right: skip this record only
+                span.kind, span.end = "record", pos + 9 + length
+        self.skipped.append(span)
+        return span.end
+
+
+def _record_name(opcode: int) -> str:
+    """``"message index record"`` and the like, to name a damaged record; ``"record"`` for an unknown opcode."""
+    try:
+        name = Opcode(opcode).name.lower().replace("_", " ")
+    except ValueError:
+        return "record"
+    return name if opcode == Opcode.CHUNK else f"{name} record"
 
 
 def _find_chunk(data: mmap.mmap, start: int) -> int | None:
@@ -410,23 +536,40 @@ def _find_chunk(data: mmap.mmap, start: int) -> int | None:
     return None
 
 
-def _chunk_verifies(data: mmap.mmap, pos: int) -> bool:
-    # Cheap length checks first, on the mapped bytes: almost every candidate fails them.
+def _chunk_length_by_fields(data: mmap.mmap, pos: int) -> int | None:
+    """The record length of the chunk at ``pos`` as its own fields give it (fixed fields, compression
+    name, data), or ``None`` if those fields are not in the file or the name is longer than any
+    compression's."""
     size = len(data)
     if pos + 9 + _CHUNK_FIXED > size:
+        return None
+    (name_len,) = struct.unpack_from("<I", data, pos + 9 + 28)
+    if name_len > 8 or pos + 9 + _CHUNK_FIXED + name_len > size:
+        return None
+    (data_len,) = struct.unpack_from("<Q", data, pos + 9 + 32 + name_len)
+    return _CHUNK_FIXED + name_len + data_len
+
+
+def _chunk_framing_consistent(data: mmap.mmap, pos: int) -> bool:
+    """The bytes at ``pos`` (opcode byte aside) frame a chunk: its record length agrees with its own
+    fields and it ends inside the file. Cheap, on the mapped bytes: random bytes almost never pass."""
+    if pos + 9 > len(data):
         return False
     (length,) = struct.unpack_from("<Q", data, pos + 1)
-    if length < _CHUNK_FIXED or pos + 9 + length > size:
+    return _chunk_length_by_fields(data, pos) == length and pos + 9 + length <= len(data)
+
+
+def _chunk_verifies(data: mmap.mmap, pos: int) -> bool:
+    # Cheap length checks first: almost every candidate fails them.
+    if not _chunk_framing_consistent(data, pos):
         return False
-    start_ns, end_ns, _usize, crc, name_len = struct.unpack_from("<QQQII", data, pos + 9)
-    if crc == 0 or name_len > 8 or start_ns > end_ns or _CHUNK_FIXED + name_len > length:
-        return False
-    (data_len,) = struct.unpack_from("<Q", data, pos + 9 + 32 + name_len)
-    if _CHUNK_FIXED + name_len + data_len != length:
+    (length,) = struct.unpack_from("<Q", data, pos + 1)
+    start_ns, end_ns, _usize, crc = struct.unpack_from("<QQQI", data, pos + 9)
+    if crc == 0 or start_ns > end_ns:
         return False
     try:
-        record, exact = _parse_record(Opcode.CHUNK, data[pos + 9:pos + 9 + length])
-        if not isinstance(record, Chunk) or not exact:
+        record, used = _parse_record(Opcode.CHUNK, data[pos + 9:pos + 9 + length])
+        if not isinstance(record, Chunk) or used != length:
             return False
         _open_chunk(record)
     except Exception:  # decompression or CRC failed: not an intact chunk
@@ -434,10 +577,95 @@ def _chunk_verifies(data: mmap.mmap, pos: int) -> bool:
     return True
 
 
+def _holds_chunk(data: mmap.mmap, start: int, stop: int) -> bool:
+    """Whether bytes ``[start, stop)``, skipped from a damaged record at ``start``, look like they
+    held a chunk: the damaged record's opcode byte says chunk or its framing is a chunk's (an opcode
+    byte hit by the damage), or a chunk opcode further on frames a chunk (a damaged one: the scan
+    found no intact chunk before ``stop``)."""
+    if data[start] == Opcode.CHUNK or _chunk_framing_consistent(data, start):
+        return True
+    opcode = bytes([Opcode.CHUNK])
+    pos = data.find(opcode, start + 1, stop)
+    while pos != -1:
+        if _chunk_framing_consistent(data, pos):
+            return True
+        pos = data.find(opcode, pos + 1, stop)
+    return False
+
+
+def _chains_to(data: mmap.mmap, pos: int, stop: int) -> bool:
+    """Whether intact records that may stand between chunks lead from ``pos`` exactly to ``stop``,
+    each filling its length exactly: then a damaged record ending at ``pos`` had its length right."""
+    while pos < stop:
+        if pos + 9 > stop:
+            return False
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        end = pos + 9 + length
+        if opcode not in _BETWEEN_CHUNKS or end > stop:
+            return False
+        try:
+            _record, used = _parse_record(opcode, data[pos + 9:end])
+        except Exception:
+            return False
+        if used != length:
+            return False
+        pos = end
+    return pos == stop
+
+
+def _log_times(records: list[McapRecord]) -> list[int]:
+    """The distinct log times of the messages among ``records``, in order."""
+    return sorted({r.log_time for r in records if isinstance(r, Message)})
+
+
+def _smallest_step(times: list[int]) -> int | None:
+    """The smallest spacing of the sorted distinct ``times`` (``None`` for fewer than two)."""
+    return min((b - a for a, b in pairwise(times)), default=None)
+
+
 def _open_chunk(chunk: Chunk) -> list[McapRecord]:
     # Decompress and CRC-check the whole chunk before yielding any of it: a damaged chunk
     # contributes nothing rather than garbage.
     return breakup_chunk(chunk, validate_crc=True)
+
+
+def summary_records(path: str | Path) -> list[McapRecord] | None:
+    """The records of the summary section of the MCAP file ``path`` if it is intact, else ``None``.
+
+    Intact: the file ends in a footer and the magic, the footer points at a summary whose CRC
+    (written by the mcap library with CRCs on, as ours are) matches, and the summary's records fill
+    it exactly. A killed recorder's file has no summary; a file without a summary CRC gets ``None``
+    too (nothing tells its summary is intact). Reads only the end of the file: no chunk is opened.
+    """
+    footer_size = 9 + _FOOTER_LENGTH
+    with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        footer = len(data) - len(MCAP0_MAGIC) - footer_size
+        if footer < len(MCAP0_MAGIC) or data[footer + footer_size:] != MCAP0_MAGIC:
+            return None
+        opcode, length, start, _offsets, crc = struct.unpack_from("<BQQQI", data, footer)
+        if opcode != Opcode.FOOTER or length != _FOOTER_LENGTH or crc == 0 or not len(MCAP0_MAGIC) < start <= footer:
+            return None
+        if zlib.crc32(data[start:footer + footer_size - 4]) != crc:  # the summary and the footer up to its CRC
+            return None
+        records: list[McapRecord] = []
+        pos = start
+        while pos < footer:
+            if pos + 9 > footer:
+                return None
+            opcode, length = struct.unpack_from("<BQ", data, pos)
+            end = pos + 9 + length
+            if end > footer:
+                return None
+            try:
+                record, used = _parse_record(opcode, data[pos + 9:end])
+            except Exception:
+                return None
+            if used != length:
+                return None
+            if record is not None:
+                records.append(record)
+            pos = end
+        return records
 
 
 # --- decoding -------------------------------------------------------------------------------
@@ -572,8 +800,8 @@ def read_run(path: str | Path) -> Run:
     for recovery in run.recoveries:
         if recovery.get("damage"):
             first.append(f"recovered from a damaged file ({recovery['damage']})")
-        if recovery.get("skipped"):
-            run.partial = True  # chunks cut out of the middle: a hole in the states
+        if _lost_messages(recovery):
+            run.partial = True  # messages cut out of the middle: a hole in the states
     shortfall = _shortfall(run)
     if shortfall is not None:
         run.partial = True
@@ -602,6 +830,15 @@ def read_run(path: str | Path) -> Run:
     if vehicle is None and state_coll.t == [] and "state" in present:
         run.problems.append("no decodable state message")
     return run
+
+
+def _lost_messages(recovery: dict[str, Any]) -> bool:
+    """Whether a recovery cut messages out of the middle of its source: a skipped span whose ``lost``
+    is not false (no ``lost`` key: written before there was one, when every span counted)."""
+    skipped = recovery.get("skipped")
+    if not isinstance(skipped, list):
+        return bool(skipped)
+    return any(not isinstance(span, dict) or span.get("lost", True) is not False for span in skipped)
 
 
 def _shortfall(run: Run) -> str | None:
@@ -689,4 +926,4 @@ def _parse_rosbag2(record: dict[str, str], problems: list[str]) -> dict[str, Any
     return data if isinstance(data, dict) else {}
 
 
-__all__ = ["RECOVERY_RECORD", "RecordScanner", "Run", "Series", "SkippedSpan", "read_run"]
+__all__ = ["RECOVERY_RECORD", "RecordScanner", "Run", "Series", "SkippedSpan", "read_run", "summary_records"]

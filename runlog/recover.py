@@ -8,10 +8,17 @@ new file with the same header profile and library, the same schemas (name, encod
 and channels (topic, encoding, metadata), the same metadata records, and every message with
 its original log time, publish time and payload. The source is never modified.
 
-Schemas and channels are collected in a first pass over the whole source and registered
-before any message: the writer puts a channel's record in the chunk open when it was
-registered (and in the summary), so with that chunk damaged the later messages of the
-channel would otherwise have no channel to go to.
+Schemas and channels: the writer puts a channel's record in the chunk open when it was
+registered (and in the summary), so with that chunk damaged the later messages of the channel
+would have no channel to go to unless the summary's copy is known before them. So when the
+source's summary is intact (:func:`runlog.reader.summary_records`: footer, summary CRC; only
+the end of the file is read) its schemas and channels are registered before any message, and
+the source is read once. Otherwise (a killed recorder's file has no summary) they are
+registered as the one pass meets them. The mcap writer puts a channel's record before its
+messages, so the pass meets one after them only when the chunk holding it is damaged and a
+summary that fails its CRC still holds it: then (messages were left out for want of a channel
+that turned up later) the copy is made once more with every channel known from the start.
+Memory stays bounded either way: messages are written as they are read, never held.
 
 Written afresh:
 
@@ -21,18 +28,19 @@ Written afresh:
   ``birotor_run``'s): ``source`` (file name), ``complete_source``, ``damage`` (the scanner's
   message: every skipped span and what ended the read; null for an intact source),
   ``messages`` and ``chunks`` kept, ``last_log_time_ns``, ``skipped`` (byte spans cut out, with
-  the bounds of the message times lost). :func:`runlog.reader.read_run` reports it. MCAP allows
-  metadata records of any name; rosbag2 and ``rosbags`` read only the ``rosbag2`` one.
+  whether messages were lost and the bounds of their times). :func:`runlog.reader.read_run`
+  reports it. MCAP allows metadata records of any name; rosbag2 and ``rosbags`` read only the
+  ``rosbag2`` one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcap.records import Channel, Header, Message, Metadata, Schema
 
-from runlog.reader import RECOVERY_RECORD, RecordScanner, SkippedSpan
+from runlog.reader import RECOVERY_RECORD, RecordScanner, SkippedSpan, summary_records
 from runlog.writer import ROSBAG2_RECORD, RUN_RECORD, RunWriter, decode_metadata, encode_metadata
 
 
@@ -46,6 +54,7 @@ class RecoveryReport:
     damage: str | None
     last_log_time_ns: int | None
     skipped: tuple[SkippedSpan, ...] = ()  # damaged spans cut out of the middle of the source
+    passes: int = 1  # 2: the copy was made again with channels met only after their messages
 
 
 def recover(src: str | Path, dst: str | Path, overwrite: bool = False) -> RecoveryReport:
@@ -55,17 +64,56 @@ def recover(src: str | Path, dst: str | Path, overwrite: bool = False) -> Recove
         raise ValueError(f"refusing to write the recovered file over its source {src}")
     if dst.exists() and not overwrite:
         raise ValueError(f"{dst} exists; choose another output or allow overwriting")
-    schemas, source_channels = _schemas_and_channels(src)  # raises ValueError if src is not MCAP
-    scanner = RecordScanner(src, resync=True)
+    RecordScanner(src)  # raises ValueError if src is not MCAP, before anything is written
+    summary = summary_records(src) or []
+    schemas = {r.id: r for r in summary if isinstance(r, Schema)}
+    channels = {r.id: r for r in summary if isinstance(r, Channel)}
+    tmp = dst.with_name(dst.name + ".part")
+    try:
+        copy = _copy(src, tmp, dst.name, schemas, channels)
+        passes = 1
+        if copy.late_channels:
+            copy = _copy(src, tmp, dst.name, copy.schemas, copy.channels)
+            passes = 2
+        tmp.replace(dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    scanner = copy.scanner
+    return RecoveryReport(
+        source=src, destination=dst, messages=copy.messages, chunks=scanner.chunks,
+        complete_source=scanner.complete, damage=scanner.damage, last_log_time_ns=copy.last,
+        skipped=tuple(scanner.skipped), passes=passes,
+    )
+
+
+@dataclass
+class _Copy:
+    """One pass of :func:`_copy`: what it wrote, and every schema and channel it met (by id)."""
+
+    scanner: RecordScanner
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    messages: int = 0
+    last: int | None = None
+    unrouted: set[int] = field(default_factory=set)  # channel ids of messages met before their channel
+
+    @property
+    def late_channels(self) -> bool:
+        """Messages were left out for a channel (with its schema) that the pass met only after them."""
+        return any(c in self.channels and self.channels[c].schema_id in self.schemas for c in self.unrouted)
+
+
+def _copy(src: Path, tmp: Path, name: str, schemas: dict[int, Schema], channels: dict[int, Channel]) -> _Copy:
+    """Write every intact record of ``src`` to ``tmp`` (rosbag2 record listing ``name``), with
+    ``schemas`` and ``channels`` registered before any message and the others as they come."""
+    copy = _Copy(RecordScanner(src, resync=True), dict(schemas), dict(channels))
     topics: dict[int, str] = {}  # source channel id -> topic registered in the output
     writer: RunWriter | None = None
     header: Header | None = None
-    messages = 0
-    last: int | None = None
-    tmp = dst.with_name(dst.name + ".part")
 
     def register(channel: Channel) -> None:
-        schema = schemas.get(channel.schema_id)
+        schema = copy.schemas.get(channel.schema_id)
         if schema is None or writer is None:
             return  # a channel without schema cannot be decoded by anyone; mcap readers reject it
         writer.add_channel(channel.topic, schema.name, definition=(schema.encoding, schema.data.decode()),
@@ -73,7 +121,7 @@ def recover(src: str | Path, dst: str | Path, overwrite: bool = False) -> Recove
         topics[channel.id] = channel.topic
 
     try:
-        for record in scanner:
+        for record in copy.scanner:
             if isinstance(record, Header):
                 header = record
                 continue
@@ -81,64 +129,47 @@ def recover(src: str | Path, dst: str | Path, overwrite: bool = False) -> Recove
                 continue  # rewritten with the recovered counts on close
             if writer is None:
                 # The run record comes right after the header; open the output at the first record
-                # after it, with the source's own library string, and register every channel.
+                # after it, with the source's own library string, and register the known channels.
                 run_record = record.metadata if isinstance(record, Metadata) and record.name == RUN_RECORD else None
                 writer = RunWriter(
                     tmp,
                     decode_metadata(run_record) if run_record is not None else None,
                     library=header.library if header is not None else None,
-                    file_name=dst.name,
+                    file_name=name,
                 )
-                for channel in source_channels.values():
+                for channel in channels.values():
                     register(channel)
                 if run_record is not None:
                     continue
             if isinstance(record, Metadata):
                 writer.add_metadata_record(record.name, record.metadata)
             elif isinstance(record, Schema):
-                schemas.setdefault(record.id, record)
+                copy.schemas.setdefault(record.id, record)
             elif isinstance(record, Channel):
-                if record.id not in topics:  # only if the first pass missed it (a file still growing)
+                copy.channels.setdefault(record.id, record)
+                if record.id not in topics:
                     register(record)
             elif isinstance(record, Message):
                 topic = topics.get(record.channel_id)
                 if topic is None:
+                    copy.unrouted.add(record.channel_id)
                     continue
                 writer.write(topic, record.data, record.log_time, record.publish_time)
-                messages += 1
-                last = record.log_time if last is None else max(last, record.log_time)
+                copy.messages += 1
+                copy.last = record.log_time if copy.last is None else max(copy.last, record.log_time)
         if writer is None:
-            writer = RunWriter(tmp, None, library=header.library if header is not None else None, file_name=dst.name)
+            writer = RunWriter(tmp, None, library=header.library if header is not None else None, file_name=name)
+        scanner = copy.scanner
         writer.add_metadata_record(RECOVERY_RECORD, encode_metadata({
             "source": src.name,
             "complete_source": scanner.complete,
             "damage": scanner.damage,
-            "messages": messages,
+            "messages": copy.messages,
             "chunks": scanner.chunks,
-            "last_log_time_ns": last,
+            "last_log_time_ns": copy.last,
             "skipped": [span.to_dict() for span in scanner.skipped],
         }))
-        writer.close()
-        tmp.replace(dst)
-    except BaseException:
+    finally:
         if writer is not None:
             writer.close()
-        tmp.unlink(missing_ok=True)
-        raise
-    return RecoveryReport(
-        source=src, destination=dst, messages=messages, chunks=scanner.chunks,
-        complete_source=scanner.complete, damage=scanner.damage, last_log_time_ns=last,
-        skipped=tuple(scanner.skipped),
-    )
-
-
-def _schemas_and_channels(src: Path) -> tuple[dict[int, Schema], dict[int, Channel]]:
-    """Every schema and channel record readable anywhere in ``src`` (intact chunks and summary), by id."""
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    for record in RecordScanner(src, resync=True):
-        if isinstance(record, Schema):
-            schemas.setdefault(record.id, record)
-        elif isinstance(record, Channel):
-            channels.setdefault(record.id, record)
-    return schemas, channels
+    return copy

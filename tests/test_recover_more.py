@@ -1,16 +1,19 @@
 """``birotor recover`` and the reader on damaged files: output names, the ``birotor_recovery``
-record, runs shorter than they were meant to be, and resynchronising after a damaged chunk."""
+record, runs shorter than they were meant to be, resynchronising after a damaged chunk, damaged
+length fields and index records (and what a skip lost), and reading the source once."""
 
 from __future__ import annotations
 
 import json
 import random
 import re
+import struct
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -18,6 +21,7 @@ from birotor.cli import main
 from birotor.commands.recover import default_output
 from controller_nodes.pd import PDController, PDGains
 from controller_nodes.runner import run as run_loop
+from runlog import reader as reader_mod
 from runlog import rollout as rollout_mod
 from runlog.metadata import run_metadata
 from runlog.metrics import evaluate
@@ -275,7 +279,7 @@ def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_kept(run4: Path, tmp
     assert result["partial"] is True and result["duration"] == pytest.approx(4.0) and result["steps"] == 300
     assert run.recoveries[0]["skipped"] == [{
         "start_byte": bad.chunk_start_offset, "end_byte": bad.chunk_start_offset + bad.chunk_length,
-        "reason": "failed its CRC", "lost_from_ns": 200 * STEP_NS, "lost_to_ns": 299 * STEP_NS}]
+        "reason": "failed its CRC", "lost": True, "lost_from_ns": 200 * STEP_NS, "lost_to_ns": 299 * STEP_NS}]
     end = bad.chunk_start_offset + bad.chunk_length
     print(f"FIGURES resync: 8 bytes at {offset} in the chunk at {bad.chunk_start_offset}..{end} of "
           f"{run4.stat().st_size}: recovered {report.messages}/2004 messages, {len(kept)}/401 states "
@@ -283,28 +287,23 @@ def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_kept(run4: Path, tmp
 
 
 def test_a_damaged_length_field_resynchronises_at_the_next_intact_chunk(run4: Path, tmp_path: Path) -> None:
+    """A chunk whose length and content are both damaged is lost; the scan resynchronises at the next
+    intact chunk found from just after the damaged record's start, not from the claimed end (inside that
+    next chunk: it would be lost too)."""
     chunks = _chunks(run4)
-    bad = chunks[2]
-    broken = _damaged(run4, tmp_path / "broken.mcap", bad.chunk_start_offset + 1, b"\xff" * 8)  # its record length
-    source = read_run(broken)
-    # not "the file ends inside a record": an intact chunk follows, so the length is what is damaged
-    assert source.problems[0].startswith(
-        f"partial file: damaged record at byte {bad.chunk_start_offset}: its length (18446744073709551615 bytes) "
-        "runs past the end of the file")
+    bad, following = chunks[2], chunks[3]
+    length = bad.chunk_length - 9
+    wrong = (length + 15000).to_bytes(8, "little")
+    broken = _damaged(run4, tmp_path / "broken.mcap", bad.chunk_start_offset + 1, wrong)
+    broken = _damaged(broken, broken, bad.chunk_start_offset + bad.chunk_length // 2)
     report = recover(broken, tmp_path / "fixed.mcap")
-    assert report.damage == (
-        f"damaged record at byte {bad.chunk_start_offset} (its length (18446744073709551615 bytes) runs past the end "
-        f"of the file): skipped {chunks[3].chunk_start_offset - bad.chunk_start_offset} bytes to the intact chunk "
-        f"at byte {chunks[3].chunk_start_offset} (messages logged between 1.99 s and 3.00 s lost)")
-    assert len(read_run(tmp_path / "fixed.mcap").state) == 301
+    assert re.fullmatch(
+        rf"damaged chunk at byte {bad.chunk_start_offset} \(.*\): skipped "
+        rf"{following.chunk_start_offset - bad.chunk_start_offset} bytes to the intact chunk at byte "
+        rf"{following.chunk_start_offset} \(messages logged between 1\.99 s and 3\.00 s lost\)", report.damage or "")
+    run = read_run(tmp_path / "fixed.mcap")
+    assert len(run.state) == 301 and run.partial and report.skipped[0].to_dict()["lost"] is True
 
-    # a length that still fits in the file: the chunk's own lengths no longer agree with it
-    broken = _damaged(run4, tmp_path / "broken2.mcap", bad.chunk_start_offset + 1, (1000).to_bytes(8, "little"))
-    report = recover(broken, tmp_path / "fixed2.mcap")
-    assert re.fullmatch(rf"damaged record at byte {bad.chunk_start_offset} \(EOFError: .*\): skipped \d+ bytes to the "
-                        rf"intact chunk at byte {chunks[3].chunk_start_offset} \(messages logged between 1\.99 s and "
-                        r"3\.00 s lost\)", report.damage or "")
-    assert len(read_run(tmp_path / "fixed2.mcap").state) == 301
 
 
 def test_a_damaged_first_chunk_loses_only_its_own_second(run4: Path, tmp_path: Path) -> None:
@@ -351,23 +350,219 @@ def test_the_plain_scanner_stops_and_the_resync_one_goes_on(run4: Path, tmp_path
 
 
 def test_random_damage_never_yields_garbage(run4: Path, tmp_path: Path) -> None:
-    """8 bytes overwritten anywhere (past the magic): recover never fails, every state it keeps is
-    the original one, and it loses at most the one chunk the damage is in."""
+    """Bytes overwritten anywhere, or a record's length field changed: recover never fails, every
+    state it keeps is the original one; random bytes lose at most the chunks they are in, and a wrong
+    length field loses no state at all (between the first chunk and the summary not even the claim:
+    the copy is not partial).
+
+    Reproducible: the cases are drawn relative to the file's records (which record, where in it), not
+    as byte offsets. The fixture is written afresh every session and its bytes move between sessions
+    (the run record's ``created_utc``, and rclpy's CDR leaves the alignment padding of odom messages
+    uninitialised, so compressed chunks differ by a few bytes): a fixed offset landed in different
+    records from one session to the next. Draws use ``rng.random()`` only, one number per draw
+    whatever the bound, so the sequence does not depend on the record lengths either. Every session
+    then damages the same records at the same places with the same outcome (what is skipped, what is
+    lost); only the error text of a patch inside compressed data may differ (a CRC mismatch in one
+    session, a zstd error in the next), the compressed bytes under it being different.
+    """
     original = _states_by_time(run4)
     size = run4.stat().st_size
     chunks = _chunks(run4)
+    records = _records(run4)
     rng = random.Random(20240611)
-    offsets = sorted(rng.randrange(8, size - 8) for _ in range(16))
-    offsets += [c.chunk_start_offset + d for c in chunks[:2] for d in (0, 9, 30)]  # headers of chunks
-    for i, offset in enumerate(offsets):
-        patch = bytes(rng.randrange(256) for _ in range(8))
+
+    def draw(n: int) -> int:
+        return int(rng.random() * n)
+
+    def record() -> tuple[int, int, int]:
+        return records[draw(len(records))]
+
+    def next_chunk(offset: int):
+        return next((c for c in chunks if c.chunk_start_offset > offset), None)
+
+    cases: list[tuple[str, int, bytes, int]] = []  # kind, offset, patch, offset of the record hit
+    in_chunks = [r for r in records if r[1] == Opcode.CHUNK]
+    for i in range(16):  # 8 random bytes somewhere in a random record; every other one a chunk (most bytes are)
+        start, _opcode, length = in_chunks[draw(len(in_chunks))] if i % 2 == 0 else record()
+        offset = min(start + draw(9 + length), size - 8)
+        cases.append(("bytes", offset, bytes(draw(256) for _ in range(8)), start))
+    for c in chunks[:2]:  # the headers of chunks
+        for d in (0, 9, 30):
+            cases.append(("bytes", c.chunk_start_offset + d, bytes(draw(256) for _ in range(8)), c.chunk_start_offset))
+    length_targets = [record() for _ in range(16)]
+    length_targets += in_chunks  # every chunk, and the index after it
+    length_targets += [_index_after(run4, c) for c in chunks[:-1]]
+    for start, _opcode, length in length_targets:  # a length field changed
+        nxt = next_chunk(start)
+        mode = draw(3)
+        if mode == 0:
+            wrong = length + draw(64) - 32  # a little
+        elif mode == 1 or nxt is None:
+            wrong = length + draw(60000) - 30000  # by up to a few chunks' length
+        else:
+            wrong = nxt.chunk_start_offset + draw(nxt.chunk_length) - (start + 9)  # to end inside the next chunk
+        wrong = max(wrong, 0)
+        wrong = wrong + 1 if wrong == length else wrong
+        cases.append(("length", start + 1, wrong.to_bytes(8, "little"), start))
+
+    first_chunk, summary = chunks[0].chunk_start_offset, next(r[0] for r in records if r[1] == Opcode.DATA_END)
+    for i, (kind, offset, patch, start) in enumerate(cases):
         broken = _damaged(run4, tmp_path / f"b{i}.mcap", offset, patch)
         fixed = tmp_path / f"f{i}.mcap"
         report = recover(broken, fixed)
         kept = _states_by_time(fixed)
-        assert all(kept[t] == original[t] for t in kept), offset
-        hit = [c for c in chunks
-               if c.chunk_start_offset < offset + 8 and offset < c.chunk_start_offset + c.chunk_length]
-        lost = sum((c.message_end_time - c.message_start_time) // STEP_NS + 1 for c in hit)
-        assert len(kept) >= 401 - lost, (offset, report.damage)
-        json.dumps(read_run(fixed).problems)  # readable, reportable
+        where = (kind, offset, start, report.damage)
+        assert all(kept[t] == original[t] for t in kept), where
+        run = read_run(fixed)
+        json.dumps(run.problems)  # readable, reportable
+        if kind == "length":
+            assert len(kept) == 401, where
+            if first_chunk <= start < summary:
+                assert not run.partial, where
+        else:
+            hit = [c for c in chunks
+                   if c.chunk_start_offset < offset + len(patch) and offset < c.chunk_start_offset + c.chunk_length]
+            lost = sum((c.message_end_time - c.message_start_time) // STEP_NS + 1 for c in hit)
+            assert len(kept) >= 401 - lost, where
+
+
+# --- 4. length fields, index records, and what a skip lost --------------------------------------
+def _records(path: Path) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length field) of every top-level record of an intact file, in order."""
+    data = path.read_bytes()
+    out, pos = [], 8
+    while pos + 9 <= len(data) - 8:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        out.append((pos, opcode, length))
+        pos += 9 + length
+    return out
+
+
+def _with_length(src: Path, dst: Path, offset: int, length: int) -> Path:
+    """``src`` with the length field of the record at ``offset`` set to ``length``."""
+    return _damaged(src, dst, offset + 1, length.to_bytes(8, "little"))
+
+
+def _index_after(path: Path, chunk) -> tuple[int, int, int]:
+    """The first message index record after ``chunk``."""
+    return next(r for r in _records(path) if r[0] >= chunk.chunk_start_offset + chunk.chunk_length
+                and r[1] == Opcode.MESSAGE_INDEX)
+
+
+@pytest.mark.parametrize(("change", "plain_reason"), [
+    (15000, None),  # ends inside the next chunk
+    (-16000, "EOFError"),  # fields run past the claimed end
+    (2**64 - 1, "its length (18446744073709551615 bytes) runs past the end of the file"),
+])
+def test_a_chunk_whose_length_field_is_wrong_is_read_by_its_own_fields(run4: Path, tmp_path: Path, change: int,
+                                                                        plain_reason: str | None) -> None:
+    """Its CRC covers the data its own fields delimit: a chunk that verifies by them loses nothing,
+    and the scan goes on where they end (was: it went on at the claimed end, inside the next chunk,
+    losing that one)."""
+    chunks = _chunks(run4)
+    bad = chunks[1]
+    length = bad.chunk_length - 9
+    wrong = change if change > length else length + change
+    broken = _with_length(run4, tmp_path / "broken.mcap", bad.chunk_start_offset, wrong)
+    report = recover(broken, tmp_path / "fixed.mcap")
+    damage = (f"chunk at byte {bad.chunk_start_offset}: its record length ({wrong} bytes) disagrees with its "
+              f"fields ({length} bytes); read by its fields, whose CRC verifies (nothing lost)")
+    assert report.damage == damage and report.skipped == () and not report.complete_source
+    assert report.messages == 2004 and report.chunks == len(chunks)
+    assert _states_by_time(tmp_path / "fixed.mcap") == _states_by_time(run4)
+    run = read_run(tmp_path / "fixed.mcap")
+    assert not run.partial and run.problems == [f"recovered from a damaged file ({damage})"]
+    if plain_reason is not None:  # eval still stops there
+        source = read_run(broken)
+        assert source.partial and source.problems[0].startswith(
+            f"partial file: damaged record at byte {bad.chunk_start_offset}: {plain_reason}")
+
+
+def test_a_message_index_whose_length_runs_into_the_next_chunk_loses_nothing(run4: Path, tmp_path: Path) -> None:
+    """Was: its extra bytes were stepped over, the scan landed inside the next chunk and lost it."""
+    chunks = _chunks(run4)
+    offset, _opcode, length = _index_after(run4, chunks[1])
+    nxt = chunks[2]
+    wrong = nxt.chunk_start_offset + 100 - (offset + 9)
+    report = recover(_with_length(run4, tmp_path / "broken.mcap", offset, wrong), tmp_path / "fixed.mcap")
+    assert report.damage == (
+        f"damaged message index record at byte {offset} (its fields take {length} of the {wrong} bytes its length "
+        f"gives): skipped {nxt.chunk_start_offset - offset} bytes to the intact chunk at byte {nxt.chunk_start_offset} "
+        "(no messages lost: those either side are 0.01 s apart)")
+    assert report.messages == 2004 and _states_by_time(tmp_path / "fixed.mcap") == _states_by_time(run4)
+    run = read_run(tmp_path / "fixed.mcap")
+    assert not run.partial and run.recoveries[0]["skipped"] == [{
+        "start_byte": offset, "end_byte": nxt.chunk_start_offset, "reason": report.skipped[0].reason,
+        "lost": False, "lost_from_ns": None, "lost_to_ns": None}]
+
+
+def test_damage_inside_a_message_index_loses_nothing_and_is_not_partial(run4: Path, tmp_path: Path, capsys) -> None:
+    """Damage confined to an index record (bytes between chunks) loses no message: the copy is not
+    partial and does not say messages were lost (was: "(partial)", "messages logged between 0.99 s
+    and 1.00 s lost")."""
+    offset, _opcode, length = _index_after(run4, _chunks(run4)[0])
+    broken = _damaged(run4, tmp_path / "broken.mcap", offset + 11, b"\xde\xad\xbe\xef\x01")  # its entries' byte count
+    fixed = tmp_path / "fixed.mcap"
+    report = recover(broken, fixed)
+    assert re.fullmatch(rf"damaged message index record at byte {offset} \(EOFError: .*\): skipped \(no messages "
+                        r"lost\)", report.damage or "")
+    assert [(s.start, s.end, s.lost) for s in report.skipped] == [(offset, offset + 9 + length, False)]
+    run = read_run(fixed)
+    assert not run.partial and not evaluate(run)["partial"] and len(run.state) == 401
+    assert main(["eval", str(fixed)]) == 0
+    out = capsys.readouterr().out
+    assert "(partial)" not in out and "lost)" not in out.replace("no messages lost)", "")
+
+
+def test_a_chunk_whose_opcode_byte_is_damaged_is_reported_lost(run4: Path, tmp_path: Path) -> None:
+    """Was: an unknown opcode was stepped over by its length, and the chunk silently vanished (the
+    copy said its source was complete)."""
+    bad = _chunks(run4)[2]
+    broken = _damaged(run4, tmp_path / "broken.mcap", bad.chunk_start_offset, b"\x80")
+    report = recover(broken, tmp_path / "fixed.mcap")
+    assert not report.complete_source and report.damage is not None
+    assert report.damage.startswith(f"damaged record at byte {bad.chunk_start_offset} (unknown opcode 0x80)")
+    assert report.damage.endswith("(messages logged between 1.99 s and 3.00 s lost)")
+    run = read_run(tmp_path / "fixed.mcap")
+    assert run.partial and len(run.state) == 301
+
+
+def test_an_index_record_turned_message_is_not_copied(run4: Path, tmp_path: Path) -> None:
+    """A message index whose opcode byte becomes a message's parses as one (its channel id is a real
+    one): was copied as a garbage /clock message. Outside a chunk in a chunked file it is damage."""
+    offset, _opcode, _length = _index_after(run4, _chunks(run4)[1])
+    report = recover(_damaged(run4, tmp_path / "broken.mcap", offset, bytes([Opcode.MESSAGE])), tmp_path / "fixed.mcap")
+    assert report.messages == 2004 and report.damage == (
+        f"damaged message record at byte {offset} (a message outside any chunk in a chunked file): skipped "
+        "(no messages lost)")
+    assert read_run(tmp_path / "fixed.mcap").message_counts == read_run(run4).message_counts
+
+
+# --- 5. one pass: schemas and channels from the summary ----------------------------------------
+def test_recover_opens_each_chunk_once(run4: Path, tmp_path: Path, monkeypatch) -> None:
+    """With an intact summary its schemas and channels are used and the chunks are opened once (was:
+    twice, a first pass collecting them); without one (a killed recorder's file) one pass too."""
+    opened: list[int] = []
+    real = reader_mod._open_chunk
+    monkeypatch.setattr(reader_mod, "_open_chunk", lambda chunk: opened.append(0) or real(chunk))
+    report = recover(run4, tmp_path / "copy.mcap")
+    assert len(opened) == report.chunks == len(_chunks(run4)) and report.passes == 1
+    data = run4.read_bytes()
+    half = tmp_path / "half.mcap"
+    half.write_bytes(data[: len(data) // 2])
+    opened.clear()
+    report = recover(half, tmp_path / "half_fixed.mcap")
+    assert len(opened) == report.chunks == 2 and report.passes == 1
+
+
+def test_channels_met_only_after_their_messages_get_a_second_pass(run4: Path, tmp_path: Path) -> None:
+    """First chunk (with the channel records) damaged and the summary's CRC failing: the one pass
+    meets the channels only in the summary, after the messages; the copy is made again with them."""
+    first = _chunks(run4)[0]
+    statistics = next(r for r in _records(run4) if r[1] == Opcode.STATISTICS)
+    broken = _damaged(run4, tmp_path / "broken.mcap", first.chunk_start_offset + first.chunk_length // 2)
+    broken = _damaged(broken, broken, statistics[0] + 9, (123).to_bytes(8, "little"))  # its message count
+    assert reader_mod.summary_records(broken) is None and reader_mod.summary_records(run4) is not None
+    report = recover(broken, tmp_path / "fixed.mcap")
+    assert report.passes == 2 and report.messages == 1504
+    assert len(read_run(tmp_path / "fixed.mcap").state) == 301
