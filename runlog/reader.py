@@ -19,10 +19,13 @@ loss. It is set when
   it lost (:attr:`SkippedSpan.lost`, the ``lost`` key of its entry): a damaged chunk loses its
   messages, a damaged message index or metadata record between chunks loses none (a copy
   recovered before spans had a ``lost`` key: any skipped span);
-* the states span less than the run was meant to last (``duration`` of the run record, known
-  and finite) by more than 1.5 control steps (``sim_config.dt``), unless the run ended by
-  leaving the 10 m box (:func:`sim_node.task.out_of_box`): then its last state, and only its
-  last, is outside the box, which is how the simulator ends such a run early.
+* a recovered copy's states span less than the run was meant to last (``duration`` of the run
+  record, known and finite) by more than 1.5 control steps (``sim_config.dt``), unless the run
+  ended by leaving the 10 m box (:func:`sim_node.task.out_of_box`): then its last state, and
+  only its last, is outside the box, which is how the simulator ends such a run early. An
+  intact file that falls short the same way is a run that was stopped (Ctrl-C on ``birotor
+  fly``, whose recorder then closes the file cleanly): not partial, but ``problems`` says
+  ``recorded X s of the Y s the run was meant to last (stopped early; the file is complete)``.
 
 A recovered copy always says so in ``problems`` (``recovered from a damaged file (...)``). One
 whose source was only cut at its end is partial through the duration check when the intended
@@ -804,8 +807,13 @@ def read_run(path: str | Path) -> Run:
             run.partial = True  # messages cut out of the middle: a hole in the states
     shortfall = _shortfall(run)
     if shortfall is not None:
-        run.partial = True
-        first.append(shortfall)
+        # Lost to damage (a recovered copy) is partial; an intact file that ends early is a run
+        # that was stopped (Ctrl-C on `birotor fly`: the recorder closes the file cleanly), a
+        # shorter but complete run, and only the problem line says so.
+        intact = scanner.complete and not run.recoveries
+        if not intact:
+            run.partial = True
+        first.append(shortfall + (" (stopped early; the file is complete)" if intact else ""))
     run.problems[0:0] = first
     if run.profile != "ros2":
         run.problems.append(f"header profile is {run.profile!r}, expected 'ros2'")

@@ -34,6 +34,7 @@ from sim_node.params import VehicleParams
 NO_TAIL = VehicleParams.no_tail()
 START = (1.5, -0.5)
 STEP_NS = 10_000_000
+STOPPED = " (stopped early; the file is complete)"  # an intact file that ends early (reader module doc)
 
 
 @pytest.fixture(scope="module")
@@ -198,15 +199,15 @@ def test_shortfall_is_flagged_beyond_one_and_a_half_steps_only(tmp_path: Path) -
 
     assert problems(401, 4.0) == ([], False)
     assert problems(400, 4.0) == ([], False)  # one step short: tolerated
-    assert problems(399, 4.0) == (["recorded 3.98 s of the 4 s the run was meant to last"], True)
-    assert problems(200, 4.0) == (["recorded 1.99 s of the 4 s the run was meant to last"], True)
-    assert problems(200, 2.5) == (["recorded 1.99 s of the 2.5 s the run was meant to last"], True)
+    assert problems(399, 4.0) == (["recorded 3.98 s of the 4 s the run was meant to last" + STOPPED], False)
+    assert problems(200, 4.0) == (["recorded 1.99 s of the 4 s the run was meant to last" + STOPPED], False)
+    assert problems(200, 2.5) == (["recorded 1.99 s of the 2.5 s the run was meant to last" + STOPPED], False)
     assert problems(200, None) == ([], False)  # flown until stopped: no end to fall short of
     assert problems(200, "forever") == ([], False)
     # dt from the metadata: with 0.2 s steps, 0.21 s short is about one step
     assert problems(380, 4.0, sim_config={"dt": 0.2}) == ([], False)
     assert problems(380, 4.0, sim_config={"dt": "bad"}) == (  # not a step: the default 0.01 s
-        ["recorded 3.79 s of the 4 s the run was meant to last"], True)
+        ["recorded 3.79 s of the 4 s the run was meant to last" + STOPPED], False)
 
 
 def test_a_run_that_left_the_box_is_not_short(tmp_path: Path) -> None:
@@ -223,7 +224,8 @@ def test_a_run_that_left_the_box_is_not_short(tmp_path: Path) -> None:
     cut = replace(on, times=on.times[:k], states=on.states[:k], commands=on.commands[:k],
                   rotor_thrust=on.rotor_thrust[:k], forces=on.forces[:k])
     run = read_run(_write(tmp_path / "cut.mcap", cut, 3.0))
-    assert run.problems == [f"recorded {(k - 1) * 0.01:.2f} s of the 3 s the run was meant to last"] and run.partial
+    assert run.problems == [f"recorded {(k - 1) * 0.01:.2f} s of the 3 s the run was meant to last" + STOPPED]
+    assert not run.partial  # an intact file that ends early: a stopped run, complete
 
     # And a terminated run cut before it left: its last state is inside, so it is short.
     data = (tmp_path / "left.mcap").read_bytes()
