@@ -596,24 +596,34 @@ def _holds_chunk(data: mmap.mmap, start: int, stop: int) -> bool:
     return False
 
 
+def _exact_records(data: mmap.mmap, pos: int, stop: int,
+                   allowed: frozenset[int] | set[int] | None = None) -> list[McapRecord | None] | None:
+    """The records from ``pos`` to exactly ``stop``, each filling its length exactly (``None`` for an
+    opcode MCAP readers skip), or ``None`` if any is damaged, overruns ``stop`` or (with ``allowed``)
+    has another opcode."""
+    records: list[McapRecord | None] = []
+    while pos < stop:
+        if pos + 9 > stop:
+            return None
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        end = pos + 9 + length
+        if (allowed is not None and opcode not in allowed) or end > stop:
+            return None
+        try:
+            record, used = _parse_record(opcode, data[pos + 9:end])
+        except Exception:
+            return None
+        if used != length:
+            return None
+        records.append(record)
+        pos = end
+    return records if pos == stop else None  # a start past ``stop`` leads nowhere
+
+
 def _chains_to(data: mmap.mmap, pos: int, stop: int) -> bool:
     """Whether intact records that may stand between chunks lead from ``pos`` exactly to ``stop``,
     each filling its length exactly: then a damaged record ending at ``pos`` had its length right."""
-    while pos < stop:
-        if pos + 9 > stop:
-            return False
-        opcode, length = struct.unpack_from("<BQ", data, pos)
-        end = pos + 9 + length
-        if opcode not in _BETWEEN_CHUNKS or end > stop:
-            return False
-        try:
-            _record, used = _parse_record(opcode, data[pos + 9:end])
-        except Exception:
-            return False
-        if used != length:
-            return False
-        pos = end
-    return pos == stop
+    return _exact_records(data, pos, stop, _BETWEEN_CHUNKS) is not None
 
 
 def _log_times(records: list[McapRecord]) -> list[int]:
@@ -650,25 +660,8 @@ def summary_records(path: str | Path) -> list[McapRecord] | None:
             return None
         if zlib.crc32(data[start:footer + footer_size - 4]) != crc:  # the summary and the footer up to its CRC
             return None
-        records: list[McapRecord] = []
-        pos = start
-        while pos < footer:
-            if pos + 9 > footer:
-                return None
-            opcode, length = struct.unpack_from("<BQ", data, pos)
-            end = pos + 9 + length
-            if end > footer:
-                return None
-            try:
-                record, used = _parse_record(opcode, data[pos + 9:end])
-            except Exception:
-                return None
-            if used != length:
-                return None
-            if record is not None:
-                records.append(record)
-            pos = end
-        return records
+        found = _exact_records(data, start, footer)
+        return None if found is None else [r for r in found if r is not None]
 
 
 # --- decoding -------------------------------------------------------------------------------
