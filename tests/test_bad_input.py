@@ -113,8 +113,12 @@ def hostile_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         # controller's answers for ~0.23 s (23 motor-cut steps, the vehicle dropped ~1 m) on a loaded
         # machine: discovery, not bad input. The sim waits for its state subscription (3 subscribers).
         h = _Hostile(int(g.env["ROS_DOMAIN_ID"]))
+        # command_timeout 0.5 s (default 0.1): a controller stalled for over 0.1 s by the host (seen on
+        # 2026-12-17: the vehicle dropped 0.98 m under motor cuts) is not bad input; the cut on signal
+        # loss has its own tests (tests/test_faults.py). The bad commands come between the PD's answers.
         g.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "tail": True, "start": list(START),
-                                    "wait_for_subscribers": 3, "wait_for_recorder": True, "settle_time": SETTLE})
+                                    "wait_for_subscribers": 3, "wait_for_recorder": True, "settle_time": SETTLE,
+                                    "command_timeout": 0.5})
         try:
             Float64MultiArray, Float64, String = h.types
             assert h.spin_until(lambda: len(h.states) > 50 and h.thrust.get_subscription_count() >= 2
