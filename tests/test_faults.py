@@ -184,14 +184,17 @@ def test_killed_controller_without_fallback_cuts_the_motors(controller_kills: di
 
 # --- 2. the recorder SIGKILLed: recovery keeps all but the last second ---------------------------------
 class _ClockProbe:
-    """The latest /clock, heard by an rclpy node in the test process (its own context, the graph's domain)."""
+    """The latest /clock and the tags of the thrust commands, heard by an rclpy node in the test process
+    (its own context, the graph's domain)."""
 
     def __init__(self, domain: int) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rosgraph_msgs.msg import Clock
+        from std_msgs.msg import Float64MultiArray
 
+        from sim_node.lockstep import thrust_tag
         from sim_node.node import RELIABLE
 
         self.rclpy, self.context = rclpy, Context()
@@ -201,6 +204,11 @@ class _ClockProbe:
         self.executor.add_node(self.node)
         self.latest = -1
         self.node.create_subscription(Clock, "/clock", self._on_clock, RELIABLE)
+        # In realtime a controller may miss a step (the sim holds the last command): the recorder is
+        # judged against the answers that were sent, not against the steps.
+        self.answers: list[int] = []
+        self.node.create_subscription(Float64MultiArray, "/birotor/cmd/thrust",
+                                      lambda m: self.answers.append(thrust_tag(m) or -1), RELIABLE)
 
     def _on_clock(self, msg: Any) -> None:
         self.latest = max(self.latest, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
@@ -230,6 +238,7 @@ def test_recorder_killed_recovery_loses_at_most_the_last_second(tmp_path: Path) 
             g.procs["recorder"].send_signal(signal.SIGKILL)
             probe.spin_for(0.02)  # what was in flight at the kill
             t_kill = probe.latest
+            answers = list(probe.answers)
         finally:
             probe.close()
         assert g.procs["recorder"].wait(timeout=10) == -signal.SIGKILL
@@ -247,8 +256,16 @@ def test_recorder_killed_recovery_loses_at_most_the_last_second(tmp_path: Path) 
     print(f"FIGURES recorder kill: sim time at kill {t_kill / 1e9:.2f} s, recovered up to {t[-1] / 1e9:.2f} s, "
           f"lost {lost_ns / 1e9:.2f} s; {proc.stdout.strip()}")
     assert 0 <= lost_ns <= 1_000_000_000 + 5 * STEP_NS, (t_kill, int(t[-1]))
-    for topic in ("/clock", "/birotor/rotor_thrust", "/birotor/odom", "/birotor/cmd/thrust"):
+    for topic in ("/clock", "/birotor/rotor_thrust", "/birotor/odom"):
         assert run.message_counts[topic] >= len(t) - 2, (topic, run.message_counts)
+    # The answers to the recovered states that the probe heard (from its first: it joined late), each
+    # recorded. Log time of a recorded answer = its tag (runlog.recorder_node).
+    heard = [tag for tag in answers if tag >= 0]
+    assert heard, "the probe heard no thrust command"
+    first = min(heard)
+    sent = sum(1 for tag in heard if tag <= t[-1])
+    recorded = int(np.count_nonzero((run.cmd_thrust.t_ns >= first) & (run.cmd_thrust.t_ns <= t[-1])))
+    assert recorded >= sent - 2, (sent, recorded, first)
 
 
 # --- 3. the simulator restarted under running controllers and recorder --------------------------------
