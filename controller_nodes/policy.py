@@ -48,6 +48,7 @@ import numpy as np
 from sim_node.motor import MotorModel
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import hover_action
+from training.export import action_layout
 from training.observation import OBS_MODES, action_names, action_to_command, build_observation, observation_layout
 
 FORMAT = "birotor-policy/1"
@@ -56,10 +57,14 @@ _LAYERS = 3
 # What PolicyController.action evaluates (and training.export writes): the description must say so.
 _HIDDEN, _OUTPUT = "relu", "tanh"
 # action_to_command always clips to [-1, 1] and scales with fixed formulas (the vehicle's f_max / tau_max), so a
-# description that asks for another clip or scaling cannot be honoured. The formulas as training.export.action_layout
-# words them, before its ", f_max = ... N" (that number follows the vehicle, compared below as a vehicle parameter).
+# description that asks for another clip or scaling cannot be honoured.
 _CLIP = [-1.0, 1.0]
-_TO_SI = {"a_l": "thrust = f_max (a + 1) / 2", "a_r": "thrust = f_max (a + 1) / 2", "a_tail": "tau_tail = a tau_max"}
+
+
+def _formula(to_si: str) -> str:
+    """A ``to_si`` entry's formula, before training.export's ``, f_max = ... N`` (that number follows
+    the vehicle, compared as a vehicle parameter)."""
+    return to_si.split(",")[0].strip()
 
 
 class PolicyVehicleWarning(UserWarning):
@@ -154,14 +159,14 @@ def _check_layouts(desc: dict[str, Any], shapes: list[tuple[int, int]], vehicle:
                            f"{len(want)}")
     if action.get("clip") != _CLIP:
         _refuse(json_path, f"action.clip is {action.get('clip')!r}, the controller always clips to {_CLIP}")
-    for i, (name, entry) in enumerate(zip(got, layout, strict=True)):
-        if entry.get("range") != _CLIP:
+    # training.export writes the range and scaling of action_to_command, which this controller applies.
+    for i, (entry, applied) in enumerate(zip(layout, action_layout(vehicle), strict=True)):
+        if entry.get("range") != applied["range"]:
             _refuse(json_path, f"action.layout[{i}].range is {entry.get('range')!r}, the controller always uses "
-                               f"{_CLIP}")
-        to_si = entry.get("to_si")
-        if not isinstance(to_si, str) or to_si.split(",")[0].strip() != _TO_SI[name]:
-            _refuse(json_path, f"action.layout[{i}].to_si is {to_si!r}, the controller always applies "
-                               f"{_TO_SI[name]!r}")
+                               f"{applied['range']}")
+        to_si, formula = entry.get("to_si"), _formula(applied["to_si"])
+        if not isinstance(to_si, str) or _formula(to_si) != formula:
+            _refuse(json_path, f"action.layout[{i}].to_si is {to_si!r}, the controller always applies {formula!r}")
     return obs
 
 

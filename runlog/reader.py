@@ -528,15 +528,19 @@ def _record_name(opcode: int) -> str:
     return name if opcode == Opcode.CHUNK else f"{name} record"
 
 
+def _chunk_opcodes(data: mmap.mmap, start: int, stop: int | None = None) -> Iterator[int]:
+    """Offsets in ``[start, stop)`` of the chunk opcode byte: where a chunk record might begin."""
+    opcode = bytes([Opcode.CHUNK])
+    stop = len(data) if stop is None else stop
+    pos = data.find(opcode, start, stop)
+    while pos != -1:
+        yield pos
+        pos = data.find(opcode, pos + 1, stop)
+
+
 def _find_chunk(data: mmap.mmap, start: int) -> int | None:
     """Offset of the first chunk record at or after ``start`` that proves intact (see RecordScanner)."""
-    opcode = bytes([Opcode.CHUNK])
-    pos = data.find(opcode, start)
-    while pos != -1:
-        if _chunk_verifies(data, pos):
-            return pos
-        pos = data.find(opcode, pos + 1)
-    return None
+    return next((pos for pos in _chunk_opcodes(data, start) if _chunk_verifies(data, pos)), None)
 
 
 def _chunk_length_by_fields(data: mmap.mmap, pos: int) -> int | None:
@@ -587,13 +591,7 @@ def _holds_chunk(data: mmap.mmap, start: int, stop: int) -> bool:
     found no intact chunk before ``stop``)."""
     if data[start] == Opcode.CHUNK or _chunk_framing_consistent(data, start):
         return True
-    opcode = bytes([Opcode.CHUNK])
-    pos = data.find(opcode, start + 1, stop)
-    while pos != -1:
-        if _chunk_framing_consistent(data, pos):
-            return True
-        pos = data.find(opcode, pos + 1, stop)
-    return False
+    return any(_chunk_framing_consistent(data, pos) for pos in _chunk_opcodes(data, start + 1, stop))
 
 
 def _exact_records(data: mmap.mmap, pos: int, stop: int,

@@ -9,7 +9,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from sim_node.task import BOX_HALF_WIDTH
+import numpy as np
+
+from sim_node.task import BOX_HALF_WIDTH, out_of_box
 
 # An in-process rollout holds its whole trajectory in memory (about 120 bytes a step) and writes
 # it at the end; an hour of sim time is 360,000 steps, some 45 MB, and a few minutes of CPU.
@@ -32,16 +34,15 @@ def check_duration(duration: float, dt: float, maximum: float, streams: bool = F
 
 
 def check_positions(start: Sequence[float] | None, goal: Sequence[float]) -> None:
+    """Finite ``--start`` (if given) and ``--goal``; where the start lies is :func:`check_in_box`'s."""
     for name, pair in (("--start", start), ("--goal", goal)):
         if pair is not None and not all(math.isfinite(v) for v in pair):
             raise ValueError(f"{name} must be finite numbers, got {list(pair)}")
-    if start is not None:
-        check_in_box(start, goal)
 
 
 def check_in_box(start: Sequence[float], goal: Sequence[float]) -> None:
-    """Thesis Eq. 4.20 ends a run once |p_x - g_x| or |p_y - g_y| exceeds the half-width."""
-    if max(abs(start[0] - goal[0]), abs(start[1] - goal[1])) > BOX_HALF_WIDTH:
+    """The simulator's own termination test (thesis Eq. 4.20, :func:`sim_node.task.out_of_box`)."""
+    if out_of_box(np.subtract(start[:2], goal[:2])):
         raise ValueError(
             f"the start ({start[0]:g}, {start[1]:g}) is outside the box of +-{BOX_HALF_WIDTH:g} m in x and in y "
             f"around the goal ({goal[0]:g}, {goal[1]:g}), where a run ends at once (thesis Eq. 4.20)")

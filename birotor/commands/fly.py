@@ -26,16 +26,16 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from sim_node.lockstep import MAX_DURATION_S
+from sim_node.lockstep import MAX_DURATION_S, SimCounters
 from sim_node.params import SimConfig, VehicleParams
 
-from .checks import check_duration, check_positions, check_seed
+from .checks import check_duration, check_in_box, check_positions, check_seed
 
 HELP = "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"
 DEFAULT_START = (2.0, 0.0)
@@ -153,6 +153,7 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
     """Validate the command line into a :class:`FlyPlan` (ValueError names what is wrong)."""
     check_duration(args.duration, SimConfig().dt, MAX_DURATION_S, streams=True)
     check_positions(args.start, args.goal)
+    check_in_box(args.start, args.goal)
     check_seed(args.seed)
     if args.controller == "policy" and not args.policy:
         raise ValueError("--controller policy needs --policy FILE")
@@ -311,8 +312,8 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
                      rss_mb=peak, pids=pids)
 
 
-_COUNTS = ("steps", "late_steps", "stale_replies", "rejected_commands", "clamped_commands", "motor_cut_steps",
-           "missed_steps")
+# The sim's counters (SimCounters' int fields) and the figures its report adds (SimCore.report).
+_COUNTS = tuple(f.name for f in fields(SimCounters) if f.type in ("int", int))
 _FIGURES = ("steps_per_second", "latency_p50_ms", "latency_p99_ms", "jitter_p50_ms", "jitter_p99_ms")
 
 
