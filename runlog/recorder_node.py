@@ -171,7 +171,10 @@ class RecorderNode(Node):
         super().__init__("recorder", namespace=DEFAULT_NAMESPACE, start_parameter_services=False)
         self.cfg = config_from_parameters(self)
         lower_priority(self.cfg.nice)
-        self.writer = RunWriter(self.cfg.out, self.cfg.metadata)
+        # A recording into RUN.mcap.part (``birotor fly`` renames it once complete) names RUN.mcap in
+        # its rosbag2 record: the name the finished file has.
+        out = Path(self.cfg.out)
+        self.writer = RunWriter(out, self.cfg.metadata, file_name=out.name.removesuffix(".part") or None)
         self.last_state_ns = 0
         self.last_step_ns = 0  # the latest state or /clock stamp
         self.tails = TailPairing()

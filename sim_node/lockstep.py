@@ -14,7 +14,8 @@ the thrust tagged with the current state's stamp arrives; a reply with an older 
 one, or a second one after a mux swap) is *stale*: counted and ignored, so a late reply can
 never shift the pairing. A thrust without a tag (a third-party controller) answers whatever
 state is current when it arrives. In realtime mode any answer newer than the held one is
-taken (zero-order hold by tag). The tail torque (std_msgs/Float64, no room for a tag) is
+taken (zero-order hold by tag), except one tagged later than the current state (an answer from
+before a reset). The tail torque (std_msgs/Float64, no room for a tag) is
 published *before* the thrust, and the latest one is applied with the tagged thrust.
 
 Command checks: a non-finite or wrong-length command is rejected (it never reaches the world;
@@ -382,8 +383,13 @@ class SimCore:
         """A thrust message's tag and values (anything array-like). ``wall``: when it arrived
         (perf_counter s, for the command latency; default now)."""
         if tag is not None:
-            # lockstep: only the answer to the current state; realtime: any answer newer than the held one
-            fresh = tag == self.awaiting if self.lockstep else (self.held_tag is None or tag > self.held_tag)
+            # lockstep: only the answer to the current state; realtime: any answer newer than the held
+            # one, but none from the future: after a reset an answer to a state of the previous run can
+            # still be in flight, and taking it as the newest would make every answer of the new run stale.
+            if self.lockstep:
+                fresh = tag == self.awaiting
+            else:
+                fresh = tag <= self.now_ns and (self.held_tag is None or tag > self.held_tag)
             if not fresh:
                 self.count.stale_replies += 1
                 return
@@ -444,6 +450,7 @@ class SimCore:
         self.terminated = False
         self.thrust_time_ns = self.tail_time_ns = None
         self.held_tag = None
+        self._pub_wall.clear()  # the new run's stamps start again at 0
         self.held[:] = 0.0
         self._next_diag_ns = 0
         self.awaiting = 0

@@ -166,6 +166,7 @@ class SimNode(Node):
             self.create_subscription(rm.Clock, "recorder/progress", self._on_progress, RELIABLE, raw=True)
         self.executor_ = LeanExecutor(self)
         self.msgs = StepMessages(v)
+        self._started = False  # run() has begun the run (a reset before that has nothing to restart)
 
     def _on_tail(self, data: bytes) -> None:
         try:
@@ -207,8 +208,14 @@ class SimNode(Node):
             self.executor_.spin_once(0.05)
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        self._restart()
         response.success = True
+        if not self._started:
+            # Still waiting for the graph: the run will begin at the start state anyway. Publishing
+            # state 0 now would have it answered before the run, and the run's own (identical)
+            # state 0 would then go unanswered as a repeat (controller_nodes.answering).
+            response.message = f"not started yet: the run begins at start {self.cfg.start_state.tolist()}"
+            return response
+        self._restart()
         response.message = f"reset to start {self.cfg.start_state.tolist()}"
         return response
 
@@ -324,6 +331,7 @@ class SimNode(Node):
         core, cfg = self.core, self.cfg
         self.get_logger().info(f"running {cfg.mode}, {'forever' if cfg.steps is None else f'{cfg.steps} steps'}, "
                                f"from {cfg.start_state.tolist()}")
+        self._started = True
         self._restart()
         self.publish_diagnostics()
         if not core.lockstep:

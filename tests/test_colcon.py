@@ -71,6 +71,25 @@ def test_package_xml_is_valid_ament_python(pkg: str) -> None:
     assert package.get_build_type() == "ament_python"
 
 
+# ROS packages a node may import (the message and service packages, rclpy's own interfaces).
+_ROS_PACKAGES = {"rclpy", "builtin_interfaces", "std_msgs", "sensor_msgs", "nav_msgs", "rosgraph_msgs",
+                 "diagnostic_msgs", "std_srvs", "rcl_interfaces", "geometry_msgs", "tf2_msgs"}
+
+
+@pytest.mark.parametrize("pkg", sorted(p for p, exes in EXECUTABLES.items() if exes))
+def test_package_xml_declares_every_ros_package_its_nodes_import(pkg: str) -> None:
+    """rosdep installs only what package.xml names: every ROS package a node imports (directly or through
+    the project's modules) must be an exec_depend. Measured by importing each node in a fresh interpreter."""
+    declared = {d.name for d in parse_package(ROS_PKGS / pkg / "package.xml").exec_depends}
+    for module in EXECUTABLES[pkg].values():
+        code = (f"import importlib, sys; importlib.import_module({module!r}); "
+                "print(' '.join(sorted({n.split('.')[0] for n in sys.modules})))")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr
+        imported = set(proc.stdout.split()) & _ROS_PACKAGES
+        assert imported <= declared, f"{pkg}: {module} imports {sorted(imported - declared)}, not in package.xml"
+
+
 @pytest.mark.parametrize("pkg", sorted(EXECUTABLES))
 def test_installed_where_ros2_run_looks(pkg: str, install: Path, sourced_env: dict[str, str],
                                         monkeypatch: pytest.MonkeyPatch) -> None:

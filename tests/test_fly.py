@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from graph_helpers import fly_args
 
 from birotor.commands import fly as fly_cmd
@@ -65,6 +66,16 @@ def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_or
         np.testing.assert_allclose(run.cmd_tail.values[:200], traj.commands[1:, 2], atol=1e-12)
     assert run.metadata["mode"] == "ros_graph" and run.metadata["sim_mode"] == "lockstep"
     assert result.exit_codes == {"sim": 0, "recorder": 0, "pd": 0, "mux": 0}
+    # recorded into fly.mcap.part, renamed once complete: the rosbag2 record names the final file
+    bag = yaml.safe_load(_metadata_records(result.out)["rosbag2"]["serialized_metadata"])
+    assert bag["relative_file_paths"] == ["fly.mcap"]
+
+
+def _metadata_records(path: Path) -> dict[str, dict[str, str]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
 
 
 class _Switching:

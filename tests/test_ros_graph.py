@@ -301,3 +301,50 @@ def _read(path: Path) -> str:
         return path.read_text(errors="replace")
     except OSError:
         return ""
+
+
+def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
+    """A reset while the sim still waits for the graph is answered and leaves the start alone
+    (it used to publish state 0 early: the run's own state 0 then went unanswered as a repeat,
+    and the run began ~11 s later with a late step and a motor cut)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import Trigger
+
+    from controller_nodes.pd import PDController
+    from sim_node import ros_messages as rm
+    from sim_node.node import RELIABLE, stamp_ns
+    from sim_node.params import VehicleParams
+
+    graph.start_node("sim", "sim", {"duration": 0.1, "wait_for_subscribers": 2, "start": [1.0, 0.5]})
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    vehicle = VehicleParams.no_tail()
+    pd = PDController(vehicle)
+    stamps: list[int] = []
+    diags: list[dict[str, str]] = []
+    try:
+        pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
+
+        def answer(msg: JointState) -> None:
+            t = stamp_ns(msg.header.stamp)
+            stamps.append(t)
+            pub.publish(tag_thrust(rm.thrust_cmd_msg(pd.compute(rm.state_from_msg(vehicle, msg))), t))
+
+        probe.node.create_subscription(JointState, "state", answer, RELIABLE)
+        probe.node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda m: diags.extend({kv.key: kv.value for kv in s.values} for s in m.status if s.name.endswith("sim")),
+            RELIABLE)
+        client = probe.node.create_client(Trigger, "reset")
+        assert client.wait_for_service(timeout_sec=20)
+        future = client.call_async(Trigger.Request())
+        assert probe.spin_until(future.done, 20)
+        assert future.result().success and "not started" in future.result().message
+        assert not stamps  # nothing published before the run
+        probe.node.create_subscription(JointState, "state", lambda _m: None, RELIABLE)  # the second subscriber
+        assert probe.spin_until(lambda: bool(diags) and diags[-1]["state"] == "finished", 60), graph.log("sim")
+    finally:
+        probe.close()
+    assert stamps[:11] == [k * 10_000_000 for k in range(11)], stamps
+    assert (diags[-1]["late_steps"], diags[-1]["motor_cut_steps"]) == ("0", "0"), diags[-1]

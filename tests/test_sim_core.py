@@ -191,6 +191,8 @@ def test_tail_torque_is_clamped_and_a_silent_controller_cuts_the_motors() -> Non
 
 def test_realtime_takes_any_newer_answer_and_times_its_ticks() -> None:
     core = _core(mode="realtime")
+    for _ in range(3):
+        core.step()
     core.on_thrust(30_000_000, [1.0, 1.0])
     core.on_thrust(20_000_000, [2.0, 2.0])  # older than the held one
     assert core.held.tolist() == [1.0, 1.0] and core.count.stale_replies == 1
@@ -199,6 +201,23 @@ def test_realtime_takes_any_newer_answer_and_times_its_ticks() -> None:
     core.tick(1.04, 1.02)  # more than a period late
     assert core.count.missed_steps == 1 and len(core.jitter) == 2
     assert math.isclose(core.jitter[0], 0.001, abs_tol=1e-9)
+
+
+def test_realtime_after_a_reset_an_answer_from_the_previous_run_is_stale() -> None:
+    """An answer to a state of the run before a reset, still in flight, is tagged later than the
+    new run's states: taken as the newest, it would make every answer of the new run stale and
+    leave the motors cut (found by probing the reset service in realtime)."""
+    core = _core(mode="realtime", start=(0.5, 0.0))
+    for _ in range(251):
+        core.step()
+    core.on_thrust(2_510_000_000, [1.0, 1.0])
+    core.restart()
+    core.on_thrust(2_500_000_000, [3.0, 3.0])  # in flight across the reset: from the future now
+    assert core.count.stale_replies == 1 and core.held.tolist() == [0.0, 0.0]
+    core.on_thrust(0, [2.0, 2.0])  # the new run's first answer
+    core.step()
+    core.on_thrust(10_000_000, [2.5, 2.5])
+    assert core.held.tolist() == [2.5, 2.5] and core.count.stale_replies == 1
 
 
 def test_answerer_names_what_is_wrong_with_a_state() -> None:
