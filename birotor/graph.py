@@ -249,7 +249,8 @@ class Graph:
 
 
 def sim_diagnostics(path: str | Path) -> list[dict[str, str]]:
-    """Every ``birotor/sim`` status recorded on /diagnostics in a run file, as key -> value maps."""
+    """Every sim status (name ``<namespace>/sim``: ``birotor/sim`` by default) recorded on
+    /diagnostics in a run file, as key -> value maps."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -258,6 +259,6 @@ def sim_diagnostics(path: str | Path) -> list[dict[str, str]]:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _schema, _channel, _message, msg in reader.iter_decoded_messages(topics=["/diagnostics"]):
             for status in msg.status:
-                if status.name == "birotor/sim":
+                if status.name == "sim" or status.name.endswith("/sim"):
                     out.append({kv.key: kv.value for kv in status.values})
     return out

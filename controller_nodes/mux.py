@@ -15,11 +15,15 @@ the parameter ``select`` (settable at run time), or a schedule: ``swap_at`` (sim
 ``swap_to`` switch to ``swap_to`` with the first answer to a state stamped at or after
 ``swap_at`` (deterministic: the step is known by the answer's tag, see
 :mod:`sim_node.node`). The active source's name is published on ``mux/active`` (latched) and,
-at each switch, a ``birotor/mux`` status on ``/diagnostics`` (recorded in the run file): values
-``active``, ``previous``, ``reason`` (``selected`` | ``timeout fallback`` | ``recovered`` |
-``no source alive``), ``switches``; level WARN for a fallback or no source. Its stamp is the
-newest answer's tag (sim time: the mux has no /clock of its own), so the run file dates it at
-the step the switch took effect.
+at each switch, a status on ``/diagnostics`` (recorded in the run file; name: the node's
+namespace and ``mux``, ``birotor/mux``; hardware_id: the namespace,
+``birotor``): values ``active``, ``previous``, ``reason`` (``selected`` | ``timeout fallback`` |
+``recovered`` | ``no source alive``), ``switches``; level WARN for a fallback or no source.
+Once a second of sim time a periodic status says how things stand now (``active``,
+``selected``, ``switches``, ``forwarded``, ``alive.<source>``; WARN while no source is alive
+or a fallback flies). Its stamp is the newest answer's tag (sim time: the mux has no /clock of
+its own), so the run file dates it at the step the switch took effect. A selection by topic
+also sets the ``select`` parameter.
 
 No step is lost or doubled by a swap: every controller answers every state; the mux keeps
 each source's latest answer (tail torque and thrust: a source's tail torque is held until its
@@ -44,6 +48,7 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from birotor.ros_util import (
@@ -104,7 +109,11 @@ class MuxNode(Node):
     def __init__(self) -> None:
         super().__init__("mux", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
-        self.core = MuxCore(self.cfg, self._emit, self._on_switch, self._on_swap)
+        self.core = MuxCore(self.cfg, self._emit, self._on_switch, self._on_swap, on_report=self._on_report)
+        # diagnostic_msgs conventions: a status name unique in the graph (<namespace>/mux, so a
+        # second vehicle's mux under another namespace is told apart), the vehicle as hardware_id.
+        self.status_name = f"{self.get_namespace().rstrip('/')}/mux".lstrip("/")
+        self.hardware_id = self.get_namespace().strip("/") or self.get_name()
         # The outputs are created once every source is matched (run()): the simulator starts only
         # when it sees a command publisher, so it never starts before the mux can hear the controllers.
         self.pub_tail: Any = None
@@ -132,11 +141,17 @@ class MuxNode(Node):
         self.pub_active.publish(String(data=new or ""))
         reason = self.core.last_reason
         self.get_logger().info(f"{reason}: active source: {old} -> {new}")
-        level = DiagnosticStatus.OK if reason in ("selected", "recovered") else DiagnosticStatus.WARN
+        ok = reason in ("selected", "recovered")
+        self._publish_status(ok, f"{old} -> {new}: {reason}", {
+            "active": new or "", "previous": old or "", "reason": reason, "switches": str(self.core.switches)})
+
+    def _on_report(self) -> None:
+        self._publish_status(*self.core.status())
+
+    def _publish_status(self, ok: bool, message: str, values: dict[str, str]) -> None:
         status = DiagnosticStatus(
-            level=level, name="birotor/mux", message=f"{old} -> {new}: {reason}", hardware_id="birotor_mux",
-            values=[KeyValue(key="active", value=new or ""), KeyValue(key="previous", value=old or ""),
-                    KeyValue(key="reason", value=reason), KeyValue(key="switches", value=str(self.core.switches))])
+            level=DiagnosticStatus.OK if ok else DiagnosticStatus.WARN, name=self.status_name, message=message,
+            hardware_id=self.hardware_id, values=[KeyValue(key=k, value=v) for k, v in values.items()])
         msg = DiagnosticArray(status=[status])
         tag = self.core.latest_tag or 0
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(tag, 1_000_000_000)
@@ -144,11 +159,15 @@ class MuxNode(Node):
 
     def _on_swap(self, tag: int, to: str) -> None:
         self.get_logger().info(f"scheduled swap at t={tag / 1e9:.3f} s to {to}")
+        self.set_parameters([Parameter("select", Parameter.Type.STRING, to)])
 
     def _on_select(self, msg: String) -> None:
-        problem = self.core.select(msg.data.strip())
+        name = msg.data.strip()
+        problem = self.core.select(name)
         if problem:
             self.get_logger().warning(f"mux/select: {problem}")
+            return
+        self.set_parameters([Parameter("select", Parameter.Type.STRING, name)])  # the parameter says it too
 
     def _on_parameters(self, params: list[Any]) -> SetParametersResult:
         for p in params:

@@ -4,9 +4,11 @@ the ROS adapter; the conventions are in its module doc).
 :class:`MuxCore` keeps each source's latest answer (serialized: forwarded as it came), decides
 the active source (the selected one if alive, else the alive source of highest priority; alive
 = its last thrust younger than its wall-clock timeout) and forwards through ``emit(tail,
-thrust)``; ``on_switch(old, new)`` hears every change of the active source, whose reason
+thrust)``; ``on_switch(old, new)`` hears every change of the active source (after the forward), whose reason
 (:meth:`MuxCore.switch_reason`: ``selected``, ``timeout fallback``, ``recovered``, ``no source
-alive``) is then in :attr:`MuxCore.last_reason`. An answer whose
+alive``) is then in :attr:`MuxCore.last_reason`; ``on_report()`` is called once a second of sim
+time (by the answers' tags). A timeout is judged only by :meth:`MuxCore.update` called on its own
+(after the node has served every queued message), never while a message is served. An answer whose
 tag was already forwarded is dropped; a tag-0 answer starts a new run (forwarded-tag memory,
 selection and schedule start again; every source is alive for one timeout from then).
 """
@@ -18,6 +20,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from sim_node.lockstep import thrust_tag_raw
+
+REPORT_PERIOD_NS = 1_000_000_000  # the mux's periodic /diagnostics report, sim time
 
 
 @dataclass(frozen=True)
@@ -79,12 +83,14 @@ Emit = Callable[[bytes | None, bytes], None]
 class MuxCore:
     def __init__(self, cfg: MuxConfig, emit: Emit, on_switch: Callable[[str | None, str | None], None],
                  on_swap: Callable[[int, str], None] = lambda tag, to: None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 on_report: Callable[[], None] = lambda: None) -> None:
         self.cfg = cfg
         self.sources = {s.name: _Source(s) for s in cfg.sources}
         self.priority_order = cfg.by_priority()
         self.emit: Emit | None = emit  # None until the outputs are open
-        self._on_switch, self._on_swap, self._clock = on_switch, on_swap, clock
+        self._on_switch, self._on_swap, self._clock, self._on_report = on_switch, on_swap, clock, on_report
+        self._next_report_ns = 0
         self.selected = cfg.select
         self.swap_pending = cfg.swap_at >= 0
         self.swap_at_ns = round(cfg.swap_at * 1e9)
@@ -98,24 +104,30 @@ class MuxCore:
         self._selecting = False
 
     # --- selection -----------------------------------------------------------------------
-    def choose(self) -> str | None:
+    def choose(self, judge_timeouts: bool = True) -> str | None:
+        """The source that should be active. ``judge_timeouts`` False (while serving a message):
+        the active source counts as alive, because its own newer answers may still be queued
+        behind the one being served; only :meth:`update` after the queues are drained may
+        declare it dead (a host stall of one timeout made the mux fall back for a step)."""
         now = self._clock()
         for name in ([self.selected] if self.selected else []) + self.priority_order:
-            if self.sources[name].alive(now):
+            if self.sources[name].alive(now) or (not judge_timeouts and name == self.active):
                 return name
         return None
 
-    def update(self) -> bool:
-        """Re-evaluate the active source; on a switch forward its latest answer. True if it switched."""
-        new = self.choose()
+    def update(self, judge_timeouts: bool = True) -> bool:
+        """Re-evaluate the active source; on a switch forward its latest answer (before telling
+        ``on_switch``: the forward is on the loop's critical path, the report is not). True if it
+        switched."""
+        new = self.choose(judge_timeouts)
         if new == self.active:
             return False
         self.last_reason = self.switch_reason(self.active, new)
         old, self.active = self.active, new
         self.switches += 1
-        self._on_switch(old, new)
         if new is not None and self.sources[new].thrust is not None:
             self.forward(self.sources[new])
+        self._on_switch(old, new)
         return True
 
     def switch_reason(self, old: str | None, new: str | None) -> str:
@@ -127,6 +139,23 @@ class MuxCore:
         if self._selecting or old is None or new == self.selected:
             return "selected"
         return "recovered"  # a preferred source is alive again
+
+    def status(self) -> tuple[bool, str, dict[str, str]]:
+        """A periodic report: (ok, message, values). Not ok while no source is alive or the active
+        one is a fallback for the preferred one (the selected source, else the highest priority)."""
+        now = self._clock()
+        preferred = self.selected or self.priority_order[0]
+        ok = self.active is not None and self.active == preferred
+        if self.active is None:
+            message = "no source alive"
+        elif ok:
+            message = f"{self.active} active"
+        else:
+            message = f"{self.active} active: {preferred} is not alive"
+        values = {"active": self.active or "", "selected": self.selected, "switches": str(self.switches),
+                  "forwarded": str(self.forwarded_count)}
+        values.update({f"alive.{n}": str(s.alive(now)).lower() for n, s in self.sources.items()})
+        return ok, message, values
 
     def select(self, name: str) -> str:
         """Select a source by name ("" = by priority); returns a problem, "" if none."""
@@ -167,6 +196,7 @@ class MuxCore:
             self.latest_tag = tag
         if tag == 0 and self.forwarded != 0:  # the first answer of a new run (sim start or reset)
             self.forwarded = None
+            self._next_report_ns = 0
             # Every source is alive for one timeout from here, answer or not: the first answer of
             # a lower-priority source must not win the first step over a slower selected one.
             for other in self.sources.values():
@@ -178,5 +208,10 @@ class MuxCore:
             self.swap_pending = False
             self._on_swap(tag, self.cfg.swap_to)
             self.selected = self.cfg.swap_to
-        if not self.update() and self.active == name:
+        if not self.update(judge_timeouts=False) and self.active == name:
             self.forward(src)
+        if tag is not None and tag >= self._next_report_ns:
+            # A periodic report once a second of sim time (by the answers' tags: deterministic in
+            # lockstep), after the forward.
+            self._next_report_ns = (tag // REPORT_PERIOD_NS + 1) * REPORT_PERIOD_NS
+            self._on_report()

@@ -344,6 +344,7 @@ class SimCore:
         self.done = False
         self.terminated = False
         self.problem_this_step = False
+        self._reported_counts = (0, 0, 0, 0)  # the problem counters at the previous report (status)
         self._next_diag_ns = 0
         self._pub_wall: dict[int, float] = {}
         self.latency = SampleRing(100_000)  # the last ~17 min at 100 Hz
@@ -504,8 +505,33 @@ class SimCore:
 
     @property
     def warn(self) -> bool:
+        """A command was rejected or a step late, missed or flown with the motors cut, in this run."""
+        return any(self._problem_counts())
+
+    def _problem_counts(self) -> tuple[int, int, int, int]:
         c = self.count
-        return bool(c.rejected_commands or c.late_steps or c.motor_cut_steps or c.missed_steps)
+        return c.rejected_commands, c.late_steps, c.motor_cut_steps, c.missed_steps
+
+    def status(self, final: bool = False) -> tuple[int, str]:
+        """Level (0 OK, 1 WARN, 2 ERROR, as diagnostic_msgs/DiagnosticStatus) and message of a report.
+
+        diagnostic_msgs conventions: the level says how things stand *now*, the counters keep the
+        history. ERROR once the vehicle left the box (Eq. 4.20); WARN if a command was rejected or
+        a step was late, missed or flown with the motors cut since the previous report (in the
+        final report: anywhere in the run); OK otherwise, with the run's state as the message."""
+        counts = self._problem_counts()
+        since = (0, 0, 0, 0) if final else self._reported_counts
+        self._reported_counts = counts
+        if self.terminated:
+            return 2, f"left the box (+-5 m, Eq. 4.20) at t = {self.now_ns / 1e9:g} s"
+        news = [f"{n} {what}" for n, what in zip(
+            (a - b for a, b in zip(counts, since, strict=True)),
+            ("rejected commands", "late steps", "motor-cut steps", "missed steps"), strict=True) if n > 0]
+        if news:
+            last = self.count.last_problem
+            return 1, ", ".join(news) + (" since the last report" if not final else " in the run") + (
+                f"; last: {last}" if last else "")
+        return 0, "finished" if self.done else ("running" if self.wall_start is not None else "waiting")
 
     def report(self, final: bool = False) -> dict[str, str]:
         """The diagnostics values; the percentiles are over the whole run when ``final``, else over

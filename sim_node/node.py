@@ -3,7 +3,10 @@
 Topics (INTERFACES.md; names relative to the node namespace, default ``/birotor``):
 publishes ``/clock``, ``state``, ``rotor_thrust``, ``odom`` once per step and ``/diagnostics``
 (diagnostic_msgs/DiagnosticArray, every ``diagnostics_period`` of sim time, at once after a
-rejected or clamped command, and at the end of a run); subscribes ``cmd/thrust`` and, with
+rejected or clamped command, at the end of a run, and once a wall second while a finished run
+waits for a reset; status name ``<namespace>/sim``, hardware_id the namespace; level and
+message from :meth:`sim_node.lockstep.SimCore.status`: how things stand now, the counters
+keep the history); subscribes ``cmd/thrust`` and, with
 tail, ``cmd/tail_torque``; serves ``reset`` (std_srvs/Trigger: back to the start state).
 
 Modes: ``lockstep`` (experiments): publish state k, wait for the command that answers it
@@ -89,6 +92,7 @@ from sim_node.params import SimConfig, VehicleParams
 
 REPUBLISH_S = 0.05  # wall s between re-publications of an unanswered state 0
 START_WAIT_S = 10.0  # wall s the sim waits for state 0's answer before it goes ahead
+IDLE_REPORT_S = 1.0  # wall s between /diagnostics reports of a finished run waiting for a reset (the usual 1 Hz)
 END_SLACK_STEPS = 20  # lockstep: the recorder may be this many steps behind at the end (2x its report interval)
 
 
@@ -167,6 +171,10 @@ class SimNode(Node):
         self.executor_ = LeanExecutor(self)
         self.msgs = StepMessages(v)
         self._started = False  # run() has begun the run (a reset before that has nothing to restart)
+        # diagnostic_msgs conventions: a status name unique in the graph (<namespace>/sim, so a
+        # second vehicle under another namespace is told apart), the vehicle as hardware_id.
+        self.status_name = f"{self.get_namespace().rstrip('/')}/sim".lstrip("/")
+        self.hardware_id = self.get_namespace().strip("/") or self.get_name()
 
     def _on_tail(self, data: bytes) -> None:
         try:
@@ -235,9 +243,9 @@ class SimNode(Node):
     def publish_diagnostics(self, final: bool = False) -> None:
         core = self.core
         values = core.report(final or core.done)
+        level, message = core.status(final)
         status = DiagnosticStatus(
-            level=DiagnosticStatus.WARN if core.warn else DiagnosticStatus.OK, name="birotor/sim",
-            message=core.count.last_problem or values["state"], hardware_id="birotor_sim",
+            level=_LEVELS[level], name=self.status_name, message=message, hardware_id=self.hardware_id,
             values=[KeyValue(key=k, value=val) for k, val in values.items()],
         )
         msg = DiagnosticArray(status=[status])
@@ -340,6 +348,7 @@ class SimNode(Node):
         self.pacer.start(core.wall_start)
         period = cfg.sim.dt
         next_tick = time.perf_counter() + period
+        idle_report = 0.0
         while not Stop.requested:
             if core.done:
                 if cfg.exit_when_done:
@@ -348,6 +357,9 @@ class SimNode(Node):
                 if not core.done:
                     core.wall_start = time.perf_counter()
                     next_tick = core.wall_start + period
+                elif time.monotonic() - idle_report >= IDLE_REPORT_S:  # still there: not stale to a monitor
+                    idle_report = time.monotonic()
+                    self.publish_diagnostics()
                 continue
             if core.lockstep:
                 self._lockstep_wait()
@@ -384,6 +396,9 @@ class SimNode(Node):
                 pub.wait_for_all_acked(Duration(seconds=2))
             except Exception:  # best effort at shutdown
                 pass
+
+
+_LEVELS = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -19,9 +19,10 @@ class Harness:
         self.out: list[tuple[bytes | None, int | None]] = []
         self.switches: list[tuple[str | None, str | None]] = []
         self.reasons: list[str] = []
+        self.reports: list[int | None] = []
         srcs = (MuxSource("a", "controllers/a/cmd", 2, 0.05), MuxSource("b", "controllers/b/cmd", 1, 0.05))
         self.core = MuxCore(MuxConfig(sources=srcs, **kw), self._emit, self._switch,
-                            clock=lambda: self.now)
+                            clock=lambda: self.now, on_report=lambda: self.reports.append(self.core.latest_tag))
         self.core.open = True
 
     def _switch(self, old: str | None, new: str | None) -> None:
@@ -63,9 +64,10 @@ def test_a_silent_source_falls_back_and_a_tag_0_starts_a_new_run() -> None:
     h = Harness(tail=True)
     h.answer("a", 0, tail=0.5)
     assert h.out[-1][0] == cdr.float64(0.5)  # the pair: tail torque with its thrust
-    h.now = 0.1  # a silent for longer than its timeout: b's answer makes b active, and is forwarded
+    h.now = 0.1  # a silent for longer than its timeout: once the queue is served (update), b is active
     h.answer("b", 1, tail=0.1)
-    assert h.core.active == "b" and h.out[-1] == (cdr.float64(0.1), STEP)
+    assert h.core.active == "a"  # not while serving b's answer: a's own may be queued behind it
+    assert h.core.update() and h.core.active == "b" and h.out[-1] == (cdr.float64(0.1), STEP)
     h.now = 0.2  # both silent: nobody
     assert h.core.update() and h.core.active is None
     h.answer("b", 2)
@@ -108,3 +110,26 @@ def test_bad_configurations_are_named() -> None:
         MuxConfig(sources=(src,), swap_at=1.0, swap_to="z")
     with pytest.raises(ValueError, match="timeout"):
         MuxSource("a", "t", 1, 0.0)
+
+
+def test_a_host_stall_does_not_hand_a_step_to_the_backup() -> None:
+    """The mux stalled for longer than a timeout (found in realtime flights: a slow first report):
+    the backup's answer served first must not be forwarded while the active source's answer to the
+    same state waits in the queue behind it."""
+    h = Harness()
+    h.answer("a", 0)
+    h.answer("b", 0)
+    h.now = 0.08  # stalled: both answers to state 1 were queued meanwhile; b's is served first
+    h.answer("b", 1)
+    h.answer("a", 1)
+    assert h.tags() == [0, STEP] and h.switches == [(None, "a")]
+    assert not h.core.update() and h.core.active == "a"
+
+
+def test_a_report_once_a_second_of_sim_time() -> None:
+    h = Harness()
+    for k in range(250):
+        h.answer("a", k)
+    assert h.reports == [0, 100 * STEP, 200 * STEP]
+    h.answer("a", 0)  # a new run: reports start again
+    assert h.reports[-1] == 0

@@ -177,8 +177,11 @@ def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, 
     n = run.message_counts["/birotor/state"]
     # the fall-back costs about the source timeout (25 steps) of unanswered states (more on a busy machine)
     assert n > 50 and 0 <= n - run.message_counts["/birotor/cmd/thrust"] <= round(TIMEOUT / 0.01) + 25
-    reasons = [d.get("reason") for d in _mux_diagnostics(out)]
+    statuses = _mux_diagnostics(out)
+    reasons = [d["reason"] for d in statuses if "reason" in d]  # the switch reports
     assert reasons == ["selected", "selected", "selected", "timeout fallback"], reasons  # in the run file
+    periodic = [d for d in statuses if "reason" not in d]  # once a second of sim time: how things stand
+    assert periodic and periodic[0]["active"] == "a" and periodic[-1]["alive.a"] == "false", periodic
     assert np.all(np.isfinite(run.state.values))
     assert sim_diagnostics(out)[-1]["mode"] == "realtime"  # /diagnostics recorded too
     assert abs(run.state.values[-1, 1]) < 1.0  # b flies it: still hovering near the start, not falling

@@ -346,3 +346,18 @@ def test_sample_ring_keeps_the_newest_samples_in_fixed_memory() -> None:
     assert sorted(ring.last(2).tolist()) == [5.0, 6.0] and len(ring.last(10)) == 4
     with pytest.raises(IndexError):
         ring[4]
+
+
+def test_status_level_says_how_things_stand_now_and_the_counters_keep_the_history() -> None:
+    """diagnostic_msgs conventions: a late step makes the next report WARN, not every report after it;
+    the final report judges the whole run; leaving the box is ERROR."""
+    core = _core(start=(0.5, 0.0))
+    assert core.status() == (0, "waiting")
+    core.late()
+    level, message = core.status()
+    assert level == 1 and message.startswith("1 late steps since the last report") and "late step 0" in message
+    assert core.status()[0] == 0 and core.report()["late_steps"] == "1"  # the history stays in the counters
+    level, message = core.status(final=True)
+    assert level == 1 and "in the run" in message
+    core.terminated = True
+    assert core.status()[0] == 2 and "left the box" in core.status()[1]
