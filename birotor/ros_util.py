@@ -16,17 +16,20 @@ import os
 import re
 import signal
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.time import Time
 
 from sim_node import ros_messages as rm
 
@@ -67,6 +70,9 @@ def stamp_ns(stamp: Any) -> int:
 
 
 # --- executor -------------------------------------------------------------------------------
+SERVICE_POLL_S = 0.05  # wall s between waits that include the services (LeanExecutor)
+
+
 class LeanExecutor:
     """Serve one node's subscriptions, services and timers from one thread, with little overhead.
 
@@ -78,29 +84,36 @@ class LeanExecutor:
     (none of the graph's nodes uses them). Relies on rclpy's pybind11 ``WaitSet`` (pinned
     rclpy, constraints.txt).
 
-    ``skip``: subscriptions never served (their messages are taken and dropped), e.g. the
-    ``/clock`` subscription rclpy's time source makes for ``use_sim_time`` in a node whose
-    loop never reads the clock.
+    Services (``reset``, and the parameter services ``ros2 param`` talks to) are waited for
+    only once every ``SERVICE_POLL_S`` (a request waits at most that long plus one wait):
+    each entity in the wait set costs every spin, and seven services cost 24 us a spin
+    here, several spins a step, on the lockstep loop's critical path.
     """
 
     def __init__(self, node: Node) -> None:
         self.node = node
-        self._key: tuple[int, int, int] | None = None
+        self._key: tuple[int, ...] | None = None
         self._subs: list[Any] = []
         self._srvs: list[Any] = []
         self._tmrs: list[Any] = []
         self._ws: Any = None
+        self._next_service_poll = 0.0
+
+    def _entities(self) -> tuple[int, ...]:
+        # By identity, not count: one subscription destroyed and another created keep the count.
+        n = self.node
+        return (*map(id, n._subscriptions), -1, *map(id, n._services), -1, *map(id, n._timers))
 
     def _rebuild(self) -> None:
         n = self.node
         self._subs, self._srvs, self._tmrs = list(n._subscriptions), list(n._services), list(n._timers)
         self._ws = _rclpy.WaitSet(len(self._subs), 0, len(self._tmrs), 0, len(self._srvs), 0, n.context.handle)
-        self._key = (len(self._subs), len(self._srvs), len(self._tmrs))
+        self._key = self._entities()
 
     def spin_once(self, timeout_sec: float) -> int:
         """Wait up to ``timeout_sec`` (0: poll) and serve what is ready; returns the number served."""
         n = self.node
-        if self._key != (len(n._subscriptions), len(n._services), len(n._timers)):
+        if self._key != self._entities():
             self._rebuild()
         if not n.context.ok():
             raise ExternalShutdownException()
@@ -110,8 +123,14 @@ class LeanExecutor:
             ws.add_subscription(s.handle)
         for t in self._tmrs:
             ws.add_timer(t.handle)
-        for s in self._srvs:
-            ws.add_service(s.handle)
+        poll_services = False
+        if self._srvs:
+            now = time.monotonic()
+            if now >= self._next_service_poll:
+                self._next_service_poll = now + SERVICE_POLL_S
+                poll_services = True
+                for s in self._srvs:
+                    ws.add_service(s.handle)
         ws.wait(max(0, int(timeout_sec * 1e9)))
         served = 0
         ready = ws.get_ready_entities("subscription")
@@ -129,7 +148,7 @@ class LeanExecutor:
                     t.handle.call_timer()
                     t.callback()
                     served += 1
-        if self._srvs:
+        if poll_services:
             ready_s = ws.get_ready_entities("service")
             for s in self._srvs:
                 if s.handle.pointer in ready_s:
@@ -140,10 +159,42 @@ class LeanExecutor:
         return served
 
 
+# --- sim time -------------------------------------------------------------------------------
+class SimClock:
+    """``use_sim_time`` without rclpy's own ``/clock`` subscription.
+
+    INTERFACES.md: every node runs with ``use_sim_time``. rclpy's time source would subscribe
+    ``/clock`` in each node: one more delivery per step for the sim to make (the recorder
+    records ``/clock`` already; the others have the sim time in what they receive). So, when
+    ``use_sim_time`` is true, that subscription is dropped and the node sets its ROS clock
+    itself (:meth:`set`, about 6 us, after the step's critical work) from the stamps it
+    handles: the sim from its step, the controller from the states, the mux from the answers'
+    tags, the recorder from the stamps it records. ``use_sim_time`` false: nothing changes.
+    """
+
+    def __init__(self, node: Node) -> None:
+        source = node._time_source  # rclpy's TimeSource (pinned rclpy, constraints.txt)
+        self.active = bool(source.ros_time_is_active)
+        if self.active and source._clock_sub is not None:
+            node.destroy_subscription(source._clock_sub)
+            source._clock_sub = None
+        self._clock: Any = node.get_clock()  # a ROSClock: set_ros_time_override
+        self._last: int | None = None
+
+    def set(self, t_ns: int) -> None:
+        if self.active and t_ns != self._last:
+            self._last = t_ns
+            self._clock.set_ros_time_override(Time(nanoseconds=t_ns, clock_type=ClockType.ROS_TIME))
+
+
 # --- parameters -----------------------------------------------------------------------------
-def param(node: Node, name: str, default: Any) -> Any:
-    """Declare ``name`` (any type: YAML writes 4 for 4.0) and return its value."""
-    node.declare_parameter(name, default, ParameterDescriptor(name=name, dynamic_typing=True))
+def param(node: Node, name: str, default: Any, read_only: bool = True) -> Any:
+    """Declare ``name`` (any type: YAML writes 4 for 4.0) and return its value.
+
+    Read-only unless said otherwise: the nodes read their parameters once at start-up, so
+    ``ros2 param get/list/dump`` show them and ``ros2 param set`` is refused (by rclpy: "read-only
+    parameter") rather than accepted and ignored."""
+    node.declare_parameter(name, default, ParameterDescriptor(name=name, dynamic_typing=True, read_only=read_only))
     return node.get_parameter(name).value
 
 

@@ -58,6 +58,7 @@ from birotor.ros_util import (
     RECORDED,
     RELIABLE,
     LeanExecutor,
+    SimClock,
     Stop,
     as_bool,
     as_float,
@@ -92,7 +93,7 @@ def config_from_parameters(node: Node) -> MuxConfig:
     return MuxConfig(
         sources=tuple(sources),
         tail=as_bool(param(node, "tail", False), "tail"),
-        select=str(param(node, "select", "")),
+        select=str(param(node, "select", "", read_only=False)),  # live (MuxNode._on_parameters)
         swap_at=as_float(param(node, "swap_at", -1.0), "swap_at"),
         swap_to=str(param(node, "swap_to", "")),
         output=str(param(node, "output", "cmd")),
@@ -195,9 +196,12 @@ class MuxNode(Node):
             self.pub_tail = self.create_publisher(Float64, f"{out}/tail_torque", RECORDED)
         self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RECORDED)
         self.core.open = True
+        sim_clock = SimClock(self)  # use_sim_time: the clock follows the newest answer's tag
         while not Stop.requested:
             spin(0.01)
             self.core.update()  # a source that went silent falls back to the next
+            if self.core.latest_tag is not None:
+                sim_clock.set(self.core.latest_tag)
         return 0
 
     def close(self) -> None:

@@ -22,12 +22,9 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-from rclpy.clock import ClockType
 from rclpy.node import Node
-from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -35,6 +32,7 @@ from birotor.ros_util import (
     DEFAULT_NAMESPACE,
     RELIABLE,
     LeanExecutor,
+    SimClock,
     Stop,
     as_float,
     as_floats,
@@ -95,21 +93,18 @@ def build_controller(cfg: ControllerNodeConfig) -> Controller:
     if cfg.controller == "pd":
         from controller_nodes.pd import PDController, PDGains
 
-        gains = PDGains.from_yaml(cfg.gains_file) if cfg.gains_file else PDGains.default(cfg.vehicle.tail)
+        gains = PDGains.load(cfg.gains_file, cfg.vehicle.tail)
         return PDController(cfg.vehicle, gains)
     try:
         from controller_nodes import policy
     except ImportError as exc:
         raise ValueError(f"the policy controller is not available: {exc}") from exc
-    path = Path(cfg.policy_file)
-    if not path.exists() and path.suffix == "":
-        path = policy.shipped_policy(cfg.policy_file)
-    return policy.load_policy_controller(path, cfg.vehicle, cfg.sim)
+    return policy.load_policy_controller(policy.resolve_policy(cfg.policy_file), cfg.vehicle, cfg.sim)
 
 
 class ControllerNode(Node):
     def __init__(self) -> None:
-        super().__init__("controller", namespace=DEFAULT_NAMESPACE, start_parameter_services=False)
+        super().__init__("controller", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
         self.vehicle = self.cfg.vehicle
         self.controller = build_controller(self.cfg)
@@ -120,7 +115,7 @@ class ControllerNode(Node):
         self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RELIABLE)
         self.create_subscription(JointState, "state", self._on_state, RELIABLE, raw=True)
         self.answerer = Answerer(self.vehicle, self.controller, self.cfg.goal)
-        self._sim_clock = self._clock_from_states()
+        self._sim_clock = SimClock(self)  # use_sim_time: the clock follows the states
         self.executor_ = LeanExecutor(self)
         self.answers = 0
         self.bad_states = 0
@@ -128,15 +123,6 @@ class ControllerNode(Node):
             f"{self.cfg.controller} controller ({'tail' if self.vehicle.tail else 'no tail'}) -> "
             f"{self.pub_thrust.topic_name}"
         )
-
-    def _clock_from_states(self) -> Any:
-        """With use_sim_time: drop rclpy's /clock subscription; the clock follows the states instead."""
-        source = self._time_source  # rclpy's TimeSource (pinned rclpy, constraints.txt)
-        if not source.ros_time_is_active or source._clock_sub is None:
-            return None
-        self.destroy_subscription(source._clock_sub)
-        source._clock_sub = None
-        return self.get_clock()
 
     def _on_state(self, data: bytes) -> None:
         if self.answerer.repeat(data):
@@ -153,8 +139,7 @@ class ControllerNode(Node):
             self.pub_tail.publish(tail)  # before the thrust: the lockstep protocol
         self.pub_thrust.publish(thrust)
         self.answers += 1
-        if self._sim_clock is not None:  # after the answer is out: off the loop's critical path
-            self._sim_clock.set_ros_time_override(Time(nanoseconds=t, clock_type=ClockType.ROS_TIME))
+        self._sim_clock.set(t)  # after the answer is out: off the loop's critical path
 
     def run(self) -> int:
         spin = self.executor_.spin_once

@@ -89,7 +89,7 @@ class PDGains:
     @classmethod
     def default(cls, tail: bool) -> PDGains:
         """The gains shipped with this project (found by ``birotor tune-pd``)."""
-        return cls.from_yaml(default_gains_path(tail))
+        return cls.from_yaml(default_gains_path(tail), tail=tail)
 
     # --- YAML (ros__parameters layout) ------------------------------------------------
     @classmethod
@@ -101,11 +101,15 @@ class PDGains:
         return replace(cls(), **values)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> PDGains:
+    def from_yaml(cls, path: str | Path, tail: bool | None = None) -> PDGains:
         """Read gains from ``<node>: {ros__parameters: {gains...}}`` or a flat mapping.
 
         Every problem (unreadable file, malformed YAML, unknown key, non-finite or
-        non-numeric value) is a ``ValueError`` naming the file and what is wrong.
+        non-numeric value) is a ``ValueError`` naming the file and what is wrong. ``tail``:
+        the vehicle the gains are for; a file whose own ``tail`` key (written by
+        :meth:`to_yaml`, e.g. by ``birotor tune-pd``) names the other vehicle is refused:
+        gains tuned for one vehicle fly the other badly or not at all (no-tail gains leave
+        the tail passive).
         """
         path = Path(path)
         try:
@@ -122,6 +126,17 @@ class PDGains:
                 data = inner["ros__parameters"]
                 if not isinstance(data, dict):
                     raise ValueError(f"{path}: {node}.ros__parameters must be a mapping, got {type(data).__name__}")
+        file_tail = data.get("tail")
+        if file_tail is not None and not isinstance(file_tail, bool):
+            raise ValueError(f"{path}: tail must be true or false, got {file_tail!r}")
+        if tail is not None and file_tail is not None and file_tail != tail:
+            def which(t: bool) -> str:
+                return "with" if t else "without"
+
+            tune = "birotor tune-pd" + (" --tail" if tail else "")
+            raise ValueError(f"{path}: gains for the vehicle {which(file_tail)} tail (tail: {str(file_tail).lower()}), "
+                             f"but the vehicle flies {which(tail)} tail; use gains tuned for it "
+                             f"(the shipped {default_gains_path(tail).name}, or {tune})")
         known = {f.name for f in fields(cls)}
         params = {k: v for k, v in data.items() if k in known}
         # Keys a ROS parameter file for the controller node may carry besides the gains.
@@ -133,8 +148,17 @@ class PDGains:
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{path}: {exc}") from exc
 
-    def to_yaml(self, path: str | Path, node_name: str = "pd_controller", provenance: str = "") -> None:
-        body: dict[str, Any] = {"ros__parameters": asdict(self)}
+    @classmethod
+    def load(cls, path: str | Path | None, tail: bool) -> PDGains:
+        """The gains of ``path`` for the vehicle (``tail``), or the shipped ones if ``path`` is None/empty."""
+        return cls.from_yaml(path, tail=tail) if path else cls.default(tail)
+
+    def to_yaml(self, path: str | Path, node_name: str = "pd_controller", provenance: str = "",
+                tail: bool | None = None) -> None:
+        """Write the gains in the ``ros__parameters`` layout; ``tail``: the vehicle they are for,
+        written as the ``tail`` key (the controller node's parameter of that name)."""
+        params: dict[str, Any] = {} if tail is None else {"tail": tail}
+        body: dict[str, Any] = {"ros__parameters": {**params, **asdict(self)}}
         text = yaml.safe_dump({node_name: body}, sort_keys=False)
         header = "".join(f"# {line}\n" for line in provenance.splitlines())
         Path(path).write_text(header + text)

@@ -340,10 +340,21 @@ def load_policy_controller(
     return PolicyController(vehicle, layers, obs, desc, npz_path, sha, config, differs)
 
 
-def shipped_policy(name: str) -> Path:
-    """Path of a policy shipped in ``controller_nodes/policies`` (``name`` without suffix)."""
-    path = POLICY_DIR / f"{name}.npz"
-    if not path.is_file():
-        available = sorted(p.stem for p in POLICY_DIR.glob("*.npz"))
-        raise ValueError(f"no shipped policy {name!r}; available: {available}")
-    return path
+def resolve_policy(text: str) -> Path:
+    """What a user means by a policy argument (``--policy``, the ``policy_file`` parameter):
+    an existing file; ``DIR/NAME`` for ``DIR/NAME.npz``; or a shipped policy by its name, with
+    or without ``.npz`` (``p2p_tail``, ``p2p_tail.npz``). Otherwise a ValueError that says both
+    what was looked for and which policies are shipped."""
+    path = Path(text)
+    if path.exists():
+        return path
+    if path.suffix == "" and path.with_suffix(".npz").is_file():
+        return path.with_suffix(".npz")
+    if path.parent == Path(".") and path.suffix in ("", ".npz"):
+        shipped = POLICY_DIR / f"{path.stem}.npz"
+        if shipped.is_file():
+            return shipped
+    available = sorted(p.stem for p in POLICY_DIR.glob("*.npz"))
+    raise ValueError(f"policy {text!r} not found: no such file"
+                     f"{' (nor ' + str(path.with_suffix('.npz')) + ')' if path.suffix == '' else ''}"
+                     f", and no shipped policy of that name (shipped: {', '.join(available)})")

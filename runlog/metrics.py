@@ -23,6 +23,7 @@ Definitions (SPEC.md section 5):
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import PurePath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -153,8 +154,19 @@ def _describe_one(desc: Any) -> str:
         return "unknown"
     kind = str(desc.get("type", "unknown"))
     if kind == "policy" and desc.get("file"):
-        return f"policy {str(desc['file']).rsplit('.', 1)[0]}"
+        stem = str(desc["file"]).rsplit(".", 1)[0]
+        folder = PurePath(str(desc.get("path") or "")).parent.name
+        if stem == "policy" and folder:  # what birotor train writes: name it by its run folder
+            stem = f"{folder}/{stem}"
+        return f"policy {stem}"
     return kind
+
+
+def _policy_of(desc: Any) -> dict[str, Any] | None:
+    """A policy controller's file, path and sha256 (which weights flew), None for another."""
+    if not isinstance(desc, dict) or desc.get("type") != "policy":
+        return None
+    return {k: desc.get(k) for k in ("file", "path", "sha256")}
 
 
 def controller_label(metadata: dict[str, Any]) -> str:
@@ -174,7 +186,7 @@ def _swap_summary(swap: Any) -> dict[str, Any] | None:
         return None
     desc = swap.get("controller")
     return {"at": swap.get("at"), "to": swap.get("to"),
-            "controller": desc.get("type") if isinstance(desc, dict) else None}
+            "controller": desc.get("type") if isinstance(desc, dict) else None, "policy": _policy_of(desc)}
 
 
 def evaluate(run: Run) -> dict[str, Any]:
@@ -186,6 +198,7 @@ def evaluate(run: Run) -> dict[str, Any]:
         "file": str(run.path),
         "controller": run.controller,
         "controller_detail": controller_label(run.metadata),
+        "policy": _policy_of(run.metadata.get("controller")),
         "swap": _swap_summary(run.metadata.get("swap")),
         "vehicle": None if vehicle is None else ("tail" if vehicle.tail else "no_tail"),
         "partial": run.partial,

@@ -79,13 +79,14 @@ from birotor.ros_util import (
     RECORDING,
     RELIABLE,
     LeanExecutor,
+    SimClock,
     Stop,
     as_bool,
     as_int,
     node_main,
     param,
 )
-from runlog.writer import RunWriter, qos_profile
+from runlog.writer import GRAPH_WRITER_QOS, RunWriter, offered_qos
 from sim_node import cdr
 from sim_node import ros_messages as rm
 from sim_node.lockstep import TailPairing, thrust_tag_raw
@@ -168,7 +169,7 @@ def lower_priority(nice: int) -> int:
 
 class RecorderNode(Node):
     def __init__(self) -> None:
-        super().__init__("recorder", namespace=DEFAULT_NAMESPACE, start_parameter_services=False)
+        super().__init__("recorder", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
         lower_priority(self.cfg.nice)
         # A recording into RUN.mcap.part (``birotor fly`` renames it once complete) names RUN.mcap in
@@ -183,6 +184,7 @@ class RecorderNode(Node):
         self._last_by_topic: dict[str, int] = {}
         self._tail_topic = ""
         self.counts: dict[str, int] = {}
+        self._unregistered: dict[str, str] = {}  # topic -> type of a channel not written yet
         self.executor_ = LeanExecutor(self)
         self._topics: dict[str, str] = {}
         v = self.cfg.vehicle
@@ -207,13 +209,22 @@ class RecorderNode(Node):
                                        raw=True)
         topic = sub.topic_name
         holder["topic"] = topic
-        qos = qos_profile(depth=RELIABLE.depth)
-        self.writer.add_channel(topic, type_name, [qos])
+        self._unregistered[topic] = type_name  # registered with its first message (_register)
         self.counts[topic] = 0
         return sub
 
+    def _register(self, topic: str) -> None:
+        """Write the topic's channel, with the QoS its publishers offer (as rosbag2 records them);
+        at the first message the publishers are matched. None found (gone by then): the profile
+        of the graph's writers (runlog.writer.GRAPH_WRITER_QOS)."""
+        type_name = self._unregistered.pop(topic)
+        profiles = [offered_qos(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)]
+        self.writer.add_channel(topic, type_name, profiles or [GRAPH_WRITER_QOS])
+
     # --- handlers (raw CDR bytes) ---------------------------------------------------------
     def _write(self, topic: str, data: bytes, t_ns: int) -> None:
+        if topic in self._unregistered:
+            self._register(topic)
         self.writer.write(topic, data, t_ns)
         self.counts[topic] += 1
 
@@ -294,8 +305,10 @@ class RecorderNode(Node):
                 spin(0.02)
         if not Stop.requested:
             self.state_sub = self._subscribe("state", rm.JointState, rm.RELATIVE_TOPICS["state"], self._state)
+        sim_clock = SimClock(self)  # use_sim_time: the clock follows the stamps recorded
         while not Stop.requested:
             spin(0.1)
+            sim_clock.set(self.last_step_ns)
         # Drain what is already on its way, then close the file.
         deadline = time.monotonic() + 2.0
         quiet_since = time.monotonic()
@@ -307,6 +320,8 @@ class RecorderNode(Node):
     def close(self) -> None:
         for payload, t in self.tails.flush(self.last_state_ns):  # torques whose thrust never came
             self._write(self._tail_topic, payload, t)
+        for topic in list(self._unregistered):  # topics without a message: listed all the same
+            self._register(topic)
         self.writer.close()
         summary = ", ".join(f"{t} {n}" for t, n in self.counts.items())
         print(f"recorder: wrote {self.cfg.out}: {summary}", file=sys.stderr, flush=True)

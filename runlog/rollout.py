@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from runlog.writer import RunWriter, qos_profile
+from runlog.writer import GRAPH_WRITER_QOS, RunWriter
 from sim_node import ros_messages as rm
 
 if TYPE_CHECKING:
@@ -77,9 +77,7 @@ def write_trajectory(
     path = Path(path)
     with RunWriter(path, metadata, compression=compression) as writer:
         for topic, msgtype in topics.items():
-            # The simulator's clock is best-effort keep-last-1 like rclcpp's ClockQoS.
-            qos = qos_profile(depth=1, reliability="best_effort") if topic == rm.CLOCK_TOPIC else qos_profile()
-            writer.add_channel(topic, msgtype, [qos])
+            writer.add_channel(topic, msgtype, [GRAPH_WRITER_QOS])  # as the sim node and the mux offer them
         for k in range(n):
             t = k * step_ns
             writer.write(rm.CLOCK_TOPIC, serialize_message(rm.clock_msg(t)), t)

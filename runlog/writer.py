@@ -64,6 +64,36 @@ def qos_profile(
     }
 
 
+def offered_qos(profile: Any) -> dict[str, Any]:
+    """An rclpy ``QoSProfile`` (a publisher's, from ``get_publishers_info_by_topic``) in rosbag2's
+    spelling. Duck-typed, so this module needs no rclpy: enums by their lower-case names
+    (``RELIABLE`` -> ``reliable``), durations as {sec, nsec}; a profile's unset values (duration
+    0, liveliness ``SYSTEM_DEFAULT``) as the middleware resolves them: infinite, ``automatic``."""
+
+    def duration(d: Any) -> dict[str, int]:
+        ns = int(d.nanoseconds)
+        if ns == 0:
+            return dict(_INFINITE)
+        sec, nsec = divmod(ns, 1_000_000_000)
+        return {"sec": sec, "nsec": nsec}
+
+    liveliness = profile.liveliness.name.lower()
+
+    out = qos_profile(depth=profile.depth, reliability=profile.reliability.name.lower(),
+                      durability=profile.durability.name.lower(), history=profile.history.name.lower())
+    out.update(deadline=duration(profile.deadline), lifespan=duration(profile.lifespan),
+               liveliness="automatic" if liveliness == "system_default" else liveliness,
+               liveliness_lease_duration=duration(profile.liveliness_lease_duration))
+    return out
+
+
+# What the graph's writers of recorded topics offer (birotor.ros_util.RECORDED: reliable, volatile,
+# keep-last 1000) as discovery reports it to a recorder, and so as rosbag2 records it: history and
+# depth are not part of a writer's discovery data ("unknown", 0). An in-process rollout records its
+# topics with it too, so that its file says what a flight's says.
+GRAPH_WRITER_QOS = qos_profile(depth=0, history="unknown")
+
+
 def software_version() -> str:
     try:
         return version("birotor")

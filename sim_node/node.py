@@ -62,6 +62,7 @@ from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
     RECORDING,
     RELIABLE,
     LeanExecutor,
+    SimClock,
     Stop,
     as_bool,
     as_float,
@@ -148,7 +149,7 @@ def config_from_parameters(node: Node) -> SimNodeConfig:
 
 class SimNode(Node):
     def __init__(self) -> None:
-        super().__init__("sim", namespace=DEFAULT_NAMESPACE, start_parameter_services=False)
+        super().__init__("sim", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
         self.core = SimCore(self.cfg)
         self.vehicle = v = self.cfg.vehicle
@@ -170,6 +171,7 @@ class SimNode(Node):
             self.create_subscription(rm.Clock, "recorder/progress", self._on_progress, RELIABLE, raw=True)
         self.executor_ = LeanExecutor(self)
         self.msgs = StepMessages(v)
+        self._sim_clock = SimClock(self)
         self._started = False  # run() has begun the run (a reset before that has nothing to restart)
         # diagnostic_msgs conventions: a status name unique in the graph (<namespace>/sim, so a
         # second vehicle under another namespace is told apart), the vehicle as hardware_id.
@@ -239,6 +241,7 @@ class SimNode(Node):
         self.pub_clock.publish(msgs.clock(t))
         self.pub_thrust.publish(msgs.rotor_thrust(world.rotor_thrust, t))  # tagged with its step
         self.pub_odom.publish(msgs.odom(t, world.state))
+        self._sim_clock.set(t)  # use_sim_time: the sim's own clock is its step (birotor.ros_util.SimClock)
 
     def publish_diagnostics(self, final: bool = False) -> None:
         core = self.core

@@ -75,6 +75,15 @@ def test_the_controller_that_flew_is_named() -> None:
     assert controller_label({"controller": pd, "swap": {"at": 1.5, "to": "policy", "controller": policy}}) == \
         "pd, then policy p2p_no_tail from 1.5 s"
     assert controller_label({}) == "unknown"
+    # what birotor train writes is policy.npz: named by its run folder, so that two trainings differ
+    trained = {"type": "policy", "file": "policy.npz", "path": "/r/runs/train/vanilla_notail_state_s1/policy.npz"}
+    assert controller_label({"controller": trained}) == "policy vanilla_notail_state_s1/policy"
+
+
+def test_eval_json_says_which_weights_flew(tmp_path: Path) -> None:
+    result = evaluate(read_run(_rollout(tmp_path, "--controller", "policy", "--policy", "p2p_no_tail")))
+    assert result["policy"]["file"] == "p2p_no_tail.npz" and len(result["policy"]["sha256"]) == 64
+    assert evaluate(read_run(_rollout(tmp_path / "pd")))["policy"] is None
 
 
 def test_a_start_at_the_goal_says_why_there_is_no_settling_time(tmp_path: Path) -> None:

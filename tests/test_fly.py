@@ -66,9 +66,27 @@ def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_or
         np.testing.assert_allclose(run.cmd_tail.values[:200], traj.commands[1:, 2], atol=1e-12)
     assert run.metadata["mode"] == "ros_graph" and run.metadata["sim_mode"] == "lockstep"
     assert result.exit_codes == {"sim": 0, "recorder": 0, "pd": 0, "mux": 0}
+    # INTERFACES.md: every node runs with use_sim_time (each node's parameter file)
+    for name in ("sim", "pd", "mux", "recorder"):
+        params = yaml.safe_load((tmp_path / "logs" / f"{name}.yaml").read_text())["/**"]["ros__parameters"]
+        assert params["use_sim_time"] is True, name
+    # the QoS the publishers offered, as rosbag2 records it: the same as a rollout's file says
+    from runlog.writer import GRAPH_WRITER_QOS
+
+    for topic, info in _channel_qos(result.out).items():  # one profile per publisher (/diagnostics: sim, mux)
+        assert info and all(q == GRAPH_WRITER_QOS for q in info), (topic, info)
     # recorded into fly.mcap.part, renamed once complete: the rosbag2 record names the final file
     bag = yaml.safe_load(_metadata_records(result.out)["rosbag2"]["serialized_metadata"])
     assert bag["relative_file_paths"] == ["fly.mcap"]
+
+
+def _channel_qos(path: Path) -> dict[str, list]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return {c.topic: yaml.safe_load(c.metadata["offered_qos_profiles"]) for c in summary.channels.values()}
 
 
 def _metadata_records(path: Path) -> dict[str, dict[str, str]]:

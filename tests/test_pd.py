@@ -263,6 +263,23 @@ def test_bad_yaml_gives_a_clear_error_naming_the_file(tmp_path, text: str, messa
     assert path.read_text() == text, "a bad file is reported, never rewritten"
 
 
+@TAILS
+def test_gains_for_the_other_vehicle_are_refused(tail: bool, tmp_path) -> None:
+    """A gains file says which vehicle it is for (its ``tail`` key, the controller node's
+    parameter): gains tuned for one vehicle fly the other badly (no-tail gains leave the tail passive)."""
+    path = tmp_path / "g.yaml"
+    PDGains.default(tail).to_yaml(path, tail=tail)
+    assert f"tail: {str(tail).lower()}" in path.read_text()
+    assert PDGains.from_yaml(path, tail=tail) == PDGains.from_yaml(path) == PDGains.default(tail)
+    with pytest.raises(ValueError, match=f"gains for the vehicle {'with' if tail else 'without'} tail") as info:
+        PDGains.from_yaml(path, tail=not tail)
+    assert str(path) in str(info.value) and default_gains_path(not tail).name in str(info.value)
+    assert f"tail: {str(tail).lower()}" in default_gains_path(tail).read_text()  # the shipped ones say it too
+    path.write_text("tail: maybe\nk_px: 1.0\n")
+    with pytest.raises(ValueError, match="tail must be true or false"):
+        PDGains.from_yaml(path)
+
+
 def test_missing_gains_file(tmp_path) -> None:
     with pytest.raises(ValueError, match="cannot read gains file"):
         PDGains.from_yaml(tmp_path / "nope.yaml")

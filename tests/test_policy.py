@@ -216,3 +216,17 @@ def test_copy_policy_keeps_the_weights_and_renames(tmp_path):
     ctrl = load_policy_controller(dest, VehicleParams.no_tail())
     assert ctrl.sha256 == sha256_file(path)
     assert json.loads(dest.with_suffix(".json").read_text())["weights"] == "shipped.npz"
+
+
+def test_a_policy_argument_is_a_file_a_file_without_suffix_or_a_shipped_name(tmp_path) -> None:
+    from controller_nodes.policy import POLICY_DIR, resolve_policy
+
+    shipped = POLICY_DIR / "p2p_tail.npz"
+    assert resolve_policy("p2p_tail") == resolve_policy("p2p_tail.npz") == shipped
+    assert resolve_policy(str(shipped)) == shipped
+    (tmp_path / "x.npz").write_bytes(b"")
+    assert resolve_policy(str(tmp_path / "x")) == tmp_path / "x.npz"  # DIR/NAME for DIR/NAME.npz
+    with pytest.raises(ValueError, match=r"policy 'nope' not found: no such file \(nor nope.npz\).*shipped: .*p2p_tail"):
+        resolve_policy("nope")
+    with pytest.raises(ValueError, match="no such file"):
+        resolve_policy(str(tmp_path / "sub" / "p2p_tail"))  # a path is a path, not a shipped name

@@ -351,3 +351,58 @@ def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
         probe.close()
     assert stamps[:11] == [k * 10_000_000 for k in range(11)], stamps
     assert (diags[-1]["late_steps"], diags[-1]["motor_cut_steps"]) == ("0", "0"), diags[-1]
+
+
+def test_parameters_are_readable_and_read_only_and_sim_time_needs_no_clock_subscription(graph: Graph) -> None:
+    """ros2 param get/list/dump work (the parameter services); a set is refused, not accepted and
+    ignored (the nodes read their parameters once); with use_sim_time rclpy's /clock subscription
+    is dropped (birotor.ros_util.SimClock: the node sets its clock from its own stamps)."""
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import GetParameters, SetParameters
+
+    graph.start_node("sim", "sim", {"use_sim_time": True, "mode": "realtime", "duration": 0.0,
+                                    "wait_for_subscribers": 0, "wait_for_recorder": False})
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    try:
+        get = probe.node.create_client(GetParameters, "sim/get_parameters")
+        put = probe.node.create_client(SetParameters, "sim/set_parameters")
+        assert get.wait_for_service(timeout_sec=30) and put.wait_for_service(timeout_sec=10)
+        future = get.call_async(GetParameters.Request(names=["mode", "use_sim_time", "command_timeout"]))
+        assert probe.spin_until(future.done, 10)
+        mode, sim_time, timeout = future.result().values
+        assert (mode.string_value, sim_time.bool_value, timeout.double_value) == ("realtime", True, 0.1)
+        value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="lockstep")
+        future = put.call_async(SetParameters.Request(parameters=[ParameterMsg(name="mode", value=value)]))
+        assert probe.spin_until(future.done, 10)
+        (result,) = future.result().results
+        assert not result.successful and "read-only" in result.reason, result
+        subs = dict(probe.node.get_subscriber_names_and_types_by_node("sim", "/birotor"))
+        assert "/clock" not in subs, subs  # no /clock subscription of its own
+    finally:
+        probe.close()
+
+
+def test_sim_clock_sets_the_node_clock_without_a_clock_subscription() -> None:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from birotor.ros_util import SimClock
+
+    context = Context()
+    rclpy.init(context=context, domain_id=free_domain_id())
+    try:
+        for use_sim_time in (True, False):
+            node = rclpy.create_node("n", context=context,
+                                     parameter_overrides=[Parameter("use_sim_time", value=use_sim_time)])
+            clock = SimClock(node)
+            clock.set(1_230_000_000)
+            topics = [s.topic_name for s in node.subscriptions]
+            if use_sim_time:
+                assert node.get_clock().now().nanoseconds == 1_230_000_000 and "/clock" not in topics
+            else:
+                assert not clock.active and node.get_clock().now().nanoseconds > 10**18  # wall time
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

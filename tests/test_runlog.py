@@ -418,3 +418,15 @@ def test_the_recorder_lowers_the_priority_of_every_thread_of_its_process(tmp_pat
 
     with pytest.raises(ValueError, match="nice"):
         RecorderConfig(out=tmp_path / "x.mcap", nice=20)
+
+
+def test_graph_writer_qos_is_what_the_graph_writers_offer() -> None:
+    """A rollout's file states the QoS the sim node and the mux offer (birotor.ros_util.RECORDED),
+    in rosbag2's spelling (runlog.writer.offered_qos, as the recorder writes it from the publishers)."""
+    from birotor.ros_util import RECORDED
+    from runlog.writer import GRAPH_WRITER_QOS, offered_qos
+
+    mine = offered_qos(RECORDED)
+    assert (mine["history"], mine["depth"]) == ("keep_last", 1000)  # the writer's own; discovery has neither
+    assert {**mine, "history": "unknown", "depth": 0} == GRAPH_WRITER_QOS
+    assert GRAPH_WRITER_QOS["reliability"] == "reliable"

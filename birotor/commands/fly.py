@@ -84,6 +84,7 @@ class FlyPlan:
 
     def sim_params(self) -> dict[str, Any]:
         return {
+            "use_sim_time": True,  # its own clock is its step (birotor.ros_util.SimClock)
             "tail": self.vehicle.tail, "vehicle_json": json.dumps(self.vehicle.to_dict()),
             "dt": self.config.dt, "substeps": self.config.substeps, "iterations": self.config.iterations,
             "start": [float(v) for v in self.start], "goal": [float(v) for v in self.goal], "mode": self.mode,
@@ -95,10 +96,9 @@ class FlyPlan:
         }
 
     def mux_params(self) -> dict[str, Any]:
-        # The mux (steady-clock timeouts) and the recorder (message stamps) never read the ROS
-        # clock: without use_sim_time they spare the loop two /clock deliveries per step.
+        # use_sim_time as every node (INTERFACES.md); no /clock subscription (birotor.ros_util.SimClock)
         params: dict[str, Any] = {
-            "use_sim_time": False, "sources": [c.name for c in self.controllers], "tail": self.vehicle.tail,
+            "use_sim_time": True, "sources": [c.name for c in self.controllers], "tail": self.vehicle.tail,
             "select": self.controllers[0].name, "swap_at": float(self.swap_at), "swap_to": self.swap_to,
         }
         for i, c in enumerate(self.controllers):
@@ -204,14 +204,11 @@ def describe_controller(spec: ControllerSpec, vehicle: VehicleParams, config: Si
     if spec.kind == "pd":
         from controller_nodes.pd import PDController, PDGains
 
-        gains = PDGains.from_yaml(spec.gains_file) if spec.gains_file else PDGains.default(vehicle.tail)
+        gains = PDGains.load(spec.gains_file, vehicle.tail)
         return PDController(vehicle, gains).describe()
     from controller_nodes import policy
 
-    path = Path(spec.policy_file)
-    if not path.exists() and path.suffix == "":
-        path = policy.shipped_policy(spec.policy_file)
-    return policy.load_policy_controller(path, vehicle, config).describe()
+    return policy.load_policy_controller(policy.resolve_policy(spec.policy_file), vehicle, config).describe()
 
 
 @dataclass
@@ -261,12 +258,13 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
 
                     gains_file = workdir / f"{spec.name}_gains.yaml"
                     source = spec.gains_file or "the shipped gains"
-                    PDGains.from_dict(desc["gains"]).to_yaml(gains_file, provenance=f"birotor fly: {source}")
+                    PDGains.from_dict(desc["gains"]).to_yaml(gains_file, provenance=f"birotor fly: {source}",
+                                                              tail=plan.vehicle.tail)
                     spec = replace(spec, gains_file=str(gains_file))
                 graph.start_node("controller", spec.name, spec.params(plan.vehicle, plan.goal, plan.config))
             graph.start_node("mux", "mux", plan.mux_params())
             graph.start_node("recorder", "recorder", {
-                "use_sim_time": False, "out": str(part), "metadata_file": str(meta_file), "tail": plan.vehicle.tail,
+                "use_sim_time": True, "out": str(part), "metadata_file": str(meta_file), "tail": plan.vehicle.tail,
                 # lockstep: the recorder yields the CPU to the loop (runlog.recorder_node, "Priority")
                 "nice": 10 if plan.mode == "lockstep" else 0,
             })

@@ -49,7 +49,7 @@ def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimCon
             raise ValueError("--policy applies to --controller policy")
         from controller_nodes.pd import PDController, PDGains
 
-        gains = PDGains.from_yaml(args.gains) if args.gains is not None else PDGains.default(vehicle.tail)
+        gains = PDGains.load(args.gains, vehicle.tail)
         return PDController(vehicle, gains)
     if args.gains is not None:
         raise ValueError("--gains applies to --controller pd")
@@ -59,10 +59,7 @@ def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimCon
         raise ValueError("the policy controller is not available (controller_nodes/policy.py is missing)")
     from controller_nodes import policy as policy_module
 
-    path = Path(args.policy)
-    if not path.exists() and path.suffix == "" and hasattr(policy_module, "shipped_policy"):
-        path = policy_module.shipped_policy(args.policy)
-    return policy_module.load_policy_controller(path, vehicle, config)
+    return policy_module.load_policy_controller(policy_module.resolve_policy(args.policy), vehicle, config)
 
 
 def _start(args: argparse.Namespace, vehicle: VehicleParams) -> np.ndarray:

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out}: directory {out.parent} does not exist")
     if not os.access(out.parent.resolve(), os.W_OK):
         raise ValueError(f"--out {out}: directory {out.parent} is not writable")
-    start = PDGains.from_yaml(args.start) if args.start is not None else PDGains.thesis(args.tail)
+    start = PDGains.from_yaml(args.start, tail=args.tail) if args.start is not None else PDGains.thesis(args.tail)
     result = tune(config, start)
 
     def fmt(value: float | None) -> str:
@@ -103,8 +103,8 @@ def run(args: argparse.Namespace) -> int:
         ),
     ])
     tmp = out.with_name(out.name + ".tmp")
-    result.gains.to_yaml(tmp, provenance=provenance)
-    PDGains.from_yaml(tmp)  # what we ship must load back
+    result.gains.to_yaml(tmp, provenance=provenance, tail=args.tail)
+    PDGains.from_yaml(tmp, tail=args.tail)  # what we ship must load back
     tmp.replace(out)
     print(f"wrote {out}")
     for name, value in asdict(result.gains).items():

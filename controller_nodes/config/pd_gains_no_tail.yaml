@@ -8,6 +8,7 @@
 # corners (+-3, +-3) not returned from: 0/4 (starting gains 0/4)
 pd_controller:
   ros__parameters:
+    tail: false
     k_px: 4.0753
     k_dx: 2.6834
     k_py: 7.5037

@@ -8,6 +8,7 @@
 # corners (+-3, +-3) not returned from: 0/4 (starting gains 0/4)
 pd_controller:
   ros__parameters:
+    tail: true
     k_px: 3.8146
     k_dx: 2.4369
     k_py: 6.9954
