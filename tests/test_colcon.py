@@ -174,6 +174,23 @@ def test_bringup_launch_and_config_files(install: Path, graph: Any) -> None:
         assert body["ros__parameters"]["use_sim_time"] is True
 
 
+@pytest.mark.parametrize("tail", [False, True])
+def test_robot_state_publisher_gets_the_urdf_and_the_sims_joint_states(graph: Any, tail: bool) -> None:
+    """robot_state_publisher:=true adds it (not installable here: its spec only) with the vehicle's URDF, on
+    sim time, its joint_states remapped to the sim's state (JointState names = the URDF's joints)."""
+    import xml.etree.ElementTree as ET
+
+    opts = graph.LaunchOptions.from_strings({"robot_state_publisher": "true", "tail": str(tail).lower()})
+    for build in (graph.full_graph, graph.sim_graph):
+        (rsp,) = [s for s in build(opts) if s.package == "robot_state_publisher"]
+        assert rsp.remappings == (("joint_states", "state"),) and rsp.namespace == "/birotor"
+        assert rsp.parameters["use_sim_time"] is True
+        robot = ET.fromstring(rsp.parameters["robot_description"])
+        assert ("tail_link" in {link.get("name") for link in robot.findall("link")}) == tail
+        assert "-r" in rsp.ros_args([]) and "joint_states:=state" in rsp.ros_args([])
+    assert not [s for s in graph.full_graph(graph.LaunchOptions()) if s.package == "robot_state_publisher"]
+
+
 @pytest.mark.parametrize(("values", "message"), [
     ({"tail": "maybe"}, "tail must be true or false"),
     ({"start": "[1.0, nan]"}, "start must be a non-empty list of finite numbers"),

@@ -87,3 +87,41 @@ def test_angular_velocity_matches_the_quaternion_rate():
     assert frames.angular_velocity_to_planar([0.0, -omega, 0.0]) == pytest.approx(omega)
     with pytest.raises(ValueError, match="not about the y axis"):
         frames.angular_velocity_to_planar([0.1, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("tail", [False, True])
+def test_urdf_chain_puts_the_frames_where_odom_and_the_sim_put_them(tail: bool) -> None:
+    """robot_state_publisher on the sim's JointState (names = joints) gives world -> base_link as
+    odom does (SPEC section 6) and tail_link at the pivot, the tail's centre d' below it along the tail."""
+    import xml.etree.ElementTree as ET
+
+    from sim_node.params import VehicleParams
+    from sim_node.urdf import urdf
+
+    vehicle = VehicleParams.for_tail(tail)
+    root = ET.fromstring(urdf(vehicle))
+    joints = {j.get("name"): j for j in root.findall("joint")}
+    assert tuple(joints) == vehicle.coordinate_names  # the JointState names, in order
+    links = {link.get("name") for link in root.findall("link")}
+    assert {"world", "base_link"} <= links and ("tail_link" in links) == tail
+    state = {"p_x": 1.5, "p_y": -0.7, "theta": 0.4, "phi": -0.9}
+    # compose the chain from world: translations along prismatic axes, rotations about revolute axes
+    pos, rot, frame_of = np.zeros(3), np.eye(3), {}
+    for name, joint in joints.items():
+        axis = np.array([float(v) for v in joint.find("axis").get("xyz").split()])
+        if joint.get("type") == "prismatic":
+            pos = pos + rot @ axis * state[name]
+        else:
+            k = axis / np.linalg.norm(axis)
+            K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            rot = rot @ (np.eye(3) + math.sin(state[name]) * K + (1 - math.cos(state[name])) * K @ K)
+        frame_of[joint.find("child").get("link")] = (pos.copy(), rot.copy())
+    p, r = frame_of["base_link"]
+    np.testing.assert_allclose(p, frames.planar_to_position(1.5, -0.7), atol=1e-12)
+    np.testing.assert_allclose(r, frames.rotation_matrix(0.4), atol=1e-12)
+    if tail:  # the tail's centre: (p_x + d' sin psi, p_y - d' cos psi), psi = theta + phi (sim_node.world)
+        p, r = frame_of["tail_link"]
+        psi, dt = 0.4 - 0.9, vehicle.tail_com
+        np.testing.assert_allclose(p + r @ np.array([0.0, 0.0, -dt]),
+                                   frames.planar_to_position(1.5 + dt * math.sin(psi), -0.7 - dt * math.cos(psi)),
+                                   atol=1e-12)

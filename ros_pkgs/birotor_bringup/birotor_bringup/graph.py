@@ -93,6 +93,7 @@ class LaunchOptions:
     record: bool = True
     out: str = "birotor_run.mcap"
     seed: int = 0
+    robot_state_publisher: bool = False
 
     def __post_init__(self) -> None:
         if not self.namespace.startswith("/") or (self.namespace.endswith("/") and self.namespace != "/"):
@@ -124,7 +125,7 @@ class LaunchOptions:
             raise ValueError(f"unknown launch argument(s) {sorted(unknown)}; known: {sorted(known)}")
         parsed: dict[str, Any] = {}
         for name, text in values.items():
-            if name in ("tail", "record"):
+            if name in ("tail", "record", "robot_state_publisher"):
                 parsed[name] = _bool(text, name)
             elif name in ("start", "goal"):
                 parsed[name] = _floats(text, name)
@@ -171,6 +172,8 @@ DESCRIPTIONS = {
     "record": "true: record the run into out (MCAP, rosbag2-compatible)",
     "out": "the run file the recorder writes",
     "seed": "seed stored in the run metadata (the graph itself is deterministic in lockstep)",
+    "robot_state_publisher": "true: also robot_state_publisher on the vehicle's URDF (sim_node.urdf), remapped "
+                             "joint_states:=state, for /tf (world -> base_link -> tail_link) in RViz or Foxglove",
 }
 
 
@@ -184,10 +187,13 @@ class NodeSpec:
     namespace: str
     parameters: dict[str, Any] = field(default_factory=dict)
     ends_launch: bool = False  # its exit ends the launch (the simulator of a finite run)
+    remappings: tuple[tuple[str, str], ...] = ()
 
     def ros_args(self, params_files: list[str]) -> list[str]:
         """The ``--ros-args`` tail that runs this node by hand, with its parameters in ``params_files``."""
         argv = ["--ros-args", "-r", f"__node:={self.name}", "-r", f"__ns:={self.namespace}"]
+        for old, new in self.remappings:
+            argv += ["-r", f"{old}:={new}"]
         for path in params_files:
             argv += ["--params-file", path]
         return argv
@@ -282,7 +288,7 @@ def full_graph(opts: LaunchOptions) -> list[NodeSpec]:
     specs.append(NodeSpec("birotor_control", "cmd_mux", "mux", ns, plan.mux_params()))
     if opts.record:
         specs.append(_recorder(opts, plan))
-    return specs
+    return specs + _tf(opts, plan)
 
 
 def sim_graph(opts: LaunchOptions) -> list[NodeSpec]:
@@ -296,7 +302,18 @@ def sim_graph(opts: LaunchOptions) -> list[NodeSpec]:
     specs = [_sim(opts, plan, 1)]
     if opts.record:
         specs.append(_recorder(opts, plan))
-    return specs
+    return specs + _tf(opts, plan)
+
+
+def _tf(opts: LaunchOptions, plan: Any) -> list[NodeSpec]:
+    """robot_state_publisher on the sim's JointState (its names are the URDF's joints): /tf."""
+    if not opts.robot_state_publisher:
+        return []
+    from sim_node.urdf import urdf
+
+    return [NodeSpec("robot_state_publisher", "robot_state_publisher", "robot_state_publisher", opts.namespace,
+                     {"use_sim_time": True, "robot_description": urdf(plan.vehicle)},
+                     remappings=(("joint_states", "state"),))]
 
 
 def controller_graph(opts: LaunchOptions) -> list[NodeSpec]:
@@ -339,7 +356,7 @@ def launch_description(graph: str) -> Any:
         params_file = LaunchConfiguration("params_file").perform(context)
         return [
             Node(package=spec.package, executable=spec.executable, name=spec.name, namespace=spec.namespace,
-                 parameters=[params_file, spec.parameters], output="screen",
+                 parameters=[params_file, spec.parameters], remappings=list(spec.remappings), output="screen",
                  on_exit=[Shutdown(reason=f"{spec.name} finished the run")] if spec.ends_launch else None)
             for spec in build(opts)
         ]
