@@ -207,6 +207,10 @@ def check_parameters(node: Node) -> None:
     accepted = [re.compile(p) for p in getattr(node, "ACCEPTED_UNDECLARED", ())]  # e.g. the mux's
     unknown = sorted(name for name in overrides
                      if not node.has_parameter(name) and not any(p.fullmatch(name) for p in accepted))
+    qos = [name for name in unknown if name.startswith("qos_overrides.")]
+    if qos:
+        raise ValueError(f"{qos[0]}: this node takes no QoS overrides (its QoS is fixed: birotor/ros_util.py "
+                         "explains each profile)")
     if unknown:
         declared = sorted(node._parameters)
         raise ValueError(f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} "

@@ -10,6 +10,7 @@ so a controller that dies falls back to the next. Unlike twist_mux the timeout i
 (steady clock): in lockstep sim time stops while the simulator waits for a dead controller, so
 only wall time can tell that it is dead.
 
+Sources: ``sources`` + ``<name>.topic|priority|timeout``, or twist_mux's ``topics.<name>.*`` layout.
 Selection, live: the topic ``mux/select`` (std_msgs/String, a source name; "" = by priority),
 the parameter ``select`` (settable at run time), or a schedule: ``swap_at`` (sim seconds) and
 ``swap_to`` switch to ``swap_to`` with the first answer to a state stamped at or after
@@ -40,6 +41,7 @@ The selection and forwarding logic is :class:`controller_nodes.mux_core.MuxCore`
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from functools import partial
@@ -71,13 +73,23 @@ from controller_nodes.mux_core import MuxConfig, MuxCore, MuxSource
 __all__ = ["MuxConfig", "MuxNode", "MuxSource", "config_from_parameters", "main"]
 
 
+_TWIST_MUX_KEY = re.compile(r"topics\.([^./]+)\.(topic|priority|timeout)")
+
+
 def config_from_parameters(node: Node) -> MuxConfig:
     """The one mapping of the mux's ROS parameters onto :class:`MuxConfig`.
 
     ``sources`` (names), then per source ``<name>.topic``, ``<name>.priority`` (default: the
-    earlier in ``sources``, the higher), ``<name>.timeout`` (wall s, default 0.5).
+    earlier in ``sources``, the higher), ``<name>.timeout`` (wall s, default 0.5). twist_mux's
+    own layout is accepted too: ``topics.<name>.topic|priority|timeout`` without ``sources``
+    (the sources are then the names under ``topics``, in the order given).
     """
-    names = param(node, "sources", ["pd"])
+    overrides = list(getattr(node, "_parameter_overrides", {}))  # pinned rclpy (birotor.ros_util.check_parameters)
+    twist_mux = list(dict.fromkeys(m.group(1) for k in overrides if (m := _TWIST_MUX_KEY.fullmatch(k))))
+    if twist_mux and "sources" in overrides:
+        raise ValueError("give the sources either as sources + <name>.* or as twist_mux's topics.<name>.*, not both")
+    prefix = "topics." if twist_mux else ""
+    names = param(node, "sources", twist_mux or ["pd"])
     if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) for n in names):
         raise ValueError(f"parameter sources must be a list of names, got {names!r}")
     if len(set(names)) != len(names):  # before the per-source parameters are declared (twice)
@@ -86,9 +98,9 @@ def config_from_parameters(node: Node) -> MuxConfig:
     for i, name in enumerate(names):
         sources.append(MuxSource(
             name=name,
-            topic=str(param(node, f"{name}.topic", f"controllers/{name}/cmd")),
-            priority=as_int(param(node, f"{name}.priority", len(names) - i), f"{name}.priority"),
-            timeout=as_float(param(node, f"{name}.timeout", 0.5), f"{name}.timeout"),
+            topic=str(param(node, f"{prefix}{name}.topic", f"controllers/{name}/cmd")),
+            priority=as_int(param(node, f"{prefix}{name}.priority", len(names) - i), f"{prefix}{name}.priority"),
+            timeout=as_float(param(node, f"{prefix}{name}.timeout", 0.5), f"{prefix}{name}.timeout"),
         ))
     return MuxConfig(
         sources=tuple(sources),

@@ -406,3 +406,39 @@ def test_sim_clock_sets_the_node_clock_without_a_clock_subscription() -> None:
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_the_mux_takes_twist_mux_parameters_and_qos_overrides_are_refused_by_name() -> None:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from birotor.ros_util import check_parameters
+    from controller_nodes.mux import config_from_parameters
+
+    context = Context()
+    rclpy.init(context=context, domain_id=free_domain_id())
+    try:
+        twist_mux = [Parameter(f"topics.{key}", value=value) for key, value in (
+            ("joystick.topic", "teleop/cmd"), ("joystick.priority", 100),
+            ("auto.topic", "controllers/pd/cmd"), ("auto.priority", 10), ("auto.timeout", 0.25))]
+        node = rclpy.create_node("mux", context=context, parameter_overrides=twist_mux)
+        cfg = config_from_parameters(node)
+        check_parameters(node)
+        assert [(s.name, s.topic, s.priority, s.timeout) for s in cfg.sources] == [
+            ("joystick", "teleop/cmd", 100, 0.5), ("auto", "controllers/pd/cmd", 10, 0.25)]
+        assert cfg.by_priority() == ["joystick", "auto"]
+        node.destroy_node()
+        both = rclpy.create_node("mux", context=context,
+                                 parameter_overrides=[*twist_mux, Parameter("sources", value=["auto"])])
+        with pytest.raises(ValueError, match="not both"):
+            config_from_parameters(both)
+        both.destroy_node()
+        qos = rclpy.create_node("mux", context=context, parameter_overrides=[
+            Parameter("qos_overrides./birotor/cmd/thrust.publisher.depth", value=5)])
+        config_from_parameters(qos)
+        with pytest.raises(ValueError, match="takes no QoS overrides"):
+            check_parameters(qos)
+        qos.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
