@@ -167,27 +167,42 @@ def recipe_text(config: dict) -> str:
     return ", ".join(words)
 
 
+POLICY_FORMAT = "birotor-policy/1"  # controller_nodes.policy.FORMAT / training.export.FORMAT
+
+
 def find_policies(policy_dir: Path) -> list[PolicyFile]:
     """Every policy in ``policy_dir`` (by its ``.json`` description), sorted by file name.
 
-    A description that cannot be read is skipped here; loading the chosen policy later
-    reports any defect of that one with :func:`controller_nodes.policy.load_policy_controller`'s
-    message.
+    A ``.json`` is a policy description when its format says so or a ``.npz`` of the same name
+    lies beside it; other JSON files (a run's ``config.json``, ``results.json``) are not policies
+    and are skipped. A damaged description (unreadable, not JSON, another format, no vehicle) is a
+    ValueError naming the file, as ``birotor rollout`` reports it, before any run flies; loading
+    the chosen policy later reports any other defect with
+    :func:`controller_nodes.policy.load_policy_controller`'s message.
     """
     found: list[PolicyFile] = []
     if not policy_dir.is_dir():
         return found
     for json_path in sorted(policy_dir.glob("*.json")):
+        npz = json_path.with_suffix(".npz")
+        paired = npz.is_file()
         try:
             desc = json.loads(json_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            continue
-        if not isinstance(desc, dict) or not isinstance(desc.get("vehicle"), dict):
-            continue
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            if not paired:
+                continue  # not a policy's description
+            raise ValueError(f"policy description {json_path} is not valid JSON: {exc}") from exc
+        is_policy = isinstance(desc, dict) and desc.get("format") == POLICY_FORMAT
+        if not is_policy:
+            if not paired:
+                continue
+            got = desc.get("format") if isinstance(desc, dict) else type(desc).__name__
+            raise ValueError(f"policy description {json_path} has format {got!r}, expected {POLICY_FORMAT!r}")
+        if not isinstance(desc.get("vehicle"), dict):
+            raise ValueError(f"policy description {json_path} lacks the 'vehicle' entry (a mapping)")
         training: dict = desc["training"] if isinstance(desc.get("training"), dict) else {}
         config: dict = training["config"] if isinstance(training.get("config"), dict) else {}
         strategy = config.get("strategy")
-        npz = json_path.with_suffix(".npz")
         found.append(PolicyFile(npz, bool(desc["vehicle"].get("tail", False)), strategy if strategy else None))
     return found
 

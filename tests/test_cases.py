@@ -241,3 +241,24 @@ def test_the_shipped_policies_cover_every_case():
     assert cases.pick_policy(shipped, False, cases.POLICY_PREFERENCE[2]).path.name == "vanilla_no_tail.npz"
     for p in shipped:  # and each one loads (sha256, shapes, description)
         load_policy_controller(p.path, VehicleParams.for_tail(p.tail))
+
+
+def test_a_damaged_policy_description_is_an_error_naming_it(tmp_path, capsys):
+    """``--policy-dir`` with a truncated description beside its weights: exit 1 and the file named, as
+    ``birotor rollout`` does, before any run; a JSON that is not a policy's (a run's config.json) is skipped."""
+    from training.export import FORMAT
+
+    assert cases.POLICY_FORMAT == FORMAT
+    path = _policy(tmp_path, "tj", True, "p2p")
+    desc = path.with_suffix(".json")
+    (tmp_path / "config.json").write_text('{"strategy": "p2p"}')  # not a policy description: ignored
+    assert [p.path.name for p in cases.find_policies(tmp_path)] == ["tj.npz"]
+    desc.write_text(desc.read_text()[:500])
+    argv = ["cases", "1", "--vehicles", "tail", "--policy-dir", str(tmp_path), "--out", str(tmp_path / "out")]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert f"policy description {desc} is not valid JSON" in err and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()
+    desc.write_text(json.dumps({"format": "other/2"}))
+    with pytest.raises(ValueError, match=r"tj.json has format 'other/2'"):
+        cases.find_policies(tmp_path)

@@ -139,3 +139,29 @@ def test_vec_env_equals_single_envs_step_by_step(tail):
                 o, _ = env.reset()
             np.testing.assert_array_equal(obs_v[i], o)
     assert ends >= n
+
+
+def test_vec_env_reset_honours_options_like_the_single_env():
+    """``set_options({"state": x})`` then ``reset()``: the worlds start from x, as
+    ``make_env().reset(options={"state": x})``; the options apply to that reset only (DummyVecEnv's rule)."""
+    v = VehicleParams.no_tail()
+    start = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    vec = BirotorVecEnv(2, v, obs="state+rotor")
+    vec.seed(5)
+    vec.set_options({"state": start})
+    obs = vec.reset()
+    single = make_env(v, obs="state+rotor")
+    expected, info = single.reset(seed=5, options={"state": start})
+    for row in obs:
+        np.testing.assert_array_equal(row, expected)
+    np.testing.assert_array_equal(vec.reset_infos[0]["state"], info["state"])
+    vec.set_options([{"state": start}, {}])  # one dict per world: the second draws its start
+    obs = vec.reset()
+    np.testing.assert_array_equal(obs[0], expected)
+    assert not np.array_equal(obs[1], expected)
+    assert not np.array_equal(vec.reset()[0], expected)  # the next reset draws again
+    vec.set_options([{}, {"state": [1.0, 2.0]}])  # a bad start is refused before any world moves
+    before = vec._states.copy()
+    with pytest.raises(ValueError, match="world 1: state must be 6 finite values"):
+        vec.reset()
+    np.testing.assert_array_equal(vec._states, before)

@@ -66,13 +66,27 @@ def test_gsde_run_explores_with_state_dependent_noise_and_exports_its_mean(tmp_p
         TrainConfig(use_sde=True, sde_sample_freq=0)
 
 
-def test_curriculum_advances_through_the_scaled_table_6_4(tmp_path):
-    config = TrainConfig(strategy="curriculum", timesteps=4096, **SMALL)
+def test_curriculum_advances_through_the_scaled_table_6_4(tmp_path, capsys):
+    config = TrainConfig(strategy="curriculum", timesteps=4096, **{**SMALL, "n_steps": 64})  # rollouts of 256
     assert [p for p, _ in config.schedule] == [p for p, _ in CURRICULUM_TABLE_6_4]
     assert sum(n for _, n in config.schedule) == pytest.approx(4096, abs=3)
+    assert config.skipped_stages() == []
     result = train(config, tmp_path, progress=False)
     env = result.model.get_env()
     assert env.distribution.px_high == 3.0  # the last stage
+    out = capsys.readouterr().out
+    for stage in range(1, 6):  # every stage visited, none skipped
+        assert f": stage {stage}, p_max=" in out, out
+
+
+def test_a_curriculum_too_short_to_visit_every_stage_is_refused(capsys):
+    """Stages switch at rollout ends: a stage no rollout ends in would be skipped (50k steps at 32 x 256)."""
+    with pytest.raises(ValueError, match=r"too short .* stage 3 \(p_max 2\) gets 5814 steps.* at least 88064 steps"):
+        TrainConfig(strategy="curriculum", timesteps=50_000)
+    assert TrainConfig(strategy="curriculum", timesteps=88_064).skipped_stages() == []
+    assert cli.main(["train", "--strategy", "curriculum", "--timesteps", "50000", "--out", "/nonexistent/x"]) == 1
+    err = capsys.readouterr().err
+    assert "would be skipped" in err and err.count("\n") == 1
 
 
 def test_budget_scales_the_curriculum():
@@ -94,8 +108,9 @@ def test_resume_continues_from_a_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         train(second, tmp_path / "c", resume=tmp_path / "nope.zip", progress=False)
     assert not (tmp_path / "c").exists()  # refused before anything was written
-    with pytest.raises(ValueError, match="Observation spaces do not match"):
+    with pytest.raises(ValueError, match="comes from a run with the vehicle without tail"):
         train(TrainConfig(strategy="vanilla", tail=True, timesteps=2048, **SMALL), tmp_path / "d", resume=ckpt)
+    assert not (tmp_path / "d").exists()
 
 
 def test_bad_configuration_is_refused(capsys):
@@ -161,7 +176,7 @@ def test_each_curriculum_stage_starts_with_fresh_exploration(use_sde):
 
     from training.ppo import CurriculumCallback, make_model, make_vec_env
 
-    config = TrainConfig(strategy="curriculum", timesteps=4096, use_sde=use_sde, **SMALL)
+    config = TrainConfig(strategy="curriculum", timesteps=4096, use_sde=use_sde, **{**SMALL, "n_steps": 64})
     env = make_vec_env(config)
     model = make_model(config, env, None)
     with torch.no_grad():
@@ -241,3 +256,220 @@ def test_the_curriculum_anneals_the_step_size_over_each_stage():
     assert at[5_000_000] == pytest.approx(3e-4)  # stage 1 starts afresh
     assert at[5_625_000] == pytest.approx(1.5e-4) and at[9_750_000] == pytest.approx(3e-4) and at[total] == 0.0
     assert learning_rate_schedule(replace(config, lr_schedule="constant")) == 3e-4
+
+
+# --- review fixes (s9 revA): output folder, resume, selection, records, options, interrupts ---------------
+def _strict_json(path):
+    """Standard JSON only: -Infinity / NaN are refused."""
+    def refuse(constant):
+        raise ValueError(f"non-standard JSON constant {constant}")
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def _files(run_dir):
+    return {p.relative_to(run_dir): p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
+
+
+def test_an_occupied_run_folder_is_refused_unless_overwritten_or_resumed_in_place(tmp_path, capsys):
+    """Item 1: a second run into a folder with another run's outputs loses nothing; --overwrite
+    replaces them (nothing of the first run left to mix in); a resume of a checkpoint inside it goes on."""
+    run = tmp_path / "run"
+    first = TrainConfig(strategy="vanilla", timesteps=1024, **SMALL)
+    train(first, run, progress=False)
+    before = _files(run)
+    second = replace(first, timesteps=2048, gamma=0.95, checkpoint_every=2048)
+    with pytest.raises(ValueError, match=r"holds another training run's outputs .*--resume .*final_model.zip.*"
+                                         r"--overwrite"):
+        train(second, run, progress=False)
+    assert _files(run) == before
+    argv = ["train", "--strategy", "vanilla", "--n-envs", "4", "--timesteps", "2048", "--out", str(run)]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "holds another training run's outputs" in err and err.count("\n") == 1
+    assert _files(run) == before
+    train(second, run, progress=False, overwrite=True)
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["ppo_2048_steps.zip"]  # not the first run's 1024
+    assert len(list((run / "tb").iterdir())) == 1
+    assert _strict_json(run / "config.json")["gamma"] == 0.95
+    resumed = train(replace(second, timesteps=3072), run, resume=run / "final_model.zip", progress=False)
+    assert resumed.timesteps == 3072  # in place: allowed without --overwrite
+    with pytest.raises(ValueError, match="--overwrite would delete the run that --resume continues"):
+        train(replace(second, timesteps=4096), run, resume=run / "final_model.zip", progress=False, overwrite=True)
+
+
+def test_resume_refuses_a_checkpoint_of_another_observation_strategy_or_vehicle(tmp_path):
+    """Item 2: a no-tail state+rotor checkpoint is as wide as state+prev_action; the run's record
+    (stored in the checkpoint, else config.json beside it) tells them apart."""
+    from stable_baselines3 import PPO
+
+    cfg = TrainConfig(strategy="p2p", obs="state+rotor", timesteps=1024, **SMALL)
+    train(cfg, tmp_path / "rot", progress=False)
+    ckpt = tmp_path / "rot" / "final_model.zip"
+    with pytest.raises(ValueError, match=r"comes from a run with --obs state\+rotor .* this one has --obs "
+                                         r"state\+prev_action"):
+        train(replace(cfg, obs="state+prev_action", timesteps=2048), tmp_path / "x", resume=ckpt, progress=False)
+    with pytest.raises(ValueError, match="comes from a run with --strategy p2p"):
+        train(replace(cfg, strategy="vanilla", timesteps=2048), tmp_path / "x", resume=ckpt, progress=False)
+    # A checkpoint without the stored record (an older one): config.json beside it says the same.
+    old = PPO.load(ckpt, device="cpu")
+    del old.birotor_config
+    old.save(tmp_path / "rot" / "checkpoints" / "ppo_1024_steps.zip")
+    with pytest.raises(ValueError, match=r"its config: .*rot/config.json"):
+        train(replace(cfg, obs="state+prev_action", timesteps=2048), tmp_path / "x",
+              resume=tmp_path / "rot" / "checkpoints" / "ppo_1024_steps.zip", progress=False)
+    assert not (tmp_path / "x").exists()
+    # export_checkpoint reads the stored observation mode: no ambiguity left at width 8.
+    desc = json.loads(export_checkpoint(ckpt, tmp_path / "exported.npz").read_text())
+    assert desc["observation"]["mode"] == "state+rotor"
+
+
+def test_resume_applies_the_new_hyperparameters_and_records_what_was_used(tmp_path):
+    """Item 3: PPO.load(custom_objects=...) puts this run's settings in place; the records say so."""
+    first = TrainConfig(strategy="vanilla", timesteps=1024, **SMALL)
+    train(first, tmp_path / "a", progress=False)
+    second = replace(first, timesteps=2048, learning_rate=1e-5, gamma=0.9, target_kl=0.05, n_epochs=3,
+                     gae_lambda=0.9, clip_range=0.1)
+    result = train(second, tmp_path / "b", resume=tmp_path / "a" / "final_model.zip", progress=False)
+    model = result.model
+    assert (model.gamma, model.gae_lambda, model.target_kl, model.n_epochs) == (0.9, 0.9, 0.05, 3)
+    assert model.rollout_buffer.gamma == 0.9 and model.clip_range(1.0) == 0.1
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(1e-5)  # the step size the update used
+    for record in (_strict_json(tmp_path / "b" / "config.json"),
+                   _strict_json(tmp_path / "b" / "policy.json")["training"]["config"]):
+        assert (record["learning_rate"], record["gamma"], record["n_epochs"]) == (1e-5, 0.9, 3)
+        assert record["resumed_from"]["timesteps"] == 1024 and record["resumed_from"]["config"]["gamma"] == 0.99
+    with pytest.raises(ValueError, match=r"trained with --log-std-init -0\.5, this run asks for -2"):
+        train(replace(second, log_std_init=-2.0), tmp_path / "c", resume=tmp_path / "a" / "final_model.zip")
+    with pytest.raises(ValueError, match=r"--init pd .* --resume"):
+        train(replace(second, init="pd"), tmp_path / "c", resume=tmp_path / "a" / "final_model.zip")
+    assert not (tmp_path / "c").exists()
+
+
+def test_resuming_a_finished_checkpoint_says_so_and_rewrites_nothing(tmp_path, capsys):
+    """Item 4: nothing left to train is a one-line message, not a traceback after rewriting files."""
+    cfg = TrainConfig(strategy="vanilla", timesteps=1024, **SMALL)
+    train(cfg, tmp_path / "run", progress=False)
+    before = _files(tmp_path / "run")
+    with pytest.raises(ValueError, match=r"is at 1024 steps, already at or past this run's 1024.*nothing was written"):
+        train(cfg, tmp_path / "run", resume=tmp_path / "run" / "final_model.zip", progress=False)
+    assert cli.main(["train", "--strategy", "vanilla", "--n-envs", "4", "--timesteps", "1000",
+                     "--resume", str(tmp_path / "run" / "final_model.zip"), "--out", str(tmp_path / "run")]) == 1
+    err = capsys.readouterr().err
+    assert "nothing to train" in err and "Traceback" not in err and err.count("\n") == 1
+    assert _files(tmp_path / "run") == before
+
+
+def test_validation_selection_scores_after_updates_and_at_the_end_of_training(tmp_path):
+    """Item 5: a short --select settling run exports trained parameters (scored at the end of
+    training), never the untrained initial policy (scored before the first update)."""
+    from controller_nodes.policy import load_policy_controller as load
+    from training.ppo import make_model, make_vec_env
+
+    cfg = TrainConfig(strategy="vanilla", timesteps=2048, select="settling", eval_episodes=4, **SMALL)
+    result = train(cfg, tmp_path / "run", progress=False)  # eval_every 250k: no rollout end is due
+    training = _strict_json(tmp_path / "run" / "policy.json")["training"]
+    assert training["selected_at_timesteps"] == result.timesteps == 2048
+    assert math.isfinite(training["best_eval_minus_mean_settling_time_s"])
+    initial = make_model(cfg, make_vec_env(cfg), None)
+    exported = np.load(tmp_path / "run" / "policy.npz")
+    with torch.no_grad():
+        initial_bias = initial.policy.action_net[0].bias.numpy()
+    assert not np.allclose(exported["b2"], initial_bias)  # moved by the updates
+    load(tmp_path / "run" / "policy.npz", cfg.vehicle)
+
+
+def test_a_run_that_never_scored_writes_standard_json_and_best_model(tmp_path):
+    """Item 10: too short for 20 finished episodes: the final parameters, the score null (not
+    -Infinity), best_model.zip written all the same."""
+    result = train(TrainConfig(strategy="vanilla", timesteps=1024, **SMALL), tmp_path / "run", progress=False)
+    assert result.best_mean_return == -math.inf
+    training = _strict_json(tmp_path / "run" / "policy.json")["training"]
+    assert training["best_mean_return_last_20_episodes"] is None and "final parameters" in training["selection_note"]
+    assert (tmp_path / "run" / "best_model.zip").is_file()
+    _strict_json(tmp_path / "run" / "config.json")
+
+
+def test_steps_are_rounded_to_whole_rollouts_once_and_recorded(tmp_path, capsys):
+    """Items 8 and 9: the rounding is said once and recorded; the [train] lines stay without the bar."""
+    result = train(TrainConfig(strategy="vanilla", timesteps=1500, **SMALL), tmp_path / "run", progress=False,
+                   log_every=1024)
+    out = capsys.readouterr().out
+    assert result.timesteps == 2048
+    assert out.count("1500 steps is not a whole number of rollouts") == 1 and "training to 2048 steps" in out
+    assert "[train] steps=1024" in out and "[train] steps=2048" in out  # progress=False keeps the log lines
+    record = _strict_json(tmp_path / "run" / "config.json")
+    assert (record["total_timesteps"], record["requested_timesteps"], record["trained_timesteps"]) == (2048, 1500, 2048)
+    assert _strict_json(tmp_path / "run" / "policy.json")["training"]["config"]["total_timesteps"] == 2048
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--budget", "0.1", "--timesteps", "8192"], "--budget scales the thesis's step count and --timesteps sets it"),
+        (["--sde-sample-freq", "16"], "--sde-sample-freq applies only with --sde"),
+        (["--init", "pd", "--resume", "x.zip"], "--init pd builds a new policy"),
+        (["--seed", "-1"], "argument --seed: must be an integer from 0 to 4294967295"),
+        (["--resume", "POLICY"], "is a policy file (weights only, for the controller), not a stable-baselines3 "
+                                 "checkpoint"),
+    ],
+)
+def test_contradictory_or_bad_train_options_are_one_line_errors(tmp_path, capsys, argv, message):
+    """Items 13 and 15."""
+    if "POLICY" in argv:
+        from controller_nodes.policy import POLICY_DIR
+
+        argv = [str(POLICY_DIR / "p2p_no_tail.npz") if a == "POLICY" else a for a in argv]
+    try:
+        rc = cli.main(["train", "--strategy", "vanilla", *argv, "--out", str(tmp_path / "out")])
+    except SystemExit as exc:  # argparse: exit 2
+        rc = exc.code
+    assert rc in (1, 2)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1] and not any("Traceback" in line for line in err), err
+    assert not (tmp_path / "out").exists()
+
+
+def test_ctrl_c_saves_a_checkpoint_to_resume_from(tmp_path):
+    """Item 16: SIGINT stops after the current step, saves checkpoints/ppo_<N>_steps.zip, exits 130;
+    the run resumes in place from it. --checkpoint-every sets the periodic ones."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "birotor.cli", "train", "--strategy", "vanilla", "--n-envs", "4", "--timesteps",
+         "2000000", "--checkpoint-every", "1024", "--no-progress", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "checkpoints").glob("ppo_*_steps.zip")) and time.monotonic() < deadline:
+            time.sleep(0.2)  # a periodic checkpoint (every 1024 steps): training is under way
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    record = _strict_json(out / "config.json")
+    steps = record["interrupted_at_timesteps"]
+    ckpt = out / "checkpoints" / f"ppo_{steps}_steps.zip"
+    assert ckpt.is_file() and f"--resume {ckpt}" in err
+    assert not (out / "final_model.zip").exists()
+    cfg = TrainConfig(strategy="vanilla", n_envs=4, batch_size=1024, timesteps=steps + 1024)
+    result = train(cfg, out, resume=ckpt, progress=False)
+    assert result.timesteps >= steps + 1024 and (out / "final_model.zip").is_file()
+
+
+def test_bench_train_compares_the_pipelines_with_the_same_ppo_settings(capsys):
+    """Item 14: the headline ratio is ours against SB3's DummyVecEnv pipeline under the very same PPO
+    settings (rollout, batch, epochs); SB3's defaults are a separate, labelled figure."""
+    assert cli.main(["bench", "train", "--steps", "1000", "--n-envs", "2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    rates = result["train_steps_per_s"]
+    assert set(rates) == {"ours", "sb3_same_settings", "sb3_default"} and all(r > 0 for r in rates.values())
+    assert result["train_steps"]["ours"] == result["train_steps"]["sb3_same_settings"] == 1024  # 2 x 256 x 2
+    assert result["settings"]["ours"] == result["settings"]["sb3_same_settings"] != result["settings"]["sb3_default"]
+    assert result["speedup"] == pytest.approx(rates["ours"] / rates["sb3_same_settings"])
+    assert result["speedup_vs_sb3_default"] == pytest.approx(rates["ours"] / rates["sb3_default"])

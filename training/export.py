@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +59,17 @@ def action_layout(vehicle: VehicleParams) -> list[dict[str, Any]]:
     return layout
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float as None, so that it is standard JSON (no NaN / Infinity)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def export_policy(
     arrays: dict[str, np.ndarray], npz_path: Path, vehicle: VehicleParams, obs: str, training: dict[str, Any]
 ) -> Path:
@@ -80,11 +92,11 @@ def export_policy(
         "observation": {"mode": obs, "layout": observation_layout(vehicle, obs)},
         "action": {"layout": action_layout(vehicle), "clip": [-1.0, 1.0]},
         "vehicle": vehicle.to_dict(),
-        "training": training,
+        "training": json_safe(training),  # a score that never was (-inf) is null: standard JSON
     }
     json_path = npz_path.with_suffix(".json")
     tmp_json = json_path.with_name(json_path.name + ".tmp")
-    tmp_json.write_text(json.dumps(description, indent=2) + "\n")
+    tmp_json.write_text(json.dumps(description, indent=2, allow_nan=False) + "\n")
     tmp_json.replace(json_path)
     return json_path
 
@@ -95,7 +107,8 @@ def export_checkpoint(zip_path: Path, npz_path: Path, training: dict[str, Any] |
     The vehicle and observation mode follow from the checkpoint's spaces: action width
     3 = tailed vehicle; the observation width beyond the state names the extra entries
     (2 on a vehicle without tail is ambiguous: rotor speeds and previous action are both 2 wide, so
-    ``training["obs"]`` must say which).
+    ``training["obs"]`` or the run configuration stored in the checkpoint by ``birotor train``
+    must say which).
     """
     from stable_baselines3 import PPO
 
@@ -108,7 +121,9 @@ def export_checkpoint(zip_path: Path, npz_path: Path, training: dict[str, Any] |
     vehicle = VehicleParams.for_tail(tail)
     width = model.observation_space.shape[0]
     modes = [m for m in OBS_MODES if observation_dim(vehicle, m) == width]
-    obs = training.get("obs") or (modes[0] if len(modes) == 1 else None)
+    stored = getattr(model, "birotor_config", None)
+    stored_obs = stored.get("obs") if isinstance(stored, dict) else None
+    obs = training.get("obs") or stored_obs or (modes[0] if len(modes) == 1 else None)
     if obs not in modes:
         raise ValueError(f"checkpoint {zip_path}: observation width {width} fits {modes}; say which with obs=")
     training.setdefault("checkpoint", str(zip_path))

@@ -13,17 +13,32 @@
 * **Environment**: :class:`training.vec_env.BirotorVecEnv`, many worlds in one process.
 * **Best parameters** (5.2.2): after every rollout, the mean return of the last 20
   finished training episodes; when it beats the best so far, the parameters are kept
-  and exported (``policy.npz`` / ``policy.json``, ``best_model.zip``).
+  and exported (``policy.npz`` / ``policy.json``, ``best_model.zip``). With ``select``
+  "eval" or "settling" the parameters are scored on validation starts every ``eval_every``
+  steps once the first update is done (never the untrained initial policy), and once more at
+  the end of training. A run that never scored (fewer than 20 episodes finished) exports its
+  final parameters, ``best_model.zip`` included, with the score recorded as null.
 * **Curriculum** (Table 6.4): p_max 0, 1, 1.5, 2, 2.5, 3 for 5e7, 1.25e7, 1.25e7,
   1.25e7, 1e7, 1e7 steps, scaled by ``budget``. At each stage boundary (at a rollout's
   end) the envs switch to the next p_max and are reset, the policy is loaded with the
   finished stage's best parameters, its exploration noise is set back to ``log_std_init``
   (``stage_reset_std``: hovering at p_max 0 shrinks the std to 0.02, too little to learn
   the tilting of a horizontal start later), and the 20-episode window and the best return
-  are cleared (returns of different stages are not comparable).
+  are cleared (returns of different stages are not comparable). A schedule with a stage
+  shorter than it takes to reach a rollout's end inside it is refused (the stage would be skipped).
+* **Steps**: learning goes in whole rollouts (``n_envs * n_steps`` steps), so a total that is
+  not a multiple is rounded up; ``config.json`` and ``policy.json`` record the rounded count as
+  ``total_timesteps`` and the asked one as ``requested_timesteps``.
 * **Checkpoints**: ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every``
-  steps; ``resume`` continues one to the configured total (the curriculum stage follows
-  from the step count; the best-return record restarts).
+  steps, and at an interrupt (SIGINT, Ctrl-C: the run stops after the current env step and
+  saves one). Each checkpoint carries the run's configuration (``birotor_config``). ``resume``
+  continues one to the configured total: the curriculum stage follows from the step count; a
+  checkpoint of another strategy, observation, vehicle or exploration is refused; the
+  hyperparameters of ``config`` apply from the first update on (``PPO.load(custom_objects=...)``),
+  and the records say so (``resumed_from``). Resuming into the checkpoint's own run folder keeps
+  that run's best-parameter record when the scores are comparable.
+* **Output folder**: one that holds another run's outputs is refused unless ``overwrite``
+  (which removes those outputs first) or the resumed checkpoint lies in it.
 
 ``torch.set_num_threads(1)``: the machine is shared and a 64-64 MLP gains nothing
 from intra-op threads.
@@ -34,7 +49,10 @@ from __future__ import annotations
 import copy
 import json
 import math
+import shutil
+import signal
 import sys
+import threading
 import time
 import zipfile
 from dataclasses import asdict, dataclass, field, replace
@@ -53,7 +71,7 @@ from runlog.metrics import SETTLING_FRACTION, settling_time
 from sim_node.params import VehicleParams
 from sim_node.task import hover_action
 from training.env import distribution_for
-from training.export import actor_arrays, export_policy
+from training.export import actor_arrays, export_policy, json_safe
 from training.observation import check_obs_mode
 from training.vec_env import BirotorVecEnv
 
@@ -80,6 +98,21 @@ CURRICULUM_TABLE_6_4: tuple[tuple[float, int], ...] = (
 )
 THESIS_STEPS = 10_000_000  # vanilla (6.2.3) and point-to-point
 BEST_WINDOW = 20  # 5.2.2: the last 20 training episodes
+DEFAULT_SDE_SAMPLE_FREQ = 4
+# What a run writes into its folder (train): another run's files there are refused unless overwrite.
+RUN_OUTPUTS = ("config.json", "policy.npz", "policy.json", "best_model.zip", "final_model.zip", "warm_start.json",
+               "checkpoints", "tb")
+RUN_OUTPUT_PATTERNS = ("stage*_policy.npz", "stage*_policy.json")
+# Settings a resumed run must share with its checkpoint's run: the task and the inputs it learned.
+IDENTITY_FIELDS = ("strategy", "tail", "obs", "p_max", "p2p_distance", "reward_scale")
+OPTION_NAMES = {"strategy": "--strategy", "tail": "--tail", "obs": "--obs", "log_std_init": "--log-std-init",
+                "use_sde": "--sde", "learning_rate": "--learning-rate", "lr_schedule": "--lr-schedule",
+                "gamma": "--gamma", "target_kl": "--target-kl", "sde_sample_freq": "--sde-sample-freq",
+                "n_envs": "--n-envs", "select": "--select", "budget": "--budget", "timesteps": "--timesteps",
+                "seed": "--seed", "checkpoint_every": "--checkpoint-every"}
+# The PPO settings a resume applies to the loaded model (PPO.load(custom_objects=...)).
+RESUME_APPLIED = ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range", "ent_coef", "vf_coef",
+                  "max_grad_norm", "target_kl", "sde_sample_freq")
 
 
 class TanhActorCriticPolicy(ActorCriticPolicy):
@@ -145,7 +178,7 @@ class TrainConfig:
     # of independent Gaussian noise at every step. ``log_std_init`` then scales that noise matrix
     # (SB3 zoo's gSDE configurations use -2).
     use_sde: bool = False
-    sde_sample_freq: int = 4
+    sde_sample_freq: int = DEFAULT_SDE_SAMPLE_FREQ
     reward_scale: float = 0.01
     checkpoint_every: int = 1_000_000
     init: str = "none"  # "pd": behaviour-clone the tuned PD first (training.warmstart)
@@ -156,6 +189,8 @@ class TrainConfig:
         if self.strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {self.strategy!r}; choose one of {list(STRATEGIES)}")
         check_obs_mode(self.obs)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be an integer from 0 to {2**32 - 1}, got {self.seed!r}")
         if not (math.isfinite(self.budget) and self.budget > 0):
             raise ValueError(f"budget must be a positive fraction, got {self.budget!r}")
         if self.timesteps is not None and (not isinstance(self.timesteps, int) or self.timesteps < 1):
@@ -190,6 +225,50 @@ class TrainConfig:
             raise ValueError(f"target_kl must be a positive number, got {self.target_kl!r}")
         if not self.gamma < 1:
             raise ValueError(f"gamma must be below 1, got {self.gamma!r}")
+        if self.timesteps is not None and self.budget != 1.0:
+            raise ValueError(f"budget scales the thesis's step count and applies only when timesteps is not given "
+                             f"(got budget {self.budget:g} and timesteps {self.timesteps})")
+        if not self.use_sde and self.sde_sample_freq != DEFAULT_SDE_SAMPLE_FREQ:
+            raise ValueError(f"sde_sample_freq applies only with use_sde (got {self.sde_sample_freq} without it)")
+        if self.strategy == "curriculum":
+            skipped = self.skipped_stages()
+            if skipped:
+                k = skipped[0]
+                p, n = self.schedule[k]
+                smallest = min(share for _, share in CURRICULUM_TABLE_6_4)
+                need = math.ceil(self.rollout_size * sum(share for _, share in CURRICULUM_TABLE_6_4) / smallest)
+                raise ValueError(
+                    f"the curriculum is too short for its {len(self.schedule)} stages: stage {k} (p_max {p:g}) gets "
+                    f"{n} steps, and no rollout ({self.n_envs} worlds x {self.n_steps} steps = {self.rollout_size}) "
+                    f"ends inside it, so it would be skipped (stages {skipped} in all); train at least {need} steps "
+                    f"(timesteps or budget) or use fewer worlds (n_envs)")
+
+    @property
+    def rollout_size(self) -> int:
+        """Env steps per rollout (and per update): n_envs * n_steps."""
+        return self.n_envs * self.n_steps
+
+    def planned_timesteps(self, start: int = 0) -> int:
+        """The steps a run from ``start`` ends at: learning goes in whole rollouts, so
+        ``total_timesteps`` rounded up to ``start`` plus a multiple of :attr:`rollout_size`."""
+        left = max(0, self.total_timesteps - start)
+        return start + math.ceil(left / self.rollout_size) * self.rollout_size
+
+    def skipped_stages(self, start: int = 0) -> list[int]:
+        """Curriculum stages that would get no training: CurriculumCallback switches stages at
+        rollout ends, so stage k is trained iff some rollout end before the run's last one lies in
+        [its start, its end). Stage 0 is where a fresh run starts."""
+        r = self.rollout_size
+        bounds = np.cumsum([n for _, n in self.schedule]).tolist()
+        planned = self.planned_timesteps(start)
+        skipped = []
+        for k in range(1, len(bounds)):
+            if bounds[k - 1] <= start:
+                continue  # a resumed run starts in (or after) this stage
+            first_end = start + math.ceil((bounds[k - 1] - start) / r) * r
+            if first_end >= min(bounds[k] if k < len(bounds) - 1 else planned, planned):
+                skipped.append(k)
+        return skipped
 
     @property
     def vehicle(self) -> VehicleParams:
@@ -210,22 +289,27 @@ class TrainConfig:
         base = sum(n for _, n in CURRICULUM_TABLE_6_4) if self.strategy == "curriculum" else THESIS_STEPS
         return max(1, round(base * self.budget))
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, start: int = 0) -> dict[str, Any]:
+        """The record of ``config.json`` and ``policy.json``: every field, ``total_timesteps`` the
+        steps trained (whole rollouts from ``start``), ``requested_timesteps`` the steps asked for."""
         d = asdict(self)
-        d["total_timesteps"] = self.total_timesteps
+        d["total_timesteps"] = self.planned_timesteps(start)
+        d["requested_timesteps"] = self.total_timesteps
         d["schedule"] = self.schedule
         return d
 
 
 # --- callbacks ---------------------------------------------------------------------------
 class ProgressCallback(BaseCallback):
-    """tqdm progress bar over env steps, plus a log line per ``log_every`` steps (for nohup logs)."""
+    """A log line per ``log_every`` steps (for nohup logs, always) and, with ``bar``, a tqdm progress
+    bar over env steps."""
 
-    def __init__(self, total: int, best: BestModelCallback, log_every: int = 200_000) -> None:
+    def __init__(self, total: int, best: BestModelCallback, log_every: int = 200_000, bar: bool = True) -> None:
         super().__init__()
         self.total = total
         self.best = best
         self.log_every = log_every
+        self.show_bar = bar
         self._bar: tqdm | None = None
         self._last = 0
         self._next_log = 0
@@ -237,7 +321,9 @@ class ProgressCallback(BaseCallback):
         self._n0 = self.num_timesteps
         self._t0 = time.perf_counter()
         self._next_log = self.num_timesteps + self.log_every
-        self._bar = tqdm(total=self.total, initial=self.num_timesteps, unit="step", mininterval=5.0, file=sys.stderr)
+        if self.show_bar:
+            self._bar = tqdm(total=self.total, initial=self.num_timesteps, unit="step", mininterval=5.0,
+                             file=sys.stderr)
 
     def _on_step(self) -> bool:
         if self._bar is not None:
@@ -251,15 +337,31 @@ class ProgressCallback(BaseCallback):
             fps = (self.num_timesteps - self._n0) / max(1e-9, time.perf_counter() - self._t0)
             buf: list[dict[str, Any]] = list(self.model.ep_info_buffer or [])
             mean = float(np.mean([e["r"] for e in buf])) if buf else float("nan")
-            print(
-                f"[train] steps={self.num_timesteps} mean20={mean:.1f} best={self.best.best_return:.1f} "
-                f"fps={fps:.0f}",
-                flush=True,
-            )
+            print(f"[train] steps={self.num_timesteps} mean20={mean:.1f} best={self.best.best_return:.1f} "
+                  f"fps={fps:.0f}", flush=True)
 
     def _on_training_end(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+class StopOnSignal(BaseCallback):
+    """Ends ``learn`` at the next env step once :meth:`request` was called (train's SIGINT
+    handler): the run then saves a checkpoint to resume from. A second request stops at once."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.requested = False
+
+    def request(self, _signum: int = 0, _frame: Any = None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\n[train] interrupt: stopping after this step to save a checkpoint (interrupt again to quit at once)",
+              file=sys.stderr, flush=True)
+
+    def _on_step(self) -> bool:
+        return not self.requested
 
 
 def deterministic_episodes(policy: Any, env: BirotorVecEnv, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -297,24 +399,33 @@ class BestModelCallback(BaseCallback):
     """Keep (and export) the best parameters: by default those with the best mean return of the
     last 20 training episodes (5.2.2); with ``select="eval"`` those with the best mean return of
     deterministic episodes from ``eval_episodes`` fixed starts of the same distribution, every
-    ``eval_every`` steps (stable-baselines3's EvalCallback convention), and with
-    ``select="settling"`` those with the shortest mean settling time of the same episodes
-    (:func:`deterministic_episodes`). The thesis's window is cheap but noisy: 20 episodes from
-    random starts whose returns differ by thousands."""
+    ``eval_every`` steps (stable-baselines3's EvalCallback convention) from the first rollout end
+    after the run's first update on, and at the end of training; with ``select="settling"`` those
+    with the shortest mean settling time of the same episodes (:func:`deterministic_episodes`).
+    The thesis's window is cheap but noisy: 20 episodes from random starts whose returns differ
+    by thousands. ``record``: the configuration written into each ``policy.json``."""
 
-    def __init__(self, out_dir: Path, config: TrainConfig, window: int = BEST_WINDOW) -> None:
+    def __init__(self, out_dir: Path, config: TrainConfig, window: int = BEST_WINDOW,
+                 record: dict[str, Any] | None = None, stop: StopOnSignal | None = None) -> None:
         super().__init__()
         self.out_dir = out_dir
         self.config = config
+        self.record = record if record is not None else config.to_dict()
         self.window = window
+        self.stop = stop
         self.best_return = -math.inf
         self.best_state: dict[str, Any] | None = None
         self.best_timesteps = 0
         self.stage = 0
         self.eval_env: BirotorVecEnv | None = None
         self._last_eval = -math.inf
+        self._updates_at_start = 0
         if config.select in ("eval", "settling"):
-            self.eval_env = make_vec_env(replace(config, n_envs=config.eval_episodes))
+            self.eval_env = make_vec_env(replace(config, n_envs=config.eval_episodes, batch_size=1, n_steps=1,
+                                                 strategy="vanilla" if config.strategy == "curriculum"
+                                                 else config.strategy))
+            if config.strategy == "curriculum":
+                self.eval_env.set_p_max(config.schedule[0][0])
 
     def restart(self, stage: int) -> None:
         self.best_return = -math.inf
@@ -325,54 +436,91 @@ class BestModelCallback(BaseCallback):
         if self.eval_env is not None:
             self.eval_env.set_p_max(self.config.schedule[stage][0])
 
+    def carry_over(self, score: float, timesteps: int, state: dict[str, Any], stage: int) -> None:
+        """Start from an earlier segment's best (a resume into its own run folder)."""
+        self.best_return = score
+        self.best_timesteps = timesteps
+        self.best_state = state
+        self.stage = stage
+        if self.eval_env is not None:
+            self.eval_env.set_p_max(self.config.schedule[stage][0])
+
+    def _on_training_start(self) -> None:
+        self._updates_at_start = int(self.model._n_updates)
+
     def _on_step(self) -> bool:
         return True
+
+    def _evaluate(self) -> float:
+        assert self.eval_env is not None
+        self._last_eval = self.num_timesteps
+        # Validation starts: their own seed, never the Case 2 starts (birotor.cases).
+        returns, settle = deterministic_episodes(self.model.policy, self.eval_env, self.config.seed + 100_003)
+        if self.config.select == "settling" and self.config.schedule[self.stage][0] > 0:
+            # Minus the mean settling time, an episode that never settles counting as
+            # UNSETTLED_PENALTY_S: Case 2's figure on validation starts.
+            return -float(np.mean(np.where(np.isnan(settle), UNSETTLED_PENALTY_S, settle)))
+        return float(returns.mean())
 
     def _score(self) -> float | None:
         if self.eval_env is not None:
             if self.num_timesteps - self._last_eval < self.config.eval_every:
                 return None
-            self._last_eval = self.num_timesteps
-            # Validation starts: their own seed, never the Case 2 starts (birotor.cases).
-            returns, settle = deterministic_episodes(self.model.policy, self.eval_env, self.config.seed + 100_003)
-            if self.config.select == "settling" and self.config.schedule[self.stage][0] > 0:
-                # Minus the mean settling time, an episode that never settles counting as
-                # UNSETTLED_PENALTY_S: Case 2's figure on validation starts.
-                return -float(np.mean(np.where(np.isnan(settle), UNSETTLED_PENALTY_S, settle)))
-            return float(returns.mean())
+            if int(self.model._n_updates) <= self._updates_at_start:
+                # The parameters the run started with (the first rollout's end comes before the
+                # first update): not scored, but the evaluation grid starts here as it always did.
+                self._last_eval = self.num_timesteps
+                return None
+            return self._evaluate()
         buf = self.model.ep_info_buffer
         if buf is None or len(buf) < self.window:
             return None
         return float(np.mean([e["r"] for e in list(buf)[-self.window :]]))
 
-    def _on_rollout_end(self) -> None:
-        mean = self._score()
-        if mean is None:
+    def _keep_if_better(self, score: float | None) -> None:
+        if score is None or not math.isfinite(score) or score <= self.best_return:
             return
-        if mean > self.best_return:
-            self.best_return = mean
-            self.best_timesteps = self.num_timesteps
-            self.best_state = copy.deepcopy(self.model.policy.state_dict())
-            self.export(self.out_dir / "policy.npz")
-            if self.config.strategy == "curriculum":
-                self.export(self.out_dir / f"stage{self.stage}_policy.npz")
-            self.model.save(self.out_dir / "best_model.zip")
+        self.best_return = score
+        self.best_timesteps = self.num_timesteps
+        self.best_state = copy.deepcopy(self.model.policy.state_dict())
+        self.export(self.out_dir / "policy.npz")
+        if self.config.strategy == "curriculum":
+            self.export(self.out_dir / f"stage{self.stage}_policy.npz")
+        self.model.save(self.out_dir / "best_model.zip")
 
-    def export(self, path: Path) -> Path:
-        training = {
+    def _on_rollout_end(self) -> None:
+        self._keep_if_better(self._score())
+
+    def _on_training_end(self) -> None:
+        # The last update comes after the last rollout's end: score its parameters too (eval and
+        # settling; the 20-episode window has no episodes of them). Not when interrupted.
+        if self.eval_env is None or (self.stop is not None and self.stop.requested):
+            return
+        if int(self.model._n_updates) > self._updates_at_start:
+            self._keep_if_better(self._evaluate())
+
+    def training_record(self) -> dict[str, Any]:
+        score = self.best_return if math.isfinite(self.best_return) else None
+        training: dict[str, Any] = {
             "algorithm": "PPO (stable-baselines3)",
-            "config": self.config.to_dict(),
+            "config": self.record,
             "seed": self.config.seed,
             "command": self.config.command,
             "selected_at_timesteps": self.best_timesteps,
             "selection": SELECTION_TEXT[self.config.select].format(n=self.config.eval_episodes,
                                                                    penalty=UNSETTLED_PENALTY_S),
-            SELECTION_KEY[self.config.select]: self.best_return,
+            SELECTION_KEY[self.config.select]: score,
             "curriculum_stage": self.stage if self.config.strategy == "curriculum" else None,
             "versions": {"torch": torch.__version__, "stable_baselines3": _sb3_version()},
         }
+        if score is None:
+            training["selection_note"] = ("nothing was scored in this run (fewer than 20 episodes finished, or no "
+                                          "update): these are the final parameters")
+        return training
+
+    def export(self, path: Path) -> Path:
         return export_policy(
-            actor_arrays(self.model.policy), path, self.config.vehicle, self.config.obs, training
+            actor_arrays(self.model.policy), path, self.config.vehicle, self.config.obs, self.training_record()
         )
 
 
@@ -394,7 +542,8 @@ class CurriculumCallback(BaseCallback):
     def _on_training_start(self) -> None:
         self.stage = self.stage_at(self.num_timesteps)
         self.training_env.env_method("set_p_max", self.schedule[self.stage][0])
-        self.best.restart(self.stage)
+        if self.best.best_state is None or getattr(self.best, "stage", None) != self.stage:
+            self.best.restart(self.stage)  # else: a resume carries this stage's best over (train)
         print(f"[curriculum] stage {self.stage}: p_max={self.schedule[self.stage][0]}", flush=True)
 
     def _on_step(self) -> bool:
@@ -504,37 +653,254 @@ def make_model(config: TrainConfig, env: BirotorVecEnv, tensorboard_log: str | N
 @dataclass
 class TrainResult:
     out_dir: Path
-    policy_path: Path | None  # policy.npz (best parameters), None if no 20 episodes finished
-    best_mean_return: float
+    policy_path: Path | None  # policy.npz (best parameters, else the final ones)
+    best_mean_return: float  # -inf if nothing was scored
     timesteps: int
     model: PPO
 
 
-def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progress: bool = True) -> TrainResult:
-    """Train per ``config``; write TensorBoard logs, checkpoints, ``final_model.zip`` and the best policy."""
+CHECKPOINT_KINDS = "a .zip from checkpoints/, best_model.zip or final_model.zip of a `birotor train` run"
+
+
+def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any] | None, str | None]:
+    """The JSON ``data`` of a stable-baselines3 checkpoint (read without unpickling anything), the
+    configuration of the run that wrote it and where that came from: the ``birotor_config`` stored
+    in the checkpoint, else the run's ``config.json`` beside it (``RUN/final_model.zip``,
+    ``RUN/best_model.zip``, ``RUN/checkpoints/ppo_N_steps.zip``); (data, None, None) without either."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"checkpoint {path} does not exist")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path} is not a stable-baselines3 checkpoint ({CHECKPOINT_KINDS})")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+            if "data" not in names:
+                if any(n.endswith(".npy") for n in names):
+                    raise ValueError(f"{path} is a policy file (weights only, for the controller), not a "
+                                     f"stable-baselines3 checkpoint: resume from {CHECKPOINT_KINDS}")
+                raise ValueError(f"{path} is not a stable-baselines3 checkpoint (no 'data' entry; {CHECKPOINT_KINDS})")
+            data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path} is not a readable stable-baselines3 checkpoint: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} is not a stable-baselines3 checkpoint (its 'data' is not a mapping)")
+    stored = data.get("birotor_config")
+    if isinstance(stored, dict):
+        return data, stored, str(path)
+    run_dir = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+    beside = run_dir / "config.json"
+    try:
+        record = json.loads(beside.read_text()) if beside.is_file() else None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        record = None
+    if isinstance(record, dict):
+        return data, record, str(beside)
+    return data, None, None
+
+
+def _setting(key: str, value: Any) -> str:
+    if key == "tail":
+        return "the tailed vehicle (--tail)" if value else "the vehicle without tail (no --tail)"
+    if key in OPTION_NAMES:
+        return f"{OPTION_NAMES[key]} {value}"
+    return f"{key} {value}"
+
+
+def check_resume(config: TrainConfig, resume: Path, data: dict[str, Any], prior: dict[str, Any] | None,
+                 source: str | None) -> None:
+    """Refuse a checkpoint whose run learned another task or input (strategy, vehicle, observation),
+    or whose exploration this run could not continue as configured (gSDE, initial log std)."""
+    if config.init == "pd":
+        raise ValueError("--init pd builds a new policy by cloning the PD, and --resume continues a checkpoint's: "
+                         "give one of them")
+    if bool(data.get("use_sde", False)) != config.use_sde:
+        with_sde = "with" if data.get("use_sde") else "without"
+        raise ValueError(f"checkpoint {resume} was trained {with_sde} --sde; resume it {with_sde} --sde")
+    if prior is not None:
+        for key in IDENTITY_FIELDS:
+            if key in prior and prior[key] != getattr(config, key):
+                raise ValueError(
+                    f"checkpoint {resume} comes from a run with {_setting(key, prior[key])} (its config: {source}), "
+                    f"this one has {_setting(key, getattr(config, key))}: resume with the checkpoint's setting, "
+                    "or train a new run")
+    kwargs = data.get("policy_kwargs")
+    saved = kwargs.get("log_std_init") if isinstance(kwargs, dict) else None
+    if isinstance(saved, int | float) and float(saved) != config.log_std_init:
+        raise ValueError(
+            f"checkpoint {resume} was trained with --log-std-init {saved:g}, this run asks for "
+            f"{config.log_std_init:g}: a resumed run keeps the checkpoint's learned noise scale (and the curriculum "
+            f"resets it to --log-std-init at each stage), so give --log-std-init {saved:g}")
+
+
+def resume_objects(config: TrainConfig) -> dict[str, Any]:
+    """The PPO attributes a resume replaces in the loaded checkpoint (``PPO.load(custom_objects=...)``),
+    so that this run's hyperparameters apply from its first update on."""
+    objects: dict[str, Any] = {name: getattr(config, name) for name in RESUME_APPLIED}
+    objects["learning_rate"] = learning_rate_schedule(config)
+    objects["lr_schedule"] = None  # rebuilt from learning_rate by PPO._setup_model (the pickled one is not read)
+    return objects
+
+
+def _run_outputs(out_dir: Path) -> list[Path]:
+    if not out_dir.is_dir():
+        return []
+    found = [out_dir / name for name in RUN_OUTPUTS]
+    found = [p for p in found if p.is_file() or (p.is_dir() and any(p.iterdir()))]
+    for pattern in RUN_OUTPUT_PATTERNS:
+        found += sorted(out_dir.glob(pattern))
+    return found
+
+
+def _latest_checkpoint(run_dir: Path) -> Path | None:
+    if (run_dir / "final_model.zip").is_file():
+        return run_dir / "final_model.zip"
+    steps = []
+    for p in (run_dir / "checkpoints").glob("ppo_*_steps.zip"):
+        try:
+            steps.append((int(p.stem.split("_")[1]), p))
+        except (IndexError, ValueError):
+            continue
+    return max(steps)[1] if steps else None
+
+
+def check_out_dir(out_dir: Path, resume: Path | None, overwrite: bool) -> list[Path]:
+    """Refuse an output folder holding another run's outputs (``ros2 bag record -o``'s rule), unless the
+    resumed checkpoint lies in it (the run goes on in place) or ``overwrite``: then return the
+    outputs to remove before the new run writes."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} is a file, not a folder")
+    outputs = _run_outputs(out_dir)
+    if not outputs:
+        return []
+    if resume is not None and Path(resume).resolve().is_relative_to(out_dir.resolve()):
+        if overwrite:
+            raise ValueError(f"--overwrite would delete the run that --resume continues ({resume} lies in {out_dir}): "
+                             "drop --overwrite to continue it in place")
+        return []
+    if overwrite:
+        return outputs
+    latest = _latest_checkpoint(out_dir)
+    go_on = f", continue that run with --resume {latest}" if latest is not None else ""
+    raise ValueError(f"{out_dir} holds another training run's outputs ({', '.join(p.name for p in outputs[:4])}"
+                     f"{', ...' if len(outputs) > 4 else ''}), nothing was written: choose another --out{go_on}, "
+                     "or replace them with --overwrite")
+
+
+def _write_record(out_dir: Path, record: dict[str, Any]) -> None:
+    path = out_dir / "config.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(json_safe(record), indent=2, allow_nan=False) + "\n")
+    tmp.replace(path)
+
+
+def _carry_over_best(best: BestModelCallback, out_dir: Path, config: TrainConfig, stage: int) -> None:
+    """A resume into its own run folder: keep that run's best parameters until beaten, when its score
+    is comparable (same selection, validation starts and curriculum stage)."""
+    desc_path, zip_path = out_dir / "policy.json", out_dir / "best_model.zip"
+    if not (desc_path.is_file() and zip_path.is_file()):
+        return
+    try:
+        training = json.loads(desc_path.read_text())["training"]
+        before = training["config"]
+        score = training[SELECTION_KEY[config.select]]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        return
+    same = all(before.get(k) == getattr(config, k) for k in ("select", "eval_episodes", "seed", *IDENTITY_FIELDS))
+    if config.strategy == "curriculum":
+        same = same and training.get("curriculum_stage") == stage
+    if not same or not isinstance(score, int | float) or not math.isfinite(score):
+        print(f"[train] the best-parameter record restarts: {desc_path} holds no score comparable with this run's "
+              "(another selection, validation starts or curriculum stage, or none); its files are replaced once "
+              "this run scores", flush=True)
+        return
+    try:
+        state = PPO.load(zip_path, device="cpu").policy.state_dict()
+    except Exception as exc:  # SB3 raises many types for a bad zip
+        print(f"[train] the best-parameter record restarts: cannot read {zip_path}: {exc}", flush=True)
+        return
+    best.carry_over(float(score), int(training.get("selected_at_timesteps") or 0), state, stage)
+    print(f"[train] resumed in place: the best parameters so far ({SELECTION_KEY[config.select]} {score:g} at "
+          f"{best.best_timesteps} steps) stay until beaten", flush=True)
+
+
+def _save_interrupted(model: PPO, out_dir: Path, record: dict[str, Any]) -> Path | None:
+    path = out_dir / "checkpoints" / f"ppo_{model.num_timesteps}_steps.zip"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        record["trained_timesteps"] = int(model.num_timesteps)
+        record["interrupted_at_timesteps"] = int(model.num_timesteps)
+        model.save(path)
+        _write_record(out_dir, record)
+    except Exception as exc:  # report it, and let the interrupt go on
+        print(f"[train] interrupted at {model.num_timesteps} steps; saving a checkpoint failed: {exc}",
+              file=sys.stderr, flush=True)
+        return None
+    print(f"[train] interrupted at {model.num_timesteps} steps: saved {path}; continue with the same options "
+          f"and --resume {path}", file=sys.stderr, flush=True)
+    return path
+
+
+def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progress: bool = True,
+          overwrite: bool = False, log_every: int = 200_000) -> TrainResult:
+    """Train per ``config``; write TensorBoard logs, checkpoints, ``final_model.zip`` and the best policy.
+
+    Everything that can be refused (a bad or mismatched ``resume``, an occupied ``out_dir``) is
+    refused before anything is written. SIGINT (Ctrl-C) stops the run after the current step with a
+    checkpoint in ``checkpoints/`` and then raises KeyboardInterrupt. ``progress``: the tqdm bar;
+    the ``[train]`` lines every ``log_every`` steps are printed either way."""
     torch.set_num_threads(1)
-    # A bad --resume is refused before anything is written to out_dir.
-    if resume is not None and not Path(resume).is_file():
-        raise ValueError(f"checkpoint {resume} does not exist")
-    if resume is not None and not zipfile.is_zipfile(resume):
-        raise ValueError(f"{resume} is not a stable-baselines3 checkpoint (a .zip from checkpoints/ or "
-                         "final_model.zip of a `birotor train` run)")
     out_dir = Path(out_dir)
-    env = make_vec_env(config)
+    start = 0
+    prior: dict[str, Any] | None = None
+    source: str | None = None
     if resume is not None:
         resume = Path(resume)
+        data, prior, source = read_checkpoint(resume)
+        check_resume(config, resume, data, prior, source)
+        start = int(data.get("num_timesteps") or 0)
+        if start >= config.total_timesteps:
+            raise ValueError(f"checkpoint {resume} is at {start} steps, already at or past this run's "
+                             f"{config.total_timesteps} (--timesteps/--budget): nothing to train, nothing was "
+                             "written; give a larger --timesteps to continue it")
+        if config.strategy == "curriculum" and config.skipped_stages(start):
+            raise ValueError(f"resuming {resume} at {start} steps would skip curriculum stages "
+                             f"{config.skipped_stages(start)} (each needs a rollout's end inside it, "
+                             f"{config.rollout_size} steps): train longer or use fewer worlds")
+    removals = check_out_dir(out_dir, resume, overwrite)
+    print(f"training {config.strategy} {'with' if config.tail else 'without'} tail, obs={config.obs}, "
+          f"{config.total_timesteps} steps, seed {config.seed}"
+          f"{f', from {resume} at {start} steps' if resume is not None else ''} -> {out_dir}", flush=True)
+    record = config.to_dict(start)
+    if resume is not None:
+        record["resumed_from"] = {"checkpoint": str(resume), "timesteps": start, "config": prior,
+                                  "config_source": source}
+    env = make_vec_env(config)
+    if resume is not None:
         try:
-            model = PPO.load(resume, env=env, device="cpu")
+            model = PPO.load(resume, env=env, device="cpu", custom_objects=resume_objects(config))
         except Exception as exc:  # SB3 raises many types for a bad or mismatched zip
             env.close()
             raise ValueError(f"cannot resume from {resume}: {exc} (do --tail and --obs match the checkpoint?)") from exc
-        if bool(model.use_sde) != config.use_sde:
-            env.close()
-            raise ValueError(f"checkpoint {resume} was trained {'with' if model.use_sde else 'without'} --sde; "
-                             f"resume it {'with' if model.use_sde else 'without'} --sde")
         model.tensorboard_log = str(out_dir / "tb")
+        if prior is not None:
+            changed = [k for k in (*RESUME_APPLIED, "learning_rate", "lr_schedule", "n_envs", "select", "eval_every",
+                                   "eval_episodes", "seed", "budget", "timesteps", "checkpoint_every")
+                       if k in prior and prior[k] != record[k]]
+            if changed:
+                print("[train] resume: " + ", ".join(f"{OPTION_NAMES.get(k, k)} {prior[k]} -> {record[k]}"
+                                                     for k in changed) + " (applied from the first update on)",
+                      flush=True)
+        else:
+            print(f"[train] resume: no record of {resume}'s run (not in it, no config.json beside it): its strategy "
+                  "and observation cannot be checked", flush=True)
+    for path in removals:  # --overwrite: the previous run's outputs go, so that the two never mix
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    _write_record(out_dir, record)
     if resume is None:
         model = make_model(config, env, str(out_dir / "tb"))
         if config.init == "pd":
@@ -543,13 +909,22 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
 
             warm = WarmStartConfig(samples=config.warm_start_samples, seed=config.seed)
             fitted = warm_start_from_pd(model, env, config.vehicle, PDGains.default(config.tail), warm, config.gamma)
-            (out_dir / "warm_start.json").write_text(json.dumps({**asdict(warm), **fitted}, indent=2) + "\n")
+            (out_dir / "warm_start.json").write_text(json.dumps(json_safe({**asdict(warm), **fitted}), indent=2) + "\n")
+    model.birotor_config = record  # type: ignore[attr-defined]  # saved in every checkpoint (read_checkpoint)
     total = config.total_timesteps
-    remaining = max(0, total - model.num_timesteps)
-    best = BestModelCallback(out_dir, config)
-    callbacks: list[BaseCallback] = [best]
-    if progress:
-        callbacks.append(ProgressCallback(total, best))
+    planned = config.planned_timesteps(model.num_timesteps)
+    if planned != total:
+        print(f"[train] {total} steps is not a whole number of rollouts ({config.n_envs} worlds x {config.n_steps} "
+              f"steps = {config.rollout_size}): training to {planned} steps", flush=True)
+    remaining = total - model.num_timesteps
+    stop = StopOnSignal()
+    best = BestModelCallback(out_dir, config, record=record, stop=stop)
+    if resume is not None and resume.resolve().is_relative_to(out_dir.resolve()):
+        stage = 0
+        if config.strategy == "curriculum":
+            stage = CurriculumCallback(config.schedule, best).stage_at(model.num_timesteps)
+        _carry_over_best(best, out_dir, config, stage)
+    callbacks: list[BaseCallback] = [stop, best, ProgressCallback(planned, best, log_every=log_every, bar=progress)]
     callbacks.append(
         CheckpointCallback(
             save_freq=max(1, config.checkpoint_every // config.n_envs),
@@ -560,19 +935,38 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
     if config.strategy == "curriculum":
         callbacks.insert(0, CurriculumCallback(config.schedule, best,
                                                config.log_std_init if config.stage_reset_std else None))
-    if remaining > 0:
+    handler_installed = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, stop.request) if handler_installed else None
+    try:
         model.learn(
             total_timesteps=remaining,
             callback=CallbackList(callbacks),
             reset_num_timesteps=resume is None,
             tb_log_name=f"{config.strategy}_{'tail' if config.tail else 'notail'}",
         )
+    except KeyboardInterrupt:
+        _save_interrupted(model, out_dir, record)
+        env.close()
+        raise
+    finally:
+        if handler_installed:
+            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+    if stop.requested:
+        _save_interrupted(model, out_dir, record)
+        env.close()
+        raise KeyboardInterrupt
     model.save(out_dir / "final_model.zip")
     policy_path = out_dir / "policy.npz"
-    if best.best_state is None:
-        # Fewer than 20 episodes finished (a very short run): export the final parameters.
+    if not math.isfinite(best.best_return):
+        # Nothing scored (fewer than 20 episodes finished: a very short run; or the curriculum's last
+        # stage): the final parameters, as policy.npz and best_model.zip, the score recorded as null.
         best.best_timesteps = model.num_timesteps
         best.export(policy_path)
+        if config.strategy == "curriculum":
+            best.export(out_dir / f"stage{best.stage}_policy.npz")
+        model.save(out_dir / "best_model.zip")
+    record["trained_timesteps"] = int(model.num_timesteps)
+    _write_record(out_dir, record)
     env.close()
     return TrainResult(out_dir, policy_path, best.best_return, model.num_timesteps, model)
 

@@ -7,7 +7,10 @@ observation, reward 4.21/4.22 and termination 4.20, is vectorized numpy over the
 :func:`training.env.make_env` reset with seeds ``seed + i`` (tested): same initial-state
 sampling (gymnasium's seeded ``np_random`` per world), same auto-reset semantics as
 SB3's ``DummyVecEnv`` (``terminal_observation`` and ``TimeLimit.truncated`` in the
-info of a finished episode, whose returned observation is the next episode's first).
+info of a finished episode, whose returned observation is the next episode's first), and the
+same reset options: ``set_options({"state": x})`` (or one dict per world) before ``reset()`` starts
+those worlds from ``x`` as ``make_env().reset(options={"state": x})`` does; like ``DummyVecEnv``,
+the options apply to that one ``reset()``, not to the automatic resets of finished episodes.
 
 Each finished episode's info also carries ``episode = {"r": return, "l": length,
 "t": wall seconds}`` (what SB3's ``Monitor`` adds), with the *unscaled* thesis return,
@@ -73,12 +76,15 @@ class BirotorVecEnv(InitialStates, VecEnv):
         super().__init__(num_envs, observation_space(self.vehicle, obs), action_space(self.vehicle))
 
     # --- helpers ------------------------------------------------------------------------
-    def _reset_one(self, i: int) -> None:
+    def _reset_one(self, i: int, options: dict[str, Any] | None = None) -> None:
         rng = self._rngs[i]
         if rng is None:
             rng, _ = seeding.np_random(None)
             self._rngs[i] = rng
-        start = self.distribution.sample(rng, self.vehicle)
+        if options and "state" in options:  # as BirotorEnv.reset: a given start, the rng untouched
+            start = np.asarray(options["state"], dtype=float)
+        else:
+            start = self.distribution.sample(rng, self.vehicle)
         self._states[i] = self.worlds[i].reset(start)
         self._speeds[i] = self.worlds[i].motors.speed
         self._prev[i] = self._hover
@@ -91,13 +97,23 @@ class BirotorVecEnv(InitialStates, VecEnv):
 
     # --- VecEnv API ---------------------------------------------------------------------
     def reset(self) -> np.ndarray:
+        options = list(self._options)
+        for i, opt in enumerate(options[: self.num_envs]):  # a bad start is refused before any world moves
+            if opt and "state" in opt:
+                try:
+                    x = np.asarray(opt["state"], dtype=float)
+                except (TypeError, ValueError):
+                    x = np.zeros(0)
+                if x.shape != (self.vehicle.state_dim,) or not np.all(np.isfinite(x)):
+                    raise ValueError(f"reset options of world {i}: state must be {self.vehicle.state_dim} finite "
+                                     f"values {self.vehicle.state_names}, got {opt['state']!r}")
         for i, seed in enumerate(self._seeds):
             if seed is not None:
                 self._rngs[i], _ = seeding.np_random(seed)
-            self._reset_one(i)
+            self._reset_one(i, options[i] if i < len(options) else None)
         self._reset_seeds()
         self._reset_options()
-        self.reset_infos = [{} for _ in range(self.num_envs)]
+        self.reset_infos = [{"state": self._states[i].copy()} for i in range(self.num_envs)]  # BirotorEnv's info
         return self._obs()
 
     def step_async(self, actions: np.ndarray) -> None:
