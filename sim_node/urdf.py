@@ -35,6 +35,11 @@ def _joint(name: str, kind: str, parent: str, child: str, axis: str, limits: str
             f"    <origin xyz=\"0 0 0\" rpy=\"0 0 0\"/>\n    <axis xyz=\"{axis}\"/>\n{limits}  </joint>\n")
 
 
+def _inertial(mass: float, iyy: float, z: float = 0.0) -> str:
+    return (f"    <inertial><origin xyz=\"0 0 {z:g}\"/><mass value=\"{mass:g}\"/>"
+            f"<inertia ixx=\"0\" ixy=\"0\" ixz=\"0\" iyy=\"{iyy:g}\" iyz=\"0\" izz=\"0\"/></inertial>\n  ")
+
+
 def urdf(vehicle: VehicleParams) -> str:
     """The vehicle's URDF (a string: ``robot_state_publisher``'s ``robot_description``)."""
     d, dt = vehicle.half_span, vehicle.tail_com
@@ -44,8 +49,7 @@ def urdf(vehicle: VehicleParams) -> str:
         "\n    <visual><geometry><box size=\"" + f"{2 * d:g} 0.05 0.03" + "\"/></geometry></visual>\n"
         + "".join(f"    <visual><origin xyz=\"{x:g} 0 0.03\"/><geometry><cylinder radius=\"0.12\" length=\"0.01\"/>"
                   "</geometry></visual>\n" for x in (-d, d))
-        + f"    <inertial><mass value=\"{vehicle.body_mass:g}\"/>"
-        f"<inertia ixx=\"0\" ixy=\"0\" ixz=\"0\" iyy=\"{vehicle.body_inertia:g}\" iyz=\"0\" izz=\"0\"/></inertial>\n  ")
+        + _inertial(vehicle.body_mass, vehicle.body_inertia))
     text = "<?xml version=\"1.0\"?>\n"
     text += f"<robot name=\"birotor{'_tail' if vehicle.tail else ''}\">\n"
     text += _link(WORLD_FRAME) + _link("p_x_link") + _link("p_y_link") + _link(BODY_FRAME, body_visual)
@@ -55,9 +59,7 @@ def urdf(vehicle: VehicleParams) -> str:
     if vehicle.tail:
         tail_visual = (
             f"\n    <visual><origin xyz=\"0 0 {-dt:g}\"/><geometry><cylinder radius=\"0.015\" length=\"{2 * dt:g}\"/>"
-            "</geometry></visual>\n"
-            f"    <inertial><origin xyz=\"0 0 {-dt:g}\"/><mass value=\"{vehicle.tail_mass:g}\"/>"
-            f"<inertia ixx=\"0\" ixy=\"0\" ixz=\"0\" iyy=\"{vehicle.tail_inertia:g}\" iyz=\"0\" izz=\"0\"/></inertial>\n  ")
+            "</geometry></visual>\n" + _inertial(vehicle.tail_mass, vehicle.tail_inertia, -dt))
         text += _link(TAIL_FRAME, tail_visual)
         text += _joint("phi", "continuous", BODY_FRAME, TAIL_FRAME, _AXIS_MINUS_Y)
     return text + "</robot>\n"

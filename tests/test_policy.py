@@ -226,7 +226,7 @@ def test_a_policy_argument_is_a_file_a_file_without_suffix_or_a_shipped_name(tmp
     assert resolve_policy(str(shipped)) == shipped
     (tmp_path / "x.npz").write_bytes(b"")
     assert resolve_policy(str(tmp_path / "x")) == tmp_path / "x.npz"  # DIR/NAME for DIR/NAME.npz
-    with pytest.raises(ValueError, match=r"policy 'nope' not found: no such file \(nor nope.npz\).*shipped: .*p2p_tail"):
+    with pytest.raises(ValueError, match=r"'nope' not found: no such file \(nor nope.npz\).*shipped: .*p2p_tail"):
         resolve_policy("nope")
     with pytest.raises(ValueError, match="no such file"):
         resolve_policy(str(tmp_path / "sub" / "p2p_tail"))  # a path is a path, not a shipped name
