@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import Logger
 
     from training.env import distribution_for, make_env
     from training.ppo import TrainConfig, make_model
@@ -111,10 +112,13 @@ def run(args: argparse.Namespace) -> int:
     same_rate = same.num_timesteps / (time.perf_counter() - t)
 
     sb3 = PPO("MlpPolicy", make_vec_env(sb3_env, n_envs=1, seed=0), seed=0, device="cpu", verbose=0)
+    sb3.set_logger(Logger(None, []))  # SB3 would make an empty /tmp/SB3-<date> folder for its default logger
     t = time.perf_counter()
     sb3.learn(total_timesteps=args.steps)
     sb3_rate = sb3.num_timesteps / (time.perf_counter() - t)
 
+    targets = {"ours_at_least_5000": ours_rate >= 5000, "at_least_2x_sb3_default": ours_rate >= 2 * sb3_rate,
+               "at_least_2x_sb3_same_settings": ours_rate >= 2 * same_rate}
     result = {
         "tail": vehicle_tail,
         "train_steps_per_s": {"ours": ours_rate, "sb3_same_settings": same_rate, "sb3_default": sb3_rate},
@@ -126,7 +130,9 @@ def run(args: argparse.Namespace) -> int:
         "speedup_vs_sb3_default": ours_rate / sb3_rate,
         "env_steps_per_s": raw,
         "env_speedup": raw["ours_vec_env"] / raw["sb3_dummy_vec_env"],
-        "targets": {"ours_at_least_5000": ours_rate >= 5000, "speedup_at_least_2": ours_rate >= 2 * same_rate},
+        # Issue 5's target: >= 2x "stable-baselines3's default pipeline" (PPO("MlpPolicy", env) on its default
+        # DummyVecEnv); the same-settings ratio says how much of that is the pipeline rather than the batch size.
+        "targets": targets,
     }
     if args.json:
         print(json.dumps(result))
@@ -135,12 +141,17 @@ def run(args: argparse.Namespace) -> int:
     print(f"PPO training, {'with' if vehicle_tail else 'without'} tail (env steps per second, learning included):")
     print(f"  {'ours (BirotorVecEnv, ' + batch + ')':74s} {ours_rate:8.0f}  ({ours_steps} steps)")
     print(f"  {'SB3 same settings (DummyVecEnv, ' + batch + ')':74s} {same_rate:8.0f}  ({same.num_timesteps} steps)")
-    print(f"  {'speedup, same settings':74s} {ours_rate / same_rate:8.1f}x (targets: >= 5000/s, >= 2x)")
+    print(f"  {'speedup, same settings (the pipeline alone)':74s} {ours_rate / same_rate:8.1f}x")
     print(f"  {'SB3 default (DummyVecEnv, 1 env, n_steps 2048, batch 64)':74s} {sb3_rate:8.0f}  "
           f"({sb3.num_timesteps} steps)")
-    print(f"  {'speedup over the default (batch sizes included)':74s} {ours_rate / sb3_rate:8.1f}x")
+    print(f"  {'speedup over the default pipeline (batch sizes included)':74s} {ours_rate / sb3_rate:8.1f}x")
     print(f"env only (random actions, no learning; {args.n_envs} envs per vector env):")
     for name, rate in raw.items():
         print(f"  {name:74s} {rate:8.0f}")
     print(f"  {'speedup, ours_vec_env / sb3_dummy_vec_env':74s} {raw['ours_vec_env'] / raw['sb3_dummy_vec_env']:8.1f}x")
+    for name, met in (("ours >= 5000 env steps/s", targets["ours_at_least_5000"]),
+                      ("ours >= 2x SB3's default pipeline (issue 5)", targets["at_least_2x_sb3_default"]),
+                      ("ours >= 2x SB3 with the same settings (not a target)",
+                       targets["at_least_2x_sb3_same_settings"])):
+        print(f"  {'PASS' if met else 'FAIL'}  {name}")
     return 0

@@ -63,6 +63,7 @@ import numpy as np
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 from tqdm import tqdm
@@ -625,6 +626,13 @@ def learning_rate_schedule(config: TrainConfig) -> float | LinearSchedule | Stag
 
 
 def make_model(config: TrainConfig, env: BirotorVecEnv, tensorboard_log: str | None) -> PPO:
+    model = _ppo(config, env, tensorboard_log)
+    if tensorboard_log is None:  # SB3's default logger would make an empty /tmp/SB3-<date> folder
+        model.set_logger(Logger(None, []))
+    return model
+
+
+def _ppo(config: TrainConfig, env: BirotorVecEnv, tensorboard_log: str | None) -> PPO:
     return PPO(
         TanhActorCriticPolicy,
         env,
