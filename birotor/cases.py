@@ -101,6 +101,7 @@ class ControllerChoice:
     policy_path: Path | None = None
     strategy: str | None = None
     name: str | None = None  # tells apart two policies of one strategy (Case 3's vanillas): the file's stem
+    training: dict = field(default_factory=dict, compare=False)  # the policy's training config (Case 3's pairs)
 
     def __post_init__(self) -> None:
         if self.kind not in CONTROLLER_KINDS:
@@ -146,6 +147,20 @@ class PolicyFile:
     path: Path
     tail: bool
     strategy: str | None
+    config: dict = field(default_factory=dict, compare=False)  # the description's training.config
+
+
+# Training options that belong to the strategy itself (and provenance), not to the recipe both
+# strategies of a comparison share: the curriculum's budget scales its own schedule.
+STRATEGY_KEYS = frozenset({"strategy", "timesteps", "budget", "total_timesteps", "requested_timesteps",
+                           "trained_timesteps", "command", "resumed_from"})
+
+
+def same_recipe(a: dict, b: dict) -> bool:
+    """Two training configs differ in the strategy only (on the options both record: a
+    description written by an older version has fewer). Empty configs are never the same."""
+    keys = (set(a) & set(b)) - STRATEGY_KEYS
+    return bool(keys) and all(a[k] == b[k] for k in keys)
 
 
 SELECTION_WORDS = {"return20": "best of the last 20 training episodes", "eval": "best validation return",
@@ -203,7 +218,7 @@ def find_policies(policy_dir: Path) -> list[PolicyFile]:
         training: dict = desc["training"] if isinstance(desc.get("training"), dict) else {}
         config: dict = training["config"] if isinstance(training.get("config"), dict) else {}
         strategy = config.get("strategy")
-        found.append(PolicyFile(npz, bool(desc["vehicle"].get("tail", False)), strategy if strategy else None))
+        found.append(PolicyFile(npz, bool(desc["vehicle"].get("tail", False)), strategy if strategy else None, config))
     return found
 
 
@@ -458,12 +473,13 @@ def plan_case(options: CaseOptions, runs_dir: Path) -> Plan:
                     f"found {[p.path.name + f' ({vehicle_key(p.tail)}, {p.strategy})' for p in policies] or 'none'}. "
                     f"Train it with: birotor train --strategy {strategy}"
                 )
-            # Every vanilla policy flies (a second one named by its file: e.g. one trained with the
-            # curriculum's recipe, for a comparison of the strategies alone); the first curriculum one.
-            chosen[strategy] = match if strategy == "vanilla" else match[:1]
+            # Every policy of either strategy flies (a second one named by its file): each curriculum
+            # policy is compared with each vanilla one, and a pair trained with the same recipe (only
+            # the strategy differs, same_recipe) is the comparison of the strategies alone.
+            chosen[strategy] = match
         for strategy, pfs in chosen.items():
             for k, pf in enumerate(pfs):
-                choice = ControllerChoice("policy", False, pf.path, strategy, pf.path.stem if k else None)
+                choice = ControllerChoice("policy", False, pf.path, strategy, pf.path.stem if k else None, pf.config)
                 path = runs_dir / f"{choice.label}.mcap"
                 plan.choices[choice.label] = choice
                 plan.groups[choice.label] = [
@@ -1039,7 +1055,7 @@ def _case3(plan: Plan, ev: Evaluated, titles: dict[str, str], plots_dir: Path, o
                      fmt(m["settling_time"]), fmt(_mm(sse.get("p_x")), 2), fmt(_mm(sse.get("p_y")), 2),
                      fmt(sse.get("theta"), 4),
                      fmt(m["total_reward"], 1), fmt(m["terminated"]), THESIS_CASE3[choice.strategy or ""]])
-        data[label] = {"strategy": choice.strategy, "title": titles[label], "recipe": recipe,
+        data[label] = {"strategy": choice.strategy, "title": titles[label], "recipe": recipe, "config": choice.training,
                        "settling_time_x": m["settling_time_x"],
                        "settling_time": m["settling_time"], "steady_state_error": sse,
                        "total_reward": m["total_reward"], "terminated": m["terminated"]}
@@ -1059,32 +1075,46 @@ def _answer_case3(data: dict[str, dict[str, Any]]) -> str:
     """Curriculum vs each vanilla policy: settling and steady-state position error, one line each."""
     lines = ["### Curriculum or vanilla, and by how much"]
     vanillas = [d for d in data.values() if d["strategy"] == "vanilla"]
-    c = next((d for d in data.values() if d["strategy"] == "curriculum"), None)
-    if not vanillas or c is None:
+    curricula = [d for d in data.values() if d["strategy"] == "curriculum"]
+    if not vanillas or not curricula:
         return "\n".join([*lines, "- only one policy ran, no comparison."])
 
     def offset(d: dict[str, Any]) -> float | None:
         sse = d["steady_state_error"] or {}
         return None if "p_x" not in sse else float(math.hypot(sse["p_x"], sse.get("p_y", 0.0)))
 
-    for d in (*vanillas, c):
+    for d in (*vanillas, *curricula):
         state = "leaves the 10 m box" if d["terminated"] else (
             f"settles (p_x) in {fmt(d['settling_time_x'])} s" if d["settling_time_x"] is not None else "never settles")
         lines.append(f"- {d.get('title', d['strategy'])}: {state}; steady-state position error "
                      f"{fmt(_mm(offset(d)), 2)} mm.")
-    for v in vanillas:
-        parts = []
-        a, b = v["settling_time_x"], c["settling_time_x"]
-        if a is not None and b is not None and a != b:
-            parts.append(f"settles {'faster' if b < a else 'slower'} by {fmt(abs(a - b))} s")
-        oa, ob = offset(v), offset(c)
-        if oa is not None and ob is not None and oa != ob:
-            parts.append(f"{'less' if ob < oa else 'more'} steady-state position error "
-                         f"({fmt(_mm(ob), 2)} against {fmt(_mm(oa), 2)} mm)")
-        both = a is not None and b is not None and b < a and oa is not None and ob is not None and ob < oa
-        verdict = "beats it on both" if both else "does not beat it on both"
-        lines.append(f"- Curriculum against {v.get('title', 'vanilla')}: " + (", ".join(parts) or "no difference")
-                     + f"; {verdict}.")
+    paired: list[tuple[str, bool]] = []
+    for c in curricula:
+        who = "Curriculum" if len(curricula) == 1 else c.get("title", "curriculum")
+        for v in vanillas:
+            parts = []
+            a, b = v["settling_time_x"], c["settling_time_x"]
+            if a is not None and b is not None and a != b:
+                parts.append(f"settles {'faster' if b < a else 'slower'} by {fmt(abs(a - b))} s")
+            elif b is not None and a is None:
+                parts.append("settles, where it never does")
+            oa, ob = offset(v), offset(c)
+            if oa is not None and ob is not None and oa != ob:
+                parts.append(f"{'less' if ob < oa else 'more'} steady-state position error "
+                             f"({fmt(_mm(ob), 2)} against {fmt(_mm(oa), 2)} mm)")
+            faster = b is not None and (a is None or b < a)
+            both = faster and oa is not None and ob is not None and ob < oa
+            verdict = "beats it on both" if both else "does not beat it on both"
+            same = same_recipe(c.get("config") or {}, v.get("config") or {})
+            if same:
+                paired.append((f"{c.get('title')} / {v.get('title')}", both))
+            lines.append(f"- {who} against {v.get('title', 'vanilla')}"
+                         f"{' (the same recipe: only the strategy differs)' if same else ''}: "
+                         + (", ".join(parts) or "no difference") + f"; {verdict}.")
+    if paired:
+        wins = [name for name, both in paired if both]
+        lines.append(f"- Pairs trained with the same recipe: the curriculum beats vanilla on both in {len(wins)} of "
+                     f"{len(paired)}" + (f" ({'; '.join(wins)})" if wins else "") + ".")
     lines.append("- Thesis: curriculum settles in less than 1 s with much less steady-state error than vanilla.")
     return "\n".join(lines)
 

@@ -18,8 +18,9 @@ from training.export import export_policy
 from training.observation import observation_dim
 
 
-def _policy(directory: Path, name: str, tail: bool, strategy: str, seed: int = 0) -> Path:
-    """A random (untrained) policy file: exercises the policy path, not flying skill."""
+def _policy(directory: Path, name: str, tail: bool, strategy: str, seed: int = 0, **config) -> Path:
+    """A random (untrained) policy file: exercises the policy path, not flying skill. ``config``:
+    more of the training config the description records."""
     v = VehicleParams.for_tail(tail)
     rng = np.random.default_rng(seed)
     shapes = [(observation_dim(v, "state"), 64), (64, 64), (64, v.command_dim)]
@@ -28,7 +29,7 @@ def _policy(directory: Path, name: str, tail: bool, strategy: str, seed: int = 0
         arrays[f"w{k}"] = (0.1 * rng.standard_normal(s) / np.sqrt(s[0])).astype(np.float32)
         arrays[f"b{k}"] = np.zeros(s[1], dtype=np.float32)
     export_policy(arrays, directory / f"{name}.npz", v, "state",
-                  {"seed": seed, "command": ["test"], "config": {"strategy": strategy}})
+                  {"seed": seed, "command": ["test"], "config": {"strategy": strategy, **config}})
     return directory / f"{name}.npz"
 
 
@@ -135,6 +136,30 @@ def test_case3_flies_every_vanilla_policy_against_the_curriculum(tmp_path, capsy
     assert "- Curriculum against PPO (vanilla), no tail:" in report
     assert "- Curriculum against PPO (vanilla, v_same_recipe), no tail:" in report
     assert "Gaussian noise, constant step size" in report  # the training column (the description's config)
+
+
+def test_case3_pairs_the_policies_trained_with_the_same_recipe(tmp_path, capsys):
+    """Every curriculum policy against every vanilla one; a pair whose configs differ in the strategy
+    only (its own budget and steps aside) is marked and counted: the strategies' own comparison."""
+    _policy(tmp_path, "c_rotor", False, "curriculum", seed=2, obs="state+rotor", budget=0.1)
+    _policy(tmp_path, "c_state", False, "curriculum", seed=5, obs="state", budget=0.1)
+    _policy(tmp_path, "v_rotor", False, "vanilla", seed=1, obs="state+rotor", timesteps=None)
+    out = tmp_path / "c3"
+    assert main(["cases", "3", "--out", str(out), "--policy-dir", str(tmp_path), "--duration", "0.5",
+                 "--no-plots"]) == 0
+    capsys.readouterr()
+    names = sorted(p.name for p in (out / "runs").glob("*.mcap"))
+    assert names == ["policy_c_state.mcap", "policy_curriculum_no_tail.mcap", "policy_vanilla_no_tail.mcap"]
+    report = (out / "report.md").read_text()
+    same = [line for line in report.splitlines() if "(the same recipe: only the strategy differs)" in line]
+    assert len(same) == 1 and same[0].startswith("- PPO (curriculum), no tail against PPO (vanilla), no tail"), same
+    assert "- PPO (curriculum, c_state), no tail against PPO (vanilla), no tail:" in report
+    assert "- Pairs trained with the same recipe: the curriculum beats vanilla on both in " in report
+    from birotor.cases import same_recipe
+
+    assert same_recipe({"strategy": "vanilla", "obs": "state", "n_envs": 32},
+                       {"strategy": "curriculum", "obs": "state", "budget": 0.1})
+    assert not same_recipe({"obs": "state"}, {"obs": "state+rotor"}) and not same_recipe({}, {})
 
 
 def test_recipe_text_names_what_sets_two_policies_of_one_strategy_apart():
