@@ -152,7 +152,7 @@ class PolicyFile:
 
 # Training options that belong to the strategy itself (and provenance), not to the recipe both
 # strategies of a comparison share: the curriculum's budget scales its own schedule.
-STRATEGY_KEYS = frozenset({"strategy", "timesteps", "budget", "total_timesteps", "requested_timesteps",
+STRATEGY_KEYS = frozenset({"strategy", "timesteps", "budget", "schedule", "total_timesteps", "requested_timesteps",
                            "trained_timesteps", "command", "resumed_from"})
 
 
