@@ -473,3 +473,177 @@ def test_bench_train_compares_the_pipelines_with_the_same_ppo_settings(capsys):
     assert result["settings"]["ours"] == result["settings"]["sb3_same_settings"] != result["settings"]["sb3_default"]
     assert result["speedup"] == pytest.approx(rates["ours"] / rates["sb3_same_settings"])
     assert result["speedup_vs_sb3_default"] == pytest.approx(rates["ours"] / rates["sb3_default"])
+
+
+# --- review fixes (s9 revC): end-of-training score, --overwrite, the Ctrl-C checkpoint ---------------------
+def _spy_evaluations(monkeypatch):
+    """The step counts at which BestModelCallback scored validation episodes."""
+    from training.ppo import BestModelCallback
+
+    scored = []
+    original = BestModelCallback._evaluate
+
+    def evaluate(self):
+        scored.append(self.num_timesteps)
+        return original(self)
+
+    monkeypatch.setattr(BestModelCallback, "_evaluate", evaluate)
+    return scored
+
+
+def test_the_end_of_training_is_scored_only_when_the_grid_scored_nothing(tmp_path, monkeypatch):
+    """revC item 2: a run shorter than eval_every gets its final parameters scored; a run the grid
+    scored keeps the grid's choice, even with two updates after its last grid point."""
+    scored = _spy_evaluations(monkeypatch)
+    cfg = TrainConfig(strategy="vanilla", timesteps=2048, select="settling", eval_episodes=4, **SMALL)
+    train(cfg, tmp_path / "short", progress=False)  # rollout ends 1024 (before any update), 2048
+    assert scored == [2048]  # the end only
+    scored.clear()
+    train(replace(cfg, timesteps=4096, eval_every=2048), tmp_path / "grid", progress=False)
+    assert scored == [3072]  # the grid (1024 not scored, 3072 >= 1024 + 2048); not the end at 4096
+    training = _strict_json(tmp_path / "grid" / "policy.json")["training"]
+    assert training["selected_at_timesteps"] == 3072
+
+
+def test_the_shipped_settling_recipes_select_from_the_grid_alone(tmp_path, monkeypatch):
+    """revC item 2: the 1e7-step --select settling recipes of the shipped vanilla policies score the
+    grid 262,144, ..., 9,912,320 steps and not the final parameters (10,002,432 steps, 11 updates later),
+    as when they were trained."""
+    from types import SimpleNamespace
+
+    import training.ppo
+    from training.ppo import BestModelCallback
+
+    cfg = TrainConfig(strategy="vanilla", use_sde=True, log_std_init=-2.0, select="settling", lr_schedule="linear",
+                      seed=2)
+    cb = BestModelCallback(tmp_path, cfg)
+    scored = []
+
+    def episodes(policy, env, seed):  # the validation episodes, without flying them
+        scored.append(cb.num_timesteps)
+        return np.zeros(cfg.eval_episodes), np.ones(cfg.eval_episodes)
+
+    monkeypatch.setattr(training.ppo, "deterministic_episodes", episodes)
+    monkeypatch.setattr(cb, "_keep_if_better", lambda score: None)
+    cb.model = SimpleNamespace(_n_updates=0, ep_info_buffer=None, policy=None)
+    cb._on_training_start()
+    t = 0
+    while t < cfg.total_timesteps:  # SB3's learn: a rollout, its end, an update (10 epochs)
+        t += cfg.rollout_size
+        cb.num_timesteps = t
+        cb._on_rollout_end()
+        cb.model._n_updates += cfg.n_epochs
+    cb._on_training_end()
+    assert t == cfg.planned_timesteps() == 10_002_432
+    assert scored[:2] == [262_144, 516_096] and scored[-1] == 9_912_320 and len(scored) == 39
+    assert 9_658_368 in scored  # where both shipped vanilla policies were selected
+    cb.eval_env.close()
+
+
+def test_overwrite_deletes_only_a_training_runs_folder(tmp_path, capsys):
+    """revC item 5: a folder with an unrelated config.json and tb/ is refused with --overwrite too,
+    nothing deleted; a policy.json of the policy format makes a folder a run's."""
+    from training.ppo import check_out_dir
+
+    proj = tmp_path / "proj"
+    (proj / "tb").mkdir(parents=True)
+    (proj / "tb" / "notes.txt").write_text("mine\n")
+    (proj / "config.json").write_text(json.dumps({"name": "someproject", "version": 3}))
+    before = _files(proj)
+    cfg = TrainConfig(strategy="vanilla", timesteps=1024, **SMALL)
+    for overwrite in (True, False):
+        with pytest.raises(ValueError, match=r"is not a `birotor train` run's folder .*nothing was written or deleted"):
+            train(cfg, proj, progress=False, overwrite=overwrite)
+        assert _files(proj) == before
+    argv = ["train", "--strategy", "vanilla", "--n-envs", "4", "--timesteps", "1024", "--out", str(proj), "--overwrite"]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert "is not a `birotor train` run's folder" in err and err.count("\n") == 1
+    assert _files(proj) == before
+    (proj / "policy.json").write_text(json.dumps({"format": "birotor-policy/1"}))
+    assert {p.name for p in check_out_dir(proj, None, True)} == {"config.json", "policy.json", "tb"}
+    (proj / "policy.json").unlink()
+    (proj / "config.json").write_text(json.dumps({"strategy": "vanilla", "total_timesteps": 1024}))
+    assert {p.name for p in check_out_dir(proj, None, True)} == {"config.json", "tb"}
+
+
+def test_the_ctrl_c_checkpoint_goes_through_a_temporary_file(tmp_path):
+    """revC item 6: a save interrupted by a further Ctrl-C leaves no truncated ppo_N_steps.zip."""
+    from types import SimpleNamespace
+
+    from training.ppo import _save_interrupted
+
+    written = []
+
+    def save(path, interrupt):
+        written.append(path)
+        with open(path, "wb") as f:
+            f.write(b"PK half a zip")
+        if interrupt:
+            raise KeyboardInterrupt
+
+    model = SimpleNamespace(num_timesteps=2052, save=lambda path: save(path, True))
+    with pytest.raises(KeyboardInterrupt):
+        _save_interrupted(model, tmp_path, {})
+    assert written[-1].name == "ppo_2052_steps.zip.tmp"
+    assert list((tmp_path / "checkpoints").iterdir()) == [] and not (tmp_path / "config.json").exists()
+    model.save = lambda path: save(path, False)
+    assert _save_interrupted(model, tmp_path, {}) == tmp_path / "checkpoints" / "ppo_2052_steps.zip"
+    assert [p.name for p in (tmp_path / "checkpoints").iterdir()] == ["ppo_2052_steps.zip"]
+    assert _strict_json(tmp_path / "config.json")["interrupted_at_timesteps"] == 2052
+
+
+def _interrupt_in_update(monkeypatch, update, times):
+    """Call train's SIGINT handler ``times`` times at the start of the ``update``-th PPO update of a run
+    (as Ctrl-C pressed during it), then do the update."""
+    import signal
+
+    from stable_baselines3 import PPO
+
+    original = PPO.train
+    calls = {"n": 0}
+
+    def train_step(self):
+        calls["n"] += 1
+        if calls["n"] == update:
+            handler = signal.getsignal(signal.SIGINT)
+            for _ in range(times):
+                handler(signal.SIGINT, None)
+        return original(self)
+
+    monkeypatch.setattr(PPO, "train", train_step)
+
+
+def test_an_interrupted_resume_is_the_checkpoint_to_continue(tmp_path, monkeypatch, capsys):
+    """revC item 6: finished at 1024 steps, resumed in place and interrupted at 3076: the refusal of a
+    new run there names the interrupted checkpoint (most steps), not final_model.zip's 1024; a truncated
+    checkpoint with a larger name is passed over."""
+    from training.ppo import _latest_checkpoint
+
+    run = tmp_path / "run"
+    cfg = TrainConfig(strategy="vanilla", timesteps=1024, **{**SMALL, "checkpoint_every": 1_000_000})
+    train(cfg, run, progress=False)
+    _interrupt_in_update(monkeypatch, update=2, times=1)  # Ctrl-C during the update after 3072 steps
+    with pytest.raises(KeyboardInterrupt):
+        train(replace(cfg, timesteps=8192), run, resume=run / "final_model.zip", progress=False)
+    ckpt = run / "checkpoints" / "ppo_3076_steps.zip"  # stopped after the next env step (4 worlds)
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [ckpt.name]
+    assert f"saved {ckpt}" in capsys.readouterr().err
+    (run / "checkpoints" / "ppo_9999_steps.zip").write_bytes(ckpt.read_bytes()[:100])
+    assert _latest_checkpoint(run) == ckpt
+    with pytest.raises(ValueError, match=f"continue that run with --resume {ckpt}, or replace"):
+        train(replace(cfg, timesteps=8192), run, progress=False)
+
+
+def test_a_second_ctrl_c_quits_at_once_without_a_checkpoint(tmp_path, monkeypatch, capsys):
+    """revC item 6: "interrupt again to quit at once" in the middle of an update saves no checkpoint of
+    half-updated parameters, and says so."""
+    run = tmp_path / "run"
+    cfg = TrainConfig(strategy="vanilla", timesteps=8192, **{**SMALL, "checkpoint_every": 1_000_000})
+    _interrupt_in_update(monkeypatch, update=2, times=2)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, run, progress=False)
+    err = capsys.readouterr().err
+    assert "quit at once at 2048 steps" in err and "no checkpoint saved" in err and "none to resume from" in err
+    assert not list(run.rglob("*.zip"))
+    assert "interrupted_at_timesteps" not in _strict_json(run / "config.json")

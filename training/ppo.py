@@ -14,10 +14,12 @@
 * **Best parameters** (5.2.2): after every rollout, the mean return of the last 20
   finished training episodes; when it beats the best so far, the parameters are kept
   and exported (``policy.npz`` / ``policy.json``, ``best_model.zip``). With ``select``
-  "eval" or "settling" the parameters are scored on validation starts every ``eval_every``
-  steps once the first update is done (never the untrained initial policy), and once more at
-  the end of training. A run that never scored (fewer than 20 episodes finished) exports its
-  final parameters, ``best_model.zip`` included, with the score recorded as null.
+  "eval" or "settling" the parameters are scored on validation starts on a grid of rollout ends
+  ``eval_every`` steps or more apart, from the first rollout's end on (the untrained initial
+  policy there is not scored), and at the end of training only if that grid scored nothing (a
+  run, or curriculum stage, shorter than ``eval_every``). A run that never scored (fewer than 20
+  episodes finished) exports its final parameters, ``best_model.zip`` included, with the score
+  recorded as null.
 * **Curriculum** (Table 6.4): p_max 0, 1, 1.5, 2, 2.5, 3 for 5e7, 1.25e7, 1.25e7,
   1.25e7, 1e7, 1e7 steps, scaled by ``budget``. At each stage boundary (at a rollout's
   end) the envs switch to the next p_max and are reset, the policy is loaded with the
@@ -31,14 +33,17 @@
   ``total_timesteps`` and the asked one as ``requested_timesteps``.
 * **Checkpoints**: ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every``
   steps, and at an interrupt (SIGINT, Ctrl-C: the run stops after the current env step and
-  saves one). Each checkpoint carries the run's configuration (``birotor_config``). ``resume``
+  saves one, through a temporary file; a second Ctrl-C quits at once and saves none). Each
+  checkpoint carries the run's configuration (``birotor_config``). ``resume``
   continues one to the configured total: the curriculum stage follows from the step count; a
   checkpoint of another strategy, observation, vehicle or exploration is refused; the
   hyperparameters of ``config`` apply from the first update on (``PPO.load(custom_objects=...)``),
   and the records say so (``resumed_from``). Resuming into the checkpoint's own run folder keeps
   that run's best-parameter record when the scores are comparable.
 * **Output folder**: one that holds another run's outputs is refused unless ``overwrite``
-  (which removes those outputs first) or the resumed checkpoint lies in it.
+  (which removes those outputs first) or the resumed checkpoint lies in it; one that holds such
+  files (``config.json``, ``tb/``, ...) without being recognisably a training run's is refused
+  either way (:func:`is_training_run`).
 
 ``torch.set_num_threads(1)``: the machine is shared and a 64-64 MLP gains nothing
 from intra-op threads.
@@ -72,7 +77,7 @@ from runlog.metrics import SETTLING_FRACTION, settling_time
 from sim_node.params import VehicleParams
 from sim_node.task import hover_action
 from training.env import distribution_for
-from training.export import actor_arrays, export_policy, json_safe
+from training.export import FORMAT, actor_arrays, export_policy, json_safe
 from training.observation import check_obs_mode
 from training.vec_env import BirotorVecEnv
 
@@ -100,6 +105,7 @@ CURRICULUM_TABLE_6_4: tuple[tuple[float, int], ...] = (
 THESIS_STEPS = 10_000_000  # vanilla (6.2.3) and point-to-point
 BEST_WINDOW = 20  # 5.2.2: the last 20 training episodes
 DEFAULT_SDE_SAMPLE_FREQ = 4
+SEED_MAX = 2**32 - 1  # numpy's and stable-baselines3's seed range
 # What a run writes into its folder (train): another run's files there are refused unless overwrite.
 RUN_OUTPUTS = ("config.json", "policy.npz", "policy.json", "best_model.zip", "final_model.zip", "warm_start.json",
                "checkpoints", "tb")
@@ -190,8 +196,8 @@ class TrainConfig:
         if self.strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {self.strategy!r}; choose one of {list(STRATEGIES)}")
         check_obs_mode(self.obs)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
-            raise ValueError(f"seed must be an integer from 0 to {2**32 - 1}, got {self.seed!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= SEED_MAX:
+            raise ValueError(f"seed must be an integer from 0 to {SEED_MAX}, got {self.seed!r}")
         if not (math.isfinite(self.budget) and self.budget > 0):
             raise ValueError(f"budget must be a positive fraction, got {self.budget!r}")
         if self.timesteps is not None and (not isinstance(self.timesteps, int) or self.timesteps < 1):
@@ -227,10 +233,11 @@ class TrainConfig:
         if not self.gamma < 1:
             raise ValueError(f"gamma must be below 1, got {self.gamma!r}")
         if self.timesteps is not None and self.budget != 1.0:
-            raise ValueError(f"budget scales the thesis's step count and applies only when timesteps is not given "
+            raise ValueError(f"--budget scales the thesis's step count and --timesteps sets it: give one of them "
                              f"(got budget {self.budget:g} and timesteps {self.timesteps})")
         if not self.use_sde and self.sde_sample_freq != DEFAULT_SDE_SAMPLE_FREQ:
-            raise ValueError(f"sde_sample_freq applies only with use_sde (got {self.sde_sample_freq} without it)")
+            raise ValueError(f"--sde-sample-freq applies only with --sde (got sde_sample_freq {self.sde_sample_freq} "
+                             "without use_sde)")
         if self.strategy == "curriculum":
             skipped = self.skipped_stages()
             if skipped:
@@ -348,7 +355,8 @@ class ProgressCallback(BaseCallback):
 
 class StopOnSignal(BaseCallback):
     """Ends ``learn`` at the next env step once :meth:`request` was called (train's SIGINT
-    handler): the run then saves a checkpoint to resume from. A second request stops at once."""
+    handler): the run then saves a checkpoint to resume from. A second request stops at once
+    (KeyboardInterrupt), perhaps in the middle of an update, and saves none."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -358,8 +366,8 @@ class StopOnSignal(BaseCallback):
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        print("\n[train] interrupt: stopping after this step to save a checkpoint (interrupt again to quit at once)",
-              file=sys.stderr, flush=True)
+        print("\n[train] interrupt: stopping after this step to save a checkpoint (interrupt again to quit at once, "
+              "without one)", file=sys.stderr, flush=True)
 
     def _on_step(self) -> bool:
         return not self.requested
@@ -399,9 +407,10 @@ def deterministic_episodes(policy: Any, env: BirotorVecEnv, seed: int) -> tuple[
 class BestModelCallback(BaseCallback):
     """Keep (and export) the best parameters: by default those with the best mean return of the
     last 20 training episodes (5.2.2); with ``select="eval"`` those with the best mean return of
-    deterministic episodes from ``eval_episodes`` fixed starts of the same distribution, every
-    ``eval_every`` steps (stable-baselines3's EvalCallback convention) from the first rollout end
-    after the run's first update on, and at the end of training; with ``select="settling"`` those
+    deterministic episodes from ``eval_episodes`` fixed starts of the same distribution, at the
+    rollout ends ``eval_every`` steps or more apart from the run's first one on (stable-baselines3's
+    EvalCallback convention; the first, before any update, is not scored), and at the end of
+    training only if none was scored (see :meth:`_on_training_end`); with ``select="settling"`` those
     with the shortest mean settling time of the same episodes (:func:`deterministic_episodes`).
     The thesis's window is cheap but noisy: 20 episodes from random starts whose returns differ
     by thousands. ``record``: the configuration written into each ``policy.json``."""
@@ -420,6 +429,7 @@ class BestModelCallback(BaseCallback):
         self.stage = 0
         self.eval_env: BirotorVecEnv | None = None
         self._last_eval = -math.inf
+        self._scored = False  # a validation score was taken since the run's (or the stage's) start
         self._updates_at_start = 0
         if config.select in ("eval", "settling"):
             self.eval_env = make_vec_env(replace(config, n_envs=config.eval_episodes, batch_size=1, n_steps=1,
@@ -432,6 +442,7 @@ class BestModelCallback(BaseCallback):
         self.best_return = -math.inf
         self.stage = stage
         self._last_eval = -math.inf
+        self._scored = False
         if self.model.ep_info_buffer is not None:
             self.model.ep_info_buffer.clear()
         if self.eval_env is not None:
@@ -472,6 +483,7 @@ class BestModelCallback(BaseCallback):
                 # first update): not scored, but the evaluation grid starts here as it always did.
                 self._last_eval = self.num_timesteps
                 return None
+            self._scored = True
             return self._evaluate()
         buf = self.model.ep_info_buffer
         if buf is None or len(buf) < self.window:
@@ -493,9 +505,14 @@ class BestModelCallback(BaseCallback):
         self._keep_if_better(self._score())
 
     def _on_training_end(self) -> None:
-        # The last update comes after the last rollout's end: score its parameters too (eval and
-        # settling; the 20-episode window has no episodes of them). Not when interrupted.
-        if self.eval_env is None or (self.stop is not None and self.stop.requested):
+        # The last update comes after the last rollout's end. Its parameters are scored (eval and
+        # settling; the 20-episode window has no episodes of them) only in a run, or final curriculum
+        # stage, whose grid scored nothing: one shorter than eval_every, which would otherwise export
+        # parameters nobody scored. A run the grid scored keeps the grid's choice, as before the end
+        # was ever scored: the 1e7-step recipes' last grid point is 9,912,320 steps, 11 updates
+        # before the end, and scoring the end there could change the policy they export.
+        # Not when interrupted.
+        if self.eval_env is None or self._scored or (self.stop is not None and self.stop.requested):
             return
         if int(self.model._n_updates) > self._updates_at_start:
             self._keep_if_better(self._evaluate())
@@ -719,9 +736,6 @@ def check_resume(config: TrainConfig, resume: Path, data: dict[str, Any], prior:
                  source: str | None) -> None:
     """Refuse a checkpoint whose run learned another task or input (strategy, vehicle, observation),
     or whose exploration this run could not continue as configured (gSDE, initial log std)."""
-    if config.init == "pd":
-        raise ValueError("--init pd builds a new policy by cloning the PD, and --resume continues a checkpoint's: "
-                         "give one of them")
     if bool(data.get("use_sde", False)) != config.use_sde:
         with_sde = "with" if data.get("use_sde") else "without"
         raise ValueError(f"checkpoint {resume} was trained {with_sde} --sde; resume it {with_sde} --sde")
@@ -760,39 +774,72 @@ def _run_outputs(out_dir: Path) -> list[Path]:
     return found
 
 
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+
+
+def is_training_run(out_dir: Path) -> bool:
+    """Whether ``out_dir`` is recognisably a ``birotor train`` run's folder: its ``config.json`` is a
+    training record (``strategy`` and ``total_timesteps``) or its ``policy.json`` a policy description
+    (format ``birotor-policy/1``). Only such a folder's outputs are deleted by ``overwrite``."""
+    record = _read_json(out_dir / "config.json")
+    if isinstance(record, dict) and {"strategy", "total_timesteps"} <= record.keys():
+        return True
+    desc = _read_json(out_dir / "policy.json")
+    return isinstance(desc, dict) and desc.get("format") == FORMAT
+
+
 def _latest_checkpoint(run_dir: Path) -> Path | None:
-    if (run_dir / "final_model.zip").is_file():
-        return run_dir / "final_model.zip"
-    steps = []
-    for p in (run_dir / "checkpoints").glob("ppo_*_steps.zip"):
+    """The checkpoint of ``run_dir`` with the most steps (``num_timesteps`` in its data), ``final_model.zip``
+    included (it wins a tie); None without a readable one."""
+    found = []
+    candidates = [(True, run_dir / "final_model.zip"),
+                  *((False, p) for p in (run_dir / "checkpoints").glob("ppo_*_steps.zip"))]
+    for final, path in candidates:
         try:
-            steps.append((int(p.stem.split("_")[1]), p))
-        except (IndexError, ValueError):
+            steps = int(read_checkpoint(path)[0].get("num_timesteps") or 0)
+        except (ValueError, TypeError):  # missing, truncated or not a checkpoint
             continue
-    return max(steps)[1] if steps else None
+        found.append((steps, final, path.name, path))
+    return max(found)[3] if found else None
 
 
-def check_out_dir(out_dir: Path, resume: Path | None, overwrite: bool) -> list[Path]:
+def resumes_in_place(resume: Path | None, out_dir: Path) -> Path | None:
+    """``resume`` if that checkpoint lies in ``out_dir`` (the run goes on in place), else None."""
+    if resume is not None and Path(resume).resolve().is_relative_to(Path(out_dir).resolve()):
+        return Path(resume)
+    return None
+
+
+def check_out_dir(out_dir: Path, in_place: Path | None, overwrite: bool) -> list[Path]:
     """Refuse an output folder holding another run's outputs (``ros2 bag record -o``'s rule), unless the
-    resumed checkpoint lies in it (the run goes on in place) or ``overwrite``: then return the
-    outputs to remove before the new run writes."""
+    resumed checkpoint lies in it (``in_place``, from :func:`resumes_in_place`: the run goes on in place)
+    or ``overwrite``: then return the outputs to remove before the new run writes. A folder that holds
+    such files without being a training run's (:func:`is_training_run`) is refused either way."""
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"--out {out_dir} is a file, not a folder")
     outputs = _run_outputs(out_dir)
     if not outputs:
         return []
-    if resume is not None and Path(resume).resolve().is_relative_to(out_dir.resolve()):
+    if in_place is not None:
         if overwrite:
-            raise ValueError(f"--overwrite would delete the run that --resume continues ({resume} lies in {out_dir}): "
-                             "drop --overwrite to continue it in place")
+            raise ValueError(f"--overwrite would delete the run that --resume continues ({in_place} lies in "
+                             f"{out_dir}): drop --overwrite to continue it in place")
         return []
+    names = f"{', '.join(p.name for p in outputs[:4])}{', ...' if len(outputs) > 4 else ''}"
+    if not is_training_run(out_dir):
+        raise ValueError(f"{out_dir} holds files a training run writes ({names}) but is not a `birotor train` run's "
+                         f"folder (no config.json with strategy and total_timesteps, no policy.json of format "
+                         f"{FORMAT}): nothing was written or deleted; choose another --out")
     if overwrite:
         return outputs
     latest = _latest_checkpoint(out_dir)
     go_on = f", continue that run with --resume {latest}" if latest is not None else ""
-    raise ValueError(f"{out_dir} holds another training run's outputs ({', '.join(p.name for p in outputs[:4])}"
-                     f"{', ...' if len(outputs) > 4 else ''}), nothing was written: choose another --out{go_on}, "
-                     "or replace them with --overwrite")
+    raise ValueError(f"{out_dir} holds another training run's outputs ({names}), nothing was written: choose "
+                     f"another --out{go_on}, or replace them with --overwrite")
 
 
 def _write_record(out_dir: Path, record: dict[str, Any]) -> None:
@@ -832,15 +879,34 @@ def _carry_over_best(best: BestModelCallback, out_dir: Path, config: TrainConfig
           f"{best.best_timesteps} steps) stay until beaten", flush=True)
 
 
+def _no_checkpoint(out_dir: Path, why: str) -> None:
+    latest = _latest_checkpoint(out_dir)
+    last = f"the latest one is {latest} (--resume {latest})" if latest is not None else "there is none to resume from"
+    print(f"[train] {why}: no checkpoint saved at this point; {last}", file=sys.stderr, flush=True)
+
+
 def _save_interrupted(model: PPO, out_dir: Path, record: dict[str, Any]) -> Path | None:
+    """The checkpoint of an interrupted run (Ctrl-C, after the current env step: never mid-update), written
+    to a temporary file and renamed, so that ``checkpoints/`` never holds a truncated one (a further Ctrl-C
+    during the save leaves none)."""
     path = out_dir / "checkpoints" / f"ppo_{model.num_timesteps}_steps.zip"
+    tmp = path.with_name(path.name + ".tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
+        model.save(tmp)
+        tmp.replace(path)
         record["trained_timesteps"] = int(model.num_timesteps)
         record["interrupted_at_timesteps"] = int(model.num_timesteps)
-        model.save(path)
         _write_record(out_dir, record)
+    except KeyboardInterrupt:
+        tmp.unlink(missing_ok=True)
+        if path.is_file():
+            print(f"[train] interrupted at {model.num_timesteps} steps: saved {path}", file=sys.stderr, flush=True)
+        else:
+            _no_checkpoint(out_dir, f"interrupted again while saving the checkpoint at {model.num_timesteps} steps")
+        raise
     except Exception as exc:  # report it, and let the interrupt go on
+        tmp.unlink(missing_ok=True)
         print(f"[train] interrupted at {model.num_timesteps} steps; saving a checkpoint failed: {exc}",
               file=sys.stderr, flush=True)
         return None
@@ -864,6 +930,9 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
     source: str | None = None
     if resume is not None:
         resume = Path(resume)
+        if config.init == "pd":
+            raise ValueError("--init pd builds a new policy by cloning the PD, and --resume continues a checkpoint's: "
+                             "give one of them")
         data, prior, source = read_checkpoint(resume)
         check_resume(config, resume, data, prior, source)
         start = int(data.get("num_timesteps") or 0)
@@ -875,7 +944,8 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
             raise ValueError(f"resuming {resume} at {start} steps would skip curriculum stages "
                              f"{config.skipped_stages(start)} (each needs a rollout's end inside it, "
                              f"{config.rollout_size} steps): train longer or use fewer worlds")
-    removals = check_out_dir(out_dir, resume, overwrite)
+    in_place = resumes_in_place(resume, out_dir)
+    removals = check_out_dir(out_dir, in_place, overwrite)
     print(f"training {config.strategy} {'with' if config.tail else 'without'} tail, obs={config.obs}, "
           f"{config.total_timesteps} steps, seed {config.seed}"
           f"{f', from {resume} at {start} steps' if resume is not None else ''} -> {out_dir}", flush=True)
@@ -927,7 +997,7 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
     remaining = total - model.num_timesteps
     stop = StopOnSignal()
     best = BestModelCallback(out_dir, config, record=record, stop=stop)
-    if resume is not None and resume.resolve().is_relative_to(out_dir.resolve()):
+    if in_place is not None:
         stage = 0
         if config.strategy == "curriculum":
             stage = CurriculumCallback(config.schedule, best).stage_at(model.num_timesteps)
@@ -953,15 +1023,19 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
             tb_log_name=f"{config.strategy}_{'tail' if config.tail else 'notail'}",
         )
     except KeyboardInterrupt:
-        _save_interrupted(model, out_dir, record)
+        # The second Ctrl-C ("quit at once"; the first only asks to stop after the current env step):
+        # it can come in the middle of an update, whose parameters are no checkpoint to resume from.
+        _no_checkpoint(out_dir, f"quit at once at {model.num_timesteps} steps, perhaps in the middle of an update")
         env.close()
         raise
     finally:
         if handler_installed:
             signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
     if stop.requested:
-        _save_interrupted(model, out_dir, record)
-        env.close()
+        try:
+            _save_interrupted(model, out_dir, record)
+        finally:
+            env.close()
         raise KeyboardInterrupt
     model.save(out_dir / "final_model.zip")
     policy_path = out_dir / "policy.npz"

@@ -8,7 +8,8 @@ loadable by ``controller_nodes.policy``; ``best_model.zip`` (those parameters) a
 Ctrl-C), ``tb/`` (TensorBoard) and ``config.json`` (the configuration used, the steps trained).
 
 A folder holding another run's outputs is refused, as ``ros2 bag record -o`` refuses an
-existing folder, unless ``--resume`` continues a checkpoint inside it or ``--overwrite`` is given.
+existing folder, unless ``--resume`` continues a checkpoint inside it or ``--overwrite`` is given
+(which deletes only the outputs of a folder recognisably a training run's).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ from pathlib import Path
 from training.observation import OBS_MODES
 
 HELP = "PPO training (vanilla, curriculum, point-to-point)"
-SEED_MAX = 2**32 - 1  # numpy's and stable-baselines3's seed range
 
 
 def _positive_int(text: str) -> int:
@@ -34,6 +34,8 @@ def _positive_int(text: str) -> int:
 
 
 def _seed(text: str) -> int:
+    from training.ppo import SEED_MAX  # here, not at the top: torch loads only for a command that trains
+
     try:
         value = int(text)
     except ValueError as exc:
@@ -87,9 +89,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "default constant")
     parser.add_argument("--select", choices=["return20", "eval", "settling"], default="return20",
                         help="best parameters by the last 20 training episodes' mean return (thesis 5.2.2, default), "
-                             "or by deterministic episodes from 50 fixed validation starts every 250k steps after "
-                             "the first update and at the end: their mean return (eval) or mean 2 %% settling time "
-                             "of |p|/|p0| (settling, Case 2's figure)")
+                             "or by deterministic episodes from 50 fixed validation starts every 250k steps (the "
+                             "rollout ends that far apart, the untrained first one not scored; the end of training "
+                             "only in a run too short for any): their mean return (eval) or mean 2 %% settling "
+                             "time of |p|/|p0| (settling, Case 2's figure)")
     parser.add_argument("--target-kl", type=float, default=None,
                         help="stop an update's epochs once the approximate KL exceeds 1.5x this (default: off)")
     parser.add_argument("--checkpoint-every", type=_positive_int, default=1_000_000, metavar="STEPS",
@@ -99,7 +102,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "_s<seed>); one holding another run's outputs is refused (as `ros2 bag record -o` "
                              "refuses an existing folder): see --resume and --overwrite")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace the outputs of an earlier run in --out (they are deleted first)")
+                        help="replace the outputs of an earlier run in --out (they are deleted first); a folder "
+                             "that is not recognisably a training run's (config.json of `birotor train`, or a "
+                             "policy.json) is refused, nothing deleted")
     parser.add_argument("--resume", type=Path, default=None,
                         help="continue a stable-baselines3 checkpoint (OUT/final_model.zip, OUT/best_model.zip or "
                              "OUT/checkpoints/ppo_<steps>_steps.zip, which Ctrl-C also writes) to --timesteps; "
@@ -110,23 +115,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="no progress bar (the [train] log lines every 200k steps stay)")
 
 
-def _check_options(args: argparse.Namespace) -> None:
-    """Contradictory options: one-line errors before anything runs."""
-    if args.budget is not None and args.timesteps is not None:
-        raise ValueError("--budget scales the thesis's step count and --timesteps sets it: give one of them")
-    if args.sde_sample_freq is not None and not args.sde:
-        raise ValueError("--sde-sample-freq applies only with --sde")
-    if args.init == "pd" and args.resume is not None:
-        raise ValueError("--init pd builds a new policy by cloning the PD, and --resume continues a checkpoint's: "
-                         "give one of them")
-
-
 def run(args: argparse.Namespace) -> int:
     import math
 
     from training.ppo import DEFAULT_SDE_SAMPLE_FREQ, SELECTION_KEY, TrainConfig, train
 
-    _check_options(args)
+    # Contradictory options (--budget with --timesteps, --sde-sample-freq without --sde, --init pd with
+    # --resume) are refused by TrainConfig and train, before anything is written: one-line errors.
     config = TrainConfig(
         strategy=args.strategy,
         tail=args.tail,
