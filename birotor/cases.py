@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from controller_nodes.policy import FORMAT as POLICY_FORMAT
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import InitialStateDistribution
 
@@ -182,7 +183,6 @@ def recipe_text(config: dict) -> str:
     return ", ".join(words)
 
 
-POLICY_FORMAT = "birotor-policy/1"  # controller_nodes.policy.FORMAT / training.export.FORMAT
 
 
 def find_policies(policy_dir: Path) -> list[PolicyFile]:

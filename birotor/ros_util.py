@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -92,17 +92,19 @@ class LeanExecutor:
 
     def __init__(self, node: Node) -> None:
         self.node = node
-        self._key: tuple[int, ...] | None = None
+        self._key: tuple[tuple[Any, ...], ...] | None = None
         self._subs: list[Any] = []
         self._srvs: list[Any] = []
         self._tmrs: list[Any] = []
         self._ws: Any = None
         self._next_service_poll = 0.0
 
-    def _entities(self) -> tuple[int, ...]:
-        # By identity, not count: one subscription destroyed and another created keep the count.
+    def _entities(self) -> tuple[tuple[Any, ...], ...]:
+        # The entities themselves, not their count: one subscription destroyed and another created
+        # keep the count. Holding them (not their ids, which a new object may reuse) and comparing
+        # tuples (identity first, in C) costs a fraction of a microsecond a spin.
         n = self.node
-        return (*map(id, n._subscriptions), -1, *map(id, n._services), -1, *map(id, n._timers))
+        return tuple(n._subscriptions), tuple(n._services), tuple(n._timers)
 
     def _rebuild(self) -> None:
         n = self.node
@@ -172,6 +174,8 @@ class SimClock:
     tags, the recorder from the stamps it records. ``use_sim_time`` false: nothing changes.
     """
 
+    PERIOD_NS = 100_000_000  # the clock is moved on every 0.1 s of sim time (or back at once)
+
     def __init__(self, node: Node) -> None:
         source = node._time_source  # rclpy's TimeSource (pinned rclpy, constraints.txt)
         self.active = bool(source.ros_time_is_active)
@@ -179,12 +183,32 @@ class SimClock:
             node.destroy_subscription(source._clock_sub)
             source._clock_sub = None
         self._clock: Any = node.get_clock()  # a ROSClock: set_ros_time_override
-        self._last: int | None = None
+        self._last = -1
+        # Switching use_sim_time at run time would make rclpy subscribe /clock again (one more
+        # delivery a step, two writers of the clock): it is fixed at start-up like every parameter.
+        node.add_on_set_parameters_callback(_refuse_use_sim_time)
 
     def set(self, t_ns: int) -> None:
-        if self.active and t_ns != self._last:
+        """The node's ROS clock to ``t_ns``, at most once every :attr:`PERIOD_NS` of sim time
+        (a set costs ~6 us and nothing in the graph's nodes reads their clock between steps;
+        the 0.1 s resolution is what log stamps and a user's query need); backwards at once."""
+        if self.active and (t_ns - self._last >= self.PERIOD_NS or t_ns < self._last):
             self._last = t_ns
             self._clock.set_ros_time_override(Time(nanoseconds=t_ns, clock_type=ClockType.ROS_TIME))
+
+
+def _refuse_use_sim_time(params: list[Any]) -> SetParametersResult:
+    if any(p.name == "use_sim_time" for p in params):
+        return SetParametersResult(successful=False, reason="use_sim_time is fixed at start-up (ros_util.SimClock)")
+    return SetParametersResult(successful=True)
+
+
+def status_identity(node: Node, task: str) -> tuple[str, str]:
+    """(name, hardware_id) of a node's diagnostic_msgs status: ``<namespace>/<task>`` (unique in
+    the graph, so a second vehicle under another namespace is told apart; ``birotor/sim`` by
+    default) and the vehicle, i.e. the namespace."""
+    ns = node.get_namespace().strip("/")
+    return (f"{ns}/{task}" if ns else task), (ns or node.get_name())
 
 
 # --- parameters -----------------------------------------------------------------------------

@@ -22,9 +22,12 @@ namespace and ``mux``, ``birotor/mux``; hardware_id: the namespace,
 ``recovered`` | ``no source alive``), ``switches``; level WARN for a fallback or no source.
 Once a second of sim time a periodic status says how things stand now (``active``,
 ``selected``, ``switches``, ``forwarded``, ``alive.<source>``; WARN while no source is alive
-or a fallback flies). Its stamp is the newest answer's tag (sim time: the mux has no /clock of
-its own), so the run file dates it at the step the switch took effect. A selection by topic
-also sets the ``select`` parameter.
+or a fallback flies; periodic reports follow the answers' tags, so a source that does not tag
+its answers gets the switch reports only). Its stamp is the newest answer's tag (sim time: the
+mux has no /clock of its own), so the run file dates it at the step the switch took effect. The
+``select`` parameter follows every selection (by topic, by the schedule, at a new run); it is
+set in the loop, after the answers are served. When a switch is due the loop first serves
+every queued message, so that a stalled mux does not judge a source dead whose answers wait.
 
 No step is lost or doubled by a swap: every controller answers every state; the mux keeps
 each source's latest answer (tail torque and thrust: a source's tail torque is held until its
@@ -67,6 +70,7 @@ from birotor.ros_util import (
     as_int,
     node_main,
     param,
+    status_identity,
 )
 from controller_nodes.mux_core import MuxConfig, MuxCore, MuxSource
 
@@ -123,10 +127,8 @@ class MuxNode(Node):
         super().__init__("mux", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
         self.core = MuxCore(self.cfg, self._emit, self._on_switch, self._on_swap, on_report=self._on_report)
-        # diagnostic_msgs conventions: a status name unique in the graph (<namespace>/mux, so a
-        # second vehicle's mux under another namespace is told apart), the vehicle as hardware_id.
-        self.status_name = f"{self.get_namespace().rstrip('/')}/mux".lstrip("/")
-        self.hardware_id = self.get_namespace().strip("/") or self.get_name()
+        self.status_name, self.hardware_id = status_identity(self, "mux")
+        self._select_param = self.cfg.select  # what the select parameter says (kept equal to the core's)
         # The outputs are created once every source is matched (run()): the simulator starts only
         # when it sees a command publisher, so it never starts before the mux can hear the controllers.
         self.pub_tail: Any = None
@@ -143,6 +145,7 @@ class MuxNode(Node):
                 raw=True))
         self.create_subscription(String, "mux/select", self._on_select, RELIABLE)
         self.add_on_set_parameters_callback(self._on_parameters)
+        self.sim_clock = SimClock(self)  # use_sim_time: the clock follows the newest answer's tag
         self.executor_ = LeanExecutor(self)
 
     def _emit(self, tail: bytes | None, thrust: bytes) -> None:
@@ -172,15 +175,18 @@ class MuxNode(Node):
 
     def _on_swap(self, tag: int, to: str) -> None:
         self.get_logger().info(f"scheduled swap at t={tag / 1e9:.3f} s to {to}")
-        self.set_parameters([Parameter("select", Parameter.Type.STRING, to)])
 
     def _on_select(self, msg: String) -> None:
-        name = msg.data.strip()
-        problem = self.core.select(name)
+        problem = self.core.select(msg.data.strip())
         if problem:
             self.get_logger().warning(f"mux/select: {problem}")
-            return
-        self.set_parameters([Parameter("select", Parameter.Type.STRING, name)])  # the parameter says it too
+
+    def _sync_select_parameter(self) -> None:
+        """The select parameter follows a selection by topic, by the schedule or by a new run (set
+        here in the loop, not while an answer is served: a parameter set costs ~100 us)."""
+        if self.core.selected != self._select_param:
+            self._select_param = self.core.selected
+            self.set_parameters([Parameter("select", Parameter.Type.STRING, self.core.selected)])
 
     def _on_parameters(self, params: list[Any]) -> SetParametersResult:
         for p in params:
@@ -188,10 +194,8 @@ class MuxNode(Node):
                 value = p.value if isinstance(p.value, str) else ""
                 if value and value not in self.core.sources:
                     return SetParametersResult(successful=False, reason=f"unknown source {value!r}")
-                self.core.selected = value
-            elif p.name in ("sources", "tail", "output") or "." in p.name:
-                return SetParametersResult(successful=False, reason=f"{p.name} is fixed at start-up")
-        return SetParametersResult(successful=True)
+                self.core.selected = self._select_param = value
+        return SetParametersResult(successful=True)  # the others are read-only (birotor.ros_util.param)
 
     def run(self) -> int:
         spin = self.executor_.spin_once
@@ -208,12 +212,20 @@ class MuxNode(Node):
             self.pub_tail = self.create_publisher(Float64, f"{out}/tail_torque", RECORDED)
         self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RECORDED)
         self.core.open = True
-        sim_clock = SimClock(self)  # use_sim_time: the clock follows the newest answer's tag
+        sim_clock = self.sim_clock
+        core = self.core
         while not Stop.requested:
             spin(0.01)
-            self.core.update()  # a source that went silent falls back to the next
-            if self.core.latest_tag is not None:
-                sim_clock.set(self.core.latest_tag)
+            if core.choose() != core.active:
+                # A switch is due (a source went silent?): first serve what is still queued (a spin
+                # takes one message per subscription), so that a stalled mux does not judge a source
+                # dead whose answers are waiting.
+                while spin(0.0):
+                    pass
+            core.update()  # a source that went silent falls back to the next
+            self._sync_select_parameter()
+            if core.latest_tag is not None:
+                sim_clock.set(core.latest_tag)
         return 0
 
     def close(self) -> None:

@@ -8,7 +8,7 @@ thrust)``; ``on_switch(old, new)`` hears every change of the active source (afte
 (:meth:`MuxCore.switch_reason`: ``selected``, ``timeout fallback``, ``recovered``, ``no source
 alive``) is then in :attr:`MuxCore.last_reason`; ``on_report()`` is called once a second of sim
 time (by the answers' tags). A timeout is judged only by :meth:`MuxCore.update` called on its own
-(after the node has served every queued message), never while a message is served. An answer whose
+(the node drains its queues first when a switch is due), never while a message is served. An answer whose
 tag was already forwarded is dropped; a tag-0 answer starts a new run (forwarded-tag memory,
 selection and schedule start again; every source is alive for one timeout from then).
 """
@@ -192,8 +192,13 @@ class MuxCore:
         src.thrust = msg
         src.seen = self._clock()
         tag = thrust_tag_raw(msg)
-        if tag is not None and (self.latest_tag is None or tag > self.latest_tag or tag == 0):
-            self.latest_tag = tag
+        # The newest answer's tag dates the reports. Only the active (or selected) source moves it:
+        # after a reset another source's answer to a state of the previous run can still arrive
+        # after the new run's first answer (one source's answers arrive in order, two sources' not).
+        dated = tag if tag is not None and (
+            tag == 0 or name == self.active or self.active is None or name == self.selected) else None
+        if dated is not None and (self.latest_tag is None or dated > self.latest_tag or dated == 0):
+            self.latest_tag = dated
         if tag == 0 and self.forwarded != 0:  # the first answer of a new run (sim start or reset)
             self.forwarded = None
             self._next_report_ns = 0
@@ -210,8 +215,8 @@ class MuxCore:
             self.selected = self.cfg.swap_to
         if not self.update(judge_timeouts=False) and self.active == name:
             self.forward(src)
-        if tag is not None and tag >= self._next_report_ns:
+        if dated is not None and dated >= self._next_report_ns:
             # A periodic report once a second of sim time (by the answers' tags: deterministic in
             # lockstep), after the forward.
-            self._next_report_ns = (tag // REPORT_PERIOD_NS + 1) * REPORT_PERIOD_NS
+            self._next_report_ns = (dated // REPORT_PERIOD_NS + 1) * REPORT_PERIOD_NS
             self._on_report()

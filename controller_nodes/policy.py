@@ -343,11 +343,16 @@ def load_policy_controller(
 def resolve_policy(text: str) -> Path:
     """What a user means by a policy argument (``--policy``, the ``policy_file`` parameter):
     an existing file; ``DIR/NAME`` for ``DIR/NAME.npz``; or a shipped policy by its name, with
-    or without ``.npz`` (``p2p_tail``, ``p2p_tail.npz``). Otherwise a ValueError that says both
-    what was looked for and which policies are shipped."""
+    or without ``.npz`` (``p2p_tail``, ``p2p_tail.npz``); a ``birotor train`` output folder for
+    its ``policy.npz``. Otherwise a ValueError that says both what was looked for and which
+    policies are shipped."""
     path = Path(text)
-    if path.exists():
+    if path.is_file():
         return path
+    if path.is_dir():
+        if (path / "policy.npz").is_file():
+            return path / "policy.npz"
+        raise ValueError(f"policy {text!r} is a folder without a policy.npz (a birotor train output has one)")
     if path.suffix == "" and path.with_suffix(".npz").is_file():
         return path.with_suffix(".npz")
     if path.parent == Path(".") and path.suffix in ("", ".npz"):

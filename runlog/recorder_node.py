@@ -18,6 +18,11 @@ format as ``birotor rollout`` (log and publish time = sim time, ns; see :mod:`ru
 
 Memory stays flat: the writer closes a chunk every second of sim time, nothing else is kept.
 
+Channels: each is written with its topic's first message, carrying the QoS its publishers offer
+(as rosbag2 records them; by then they are matched); topics that never had a message are listed
+at close. So a file left by a killed recorder (``RUN.mcap.part``) has no channel for a topic
+that was still silent, and neither has its recovered copy (``birotor recover``).
+
 Progress: every ``PROGRESS_EVERY`` states written, the recorder publishes the latest one's stamp on
 ``recorder/progress`` (rosgraph_msgs/Clock, not recorded). In lockstep the simulator does not run
 more than ``recorder_max_lag`` of sim time ahead of it (:class:`sim_node.lockstep.RecorderPacer`):
@@ -185,6 +190,7 @@ class RecorderNode(Node):
         self._tail_topic = ""
         self.counts: dict[str, int] = {}
         self._unregistered: dict[str, str] = {}  # topic -> type of a channel not written yet
+        self.sim_clock = SimClock(self)  # use_sim_time: the clock follows the stamps recorded
         self.executor_ = LeanExecutor(self)
         self._topics: dict[str, str] = {}
         v = self.cfg.vehicle
@@ -218,7 +224,10 @@ class RecorderNode(Node):
         at the first message the publishers are matched. None found (gone by then): the profile
         of the graph's writers (runlog.writer.GRAPH_WRITER_QOS)."""
         type_name = self._unregistered.pop(topic)
-        profiles = [offered_qos(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)]
+        try:
+            profiles = [offered_qos(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)]
+        except Exception:  # the context already shut down (close() after a signal): the file comes first
+            profiles = []
         self.writer.add_channel(topic, type_name, profiles or [GRAPH_WRITER_QOS])
 
     # --- handlers (raw CDR bytes) ---------------------------------------------------------
@@ -305,10 +314,9 @@ class RecorderNode(Node):
                 spin(0.02)
         if not Stop.requested:
             self.state_sub = self._subscribe("state", rm.JointState, rm.RELATIVE_TOPICS["state"], self._state)
-        sim_clock = SimClock(self)  # use_sim_time: the clock follows the stamps recorded
         while not Stop.requested:
             spin(0.1)
-            sim_clock.set(self.last_step_ns)
+            self.sim_clock.set(self.last_step_ns)
         # Drain what is already on its way, then close the file.
         deadline = time.monotonic() + 2.0
         quiet_since = time.monotonic()
@@ -318,11 +326,13 @@ class RecorderNode(Node):
         return 0
 
     def close(self) -> None:
-        for payload, t in self.tails.flush(self.last_state_ns):  # torques whose thrust never came
-            self._write(self._tail_topic, payload, t)
-        for topic in list(self._unregistered):  # topics without a message: listed all the same
-            self._register(topic)
-        self.writer.close()
+        try:
+            for payload, t in self.tails.flush(self.last_state_ns):  # torques whose thrust never came
+                self._write(self._tail_topic, payload, t)
+            for topic in list(self._unregistered):  # topics without a message: listed all the same
+                self._register(topic)
+        finally:
+            self.writer.close()  # whatever happened above, the file gets its summary
         summary = ", ".join(f"{t} {n}" for t, n in self.counts.items())
         print(f"recorder: wrote {self.cfg.out}: {summary}", file=sys.stderr, flush=True)
 

@@ -344,7 +344,7 @@ class SimCore:
         self.done = False
         self.terminated = False
         self.problem_this_step = False
-        self._reported_counts = (0, 0, 0, 0)  # the problem counters at the previous report (status)
+        self._reported_counts = (0, 0, 0, 0, 0)  # the problem counters at the previous report (status)
         self._next_diag_ns = 0
         self._pub_wall: dict[int, float] = {}
         self.latency = SampleRing(100_000)  # the last ~17 min at 100 Hz
@@ -503,14 +503,13 @@ class SimCore:
             self.count.missed_steps += 1
         self._last_tick = now
 
-    @property
-    def warn(self) -> bool:
-        """A command was rejected or a step late, missed or flown with the motors cut, in this run."""
-        return any(self._problem_counts())
-
-    def _problem_counts(self) -> tuple[int, int, int, int]:
+    def _problem_counts(self) -> tuple[int, int, int, int, int]:
         c = self.count
-        return c.rejected_commands, c.late_steps, c.motor_cut_steps, c.missed_steps
+        return c.rejected_commands, c.late_steps, c.motor_cut_steps, c.missed_steps, c.clamped_commands
+
+    @property
+    def run_state(self) -> str:
+        return "finished" if self.done else ("running" if self.wall_start is not None else "waiting")
 
     def status(self, final: bool = False) -> tuple[int, str]:
         """Level (0 OK, 1 WARN, 2 ERROR, as diagnostic_msgs/DiagnosticStatus) and message of a report.
@@ -518,20 +517,25 @@ class SimCore:
         diagnostic_msgs conventions: the level says how things stand *now*, the counters keep the
         history. ERROR once the vehicle left the box (Eq. 4.20); WARN if a command was rejected or
         a step was late, missed or flown with the motors cut since the previous report (in the
-        final report: anywhere in the run); OK otherwise, with the run's state as the message."""
+        final report: since start-up, as the counters, which a reset does not clear); OK
+        otherwise, with the run's state as the message, and any clamped command (the controller
+        asked for more than the actuators give: saturation, not a fault) named in it."""
         counts = self._problem_counts()
-        since = (0, 0, 0, 0) if final else self._reported_counts
+        since = (0, 0, 0, 0, 0) if final else self._reported_counts
         self._reported_counts = counts
         if self.terminated:
             return 2, f"left the box (+-5 m, Eq. 4.20) at t = {self.now_ns / 1e9:g} s"
         news = [f"{n} {what}" for n, what in zip(
             (a - b for a, b in zip(counts, since, strict=True)),
-            ("rejected commands", "late steps", "motor-cut steps", "missed steps"), strict=True) if n > 0]
-        if news:
-            last = self.count.last_problem
-            return 1, ", ".join(news) + (" since the last report" if not final else " in the run") + (
-                f"; last: {last}" if last else "")
-        return 0, "finished" if self.done else ("running" if self.wall_start is not None else "waiting")
+            ("rejected commands", "late steps", "motor-cut steps", "missed steps", "clamped commands"),
+            strict=True) if n > 0]
+        when = " since start-up" if final else " since the last report"
+        last = f"; last: {self.count.last_problem}" if self.count.last_problem else ""
+        if any(not n.endswith("clamped commands") for n in news):
+            return 1, ", ".join(news) + when + last
+        if news:  # clamped only
+            return 0, f"{self.run_state}; {news[0]}{when}{last}"
+        return 0, self.run_state
 
     def report(self, final: bool = False) -> dict[str, str]:
         """The diagnostics values; the percentiles are over the whole run when ``final``, else over
@@ -544,7 +548,7 @@ class SimCore:
         wall = (self.wall_end or time.perf_counter()) - self.wall_start if self.wall_start is not None else 0.0
         return {
             "mode": self.cfg.mode,
-            "state": "finished" if self.done else ("running" if self.wall_start is not None else "waiting"),
+            "state": self.run_state,
             "steps": str(c.steps),
             "sim_time": f"{self.now_ns / 1e9:.6f}",
             "late_steps": str(c.late_steps),

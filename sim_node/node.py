@@ -71,6 +71,7 @@ from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
     node_main,
     param,
     stamp_ns,
+    status_identity,
 )
 from sim_node import cdr
 from sim_node import ros_messages as rm
@@ -173,10 +174,7 @@ class SimNode(Node):
         self.msgs = StepMessages(v)
         self._sim_clock = SimClock(self)
         self._started = False  # run() has begun the run (a reset before that has nothing to restart)
-        # diagnostic_msgs conventions: a status name unique in the graph (<namespace>/sim, so a
-        # second vehicle under another namespace is told apart), the vehicle as hardware_id.
-        self.status_name = f"{self.get_namespace().rstrip('/')}/sim".lstrip("/")
-        self.hardware_id = self.get_namespace().strip("/") or self.get_name()
+        self.status_name, self.hardware_id = status_identity(self, "sim")
 
     def _on_tail(self, data: bytes) -> None:
         try:

@@ -71,23 +71,28 @@ def test_package_xml_is_valid_ament_python(pkg: str) -> None:
     assert package.get_build_type() == "ament_python"
 
 
-# ROS packages a node may import (the message and service packages, rclpy's own interfaces).
-_ROS_PACKAGES = {"rclpy", "builtin_interfaces", "std_msgs", "sensor_msgs", "nav_msgs", "rosgraph_msgs",
-                 "diagnostic_msgs", "std_srvs", "rcl_interfaces", "geometry_msgs", "tf2_msgs"}
+def _imported(code: str) -> set[str]:
+    """Top-level modules loaded by ``code`` in a fresh interpreter."""
+    code += "; import sys; print(' '.join(sorted({n.split('.')[0] for n in sys.modules})))"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    return set(proc.stdout.split())
 
 
 @pytest.mark.parametrize("pkg", sorted(p for p, exes in EXECUTABLES.items() if exes))
 def test_package_xml_declares_every_ros_package_its_nodes_import(pkg: str) -> None:
-    """rosdep installs only what package.xml names: every ROS package a node imports (directly or through
-    the project's modules) must be an exec_depend. Measured by importing each node in a fresh interpreter."""
+    """rosdep installs only what package.xml names: every ROS package (one in the ament index) a node
+    imports, directly or through the project's modules, must be an exec_depend; what rclpy itself
+    brings (its own dependencies) is rclpy's to declare. Measured by importing each node afresh."""
+    from ament_index_python.packages import get_packages_with_prefixes
+
+    ament = set(get_packages_with_prefixes())
+    assert {"rclpy", "std_msgs"} <= ament
     declared = {d.name for d in parse_package(ROS_PKGS / pkg / "package.xml").exec_depends}
+    rclpys_own = _imported("import rclpy, rclpy.node, rclpy.executors, rclpy.qos, rclpy.time") - {"rclpy"}
     for module in EXECUTABLES[pkg].values():
-        code = (f"import importlib, sys; importlib.import_module({module!r}); "
-                "print(' '.join(sorted({n.split('.')[0] for n in sys.modules})))")
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
-        assert proc.returncode == 0, proc.stderr
-        imported = set(proc.stdout.split()) & _ROS_PACKAGES
-        assert imported <= declared, f"{pkg}: {module} imports {sorted(imported - declared)}, not in package.xml"
+        needed = (_imported(f"import importlib; importlib.import_module({module!r})") - rclpys_own) & ament
+        assert needed <= declared, f"{pkg}: {module} imports {sorted(needed - declared)}, not in package.xml"
 
 
 @pytest.mark.parametrize("pkg", sorted(EXECUTABLES))
@@ -185,6 +190,9 @@ def test_robot_state_publisher_gets_the_urdf_and_the_sims_joint_states(graph: An
         (rsp,) = [s for s in build(opts) if s.package == "robot_state_publisher"]
         assert rsp.remappings == (("joint_states", "state"),) and rsp.namespace == "/birotor"
         assert rsp.parameters["use_sim_time"] is True
+        (sim,) = [s for s in build(opts) if s.name == "sim"]  # the sim waits for it too (it reads state)
+        readers = 1 + int(opts.record) + (len(opts.controllers) if build is graph.full_graph else 1)
+        assert sim.parameters["wait_for_subscribers"] == readers
         robot = ET.fromstring(rsp.parameters["robot_description"])
         assert ("tail_link" in {link.get("name") for link in robot.findall("link")}) == tail
         assert "-r" in rsp.ros_args([]) and "joint_states:=state" in rsp.ros_args([])

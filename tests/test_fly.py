@@ -73,8 +73,10 @@ def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_or
     # the QoS the publishers offered, as rosbag2 records it: the same as a rollout's file says
     from runlog.writer import GRAPH_WRITER_QOS
 
-    for topic, info in _channel_qos(result.out).items():  # one profile per publisher (/diagnostics: sim, mux)
-        assert info and all(q == GRAPH_WRITER_QOS for q in info), (topic, info)
+    qos = _channel_qos(result.out)
+    for topic, info in qos.items():  # one profile per publisher: the publishers' own, not a fallback
+        assert all(q == GRAPH_WRITER_QOS for q in info), (topic, info)
+    assert {t: len(i) for t, i in qos.items()} == {t: 2 if t == "/diagnostics" else 1 for t in qos}  # sim + mux
     # recorded into fly.mcap.part, renamed once complete: the rosbag2 record names the final file
     bag = yaml.safe_load(_metadata_records(result.out)["rosbag2"]["serialized_metadata"])
     assert bag["relative_file_paths"] == ["fly.mcap"]
@@ -130,7 +132,7 @@ def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None
     assert graph["late_steps"] == 0 and graph["steps"] == 200 and graph["rejected_commands"] == 0
     assert result["steps"] == 200 and result["controller"] == "pd"
     assert result["controller_detail"] == "pd, then pd from 1 s"
-    assert result["swap"] == {"at": 1.0, "to": "pd_2", "controller": "pd"}
+    assert result["swap"] == {"at": 1.0, "to": "pd_2", "controller": "pd", "policy": None}
     run = read_run(out)
     assert run.metadata["swap"]["at"] == 1.0 and run.metadata["swap"]["controller"]["gains"]["k_px"] == 1.5
     gains_a = PDGains.from_dict(run.metadata["controller"]["gains"])

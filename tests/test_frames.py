@@ -108,6 +108,8 @@ def test_urdf_chain_puts_the_frames_where_odom_and_the_sim_put_them(tail: bool) 
     # compose the chain from world: translations along prismatic axes, rotations about revolute axes
     pos, rot, frame_of = np.zeros(3), np.eye(3), {}
     for name, joint in joints.items():
+        origin = joint.find("origin")
+        assert origin.get("xyz") == "0 0 0" and origin.get("rpy") == "0 0 0", name  # what the composition assumes
         axis = np.array([float(v) for v in joint.find("axis").get("xyz").split()])
         if joint.get("type") == "prismatic":
             pos = pos + rot @ axis * state[name]

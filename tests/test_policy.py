@@ -230,3 +230,9 @@ def test_a_policy_argument_is_a_file_a_file_without_suffix_or_a_shipped_name(tmp
         resolve_policy("nope")
     with pytest.raises(ValueError, match="no such file"):
         resolve_policy(str(tmp_path / "sub" / "p2p_tail"))  # a path is a path, not a shipped name
+    run = tmp_path / "runs" / "train" / "v_s1"  # a training's output folder: its policy.npz
+    run.mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"a folder without a policy\.npz"):
+        resolve_policy(str(run))
+    (run / "policy.npz").write_bytes(b"")
+    assert resolve_policy(str(run)) == run / "policy.npz"

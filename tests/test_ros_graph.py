@@ -401,6 +401,12 @@ def test_sim_clock_sets_the_node_clock_without_a_clock_subscription() -> None:
             topics = [s.topic_name for s in node.subscriptions]
             if use_sim_time:
                 assert node.get_clock().now().nanoseconds == 1_230_000_000 and "/clock" not in topics
+                clock.set(1_280_000_000)  # within 0.1 s of sim time: not moved (a set costs ~6 us)
+                assert node.get_clock().now().nanoseconds == 1_230_000_000
+                clock.set(1_000_000)  # backwards (a reset): at once
+                assert node.get_clock().now().nanoseconds == 1_000_000
+                (result,) = node.set_parameters([Parameter("use_sim_time", value=False)])
+                assert not result.successful and "fixed at start-up" in result.reason
             else:
                 assert not clock.active and node.get_clock().now().nanoseconds > 10**18  # wall time
             node.destroy_node()

@@ -157,7 +157,7 @@ def test_lockstep_pairs_by_tag_counts_stale_rejects_and_clamps() -> None:
     assert core.answered and core.held.tolist() == [2.0, 2.0]
     core.late()
     assert core.count.late_steps == 1 and "late step 1" in core.count.last_problem
-    assert core.report()["stale_replies"] == "2" and core.warn
+    assert core.report()["stale_replies"] == "2" and core.status()[0] == 1
 
 
 def test_thrust_values_of_any_sequence_type_are_checked_alike() -> None:
@@ -358,6 +358,9 @@ def test_status_level_says_how_things_stand_now_and_the_counters_keep_the_histor
     assert level == 1 and message.startswith("1 late steps since the last report") and "late step 0" in message
     assert core.status()[0] == 0 and core.report()["late_steps"] == "1"  # the history stays in the counters
     level, message = core.status(final=True)
-    assert level == 1 and "in the run" in message
+    assert level == 1 and "since start-up" in message
+    core.on_thrust(None, [99.0, 1.0])  # clamped only: saturation, not a fault, but said
+    level, message = core.status()
+    assert level == 0 and message.startswith("waiting; 1 clamped commands since the last report")
     core.terminated = True
     assert core.status()[0] == 2 and "left the box" in core.status()[1]

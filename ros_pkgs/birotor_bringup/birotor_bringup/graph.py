@@ -265,7 +265,7 @@ def _sim(opts: LaunchOptions, plan: Any, controllers: int) -> NodeSpec:
         "use_sim_time": True,
         # Lockstep starts when every state subscriber (controllers, recorder) is matched: no step
         # is flown unanswered or unrecorded.
-        "wait_for_subscribers": controllers + int(opts.record),
+        "wait_for_subscribers": controllers + int(opts.record) + int(opts.robot_state_publisher),
         "wait_for_recorder": opts.record,
         "exit_when_done": opts.duration > 0,
     })
