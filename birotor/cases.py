@@ -53,9 +53,9 @@ from typing import Any
 
 import numpy as np
 
-from controller_nodes.policy import FORMAT as POLICY_FORMAT
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import InitialStateDistribution
+from training.export import FORMAT as POLICY_FORMAT
 
 CASES = (1, 2, 3)
 CONTROLLER_KINDS = ("pd", "policy")

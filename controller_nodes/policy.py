@@ -48,10 +48,9 @@ import numpy as np
 from sim_node.motor import MotorModel
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import hover_action
-from training.export import action_layout
+from training.export import FORMAT, action_layout
 from training.observation import OBS_MODES, action_names, action_to_command, build_observation, observation_layout
 
-FORMAT = "birotor-policy/1"
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 _LAYERS = 3
 # What PolicyController.action evaluates (and training.export writes): the description must say so.
