@@ -108,17 +108,21 @@ def test_case3_needs_both_policies_and_says_which_is_missing(tmp_path, capsys):
     assert not (tmp_path / "c3").exists()  # nothing done
 
 
-def test_case3_compares_vanilla_and_curriculum(tmp_path, capsys):
-    _policy(tmp_path, "v", False, "vanilla", seed=1)
-    _policy(tmp_path, "c", False, "curriculum", seed=2)
-    _policy(tmp_path, "t", True, "curriculum", seed=3)  # the tailed one is not part of case 3
+def _run_case3(tmp_path, capsys) -> tuple[list[str], str]:
+    """``birotor cases 3`` on the policies in tmp_path, 0.5 s runs: the run files' names and the report."""
     out = tmp_path / "c3"
     assert main(["cases", "3", "--out", str(out), "--policy-dir", str(tmp_path), "--duration", "0.5",
                  "--no-plots"]) == 0
     capsys.readouterr()
-    names = sorted(p.name for p in (out / "runs").glob("*.mcap"))
+    return sorted(p.name for p in (out / "runs").glob("*.mcap")), (out / "report.md").read_text()
+
+
+def test_case3_compares_vanilla_and_curriculum(tmp_path, capsys):
+    _policy(tmp_path, "v", False, "vanilla", seed=1)
+    _policy(tmp_path, "c", False, "curriculum", seed=2)
+    _policy(tmp_path, "t", True, "curriculum", seed=3)  # the tailed one is not part of case 3
+    names, report = _run_case3(tmp_path, capsys)
     assert names == ["policy_curriculum_no_tail.mcap", "policy_vanilla_no_tail.mcap"]
-    report = (out / "report.md").read_text()
     assert "settles in less than 1 s" in report
 
 
@@ -126,13 +130,8 @@ def test_case3_flies_every_vanilla_policy_against_the_curriculum(tmp_path, capsy
     _policy(tmp_path, "v", False, "vanilla", seed=1)
     _policy(tmp_path, "v_same_recipe", False, "vanilla", seed=4)  # a second one: named by its file
     _policy(tmp_path, "c", False, "curriculum", seed=2)
-    out = tmp_path / "c3"
-    assert main(["cases", "3", "--out", str(out), "--policy-dir", str(tmp_path), "--duration", "0.5",
-                 "--no-plots"]) == 0
-    capsys.readouterr()
-    names = sorted(p.name for p in (out / "runs").glob("*.mcap"))
+    names, report = _run_case3(tmp_path, capsys)
     assert names == ["policy_curriculum_no_tail.mcap", "policy_v_same_recipe.mcap", "policy_vanilla_no_tail.mcap"]
-    report = (out / "report.md").read_text()
     assert "- Curriculum against PPO (vanilla), no tail:" in report
     assert "- Curriculum against PPO (vanilla, v_same_recipe), no tail:" in report
     assert "Gaussian noise, constant step size" in report  # the training column (the description's config)
@@ -144,13 +143,8 @@ def test_case3_pairs_the_policies_trained_with_the_same_recipe(tmp_path, capsys)
     _policy(tmp_path, "c_rotor", False, "curriculum", seed=2, obs="state+rotor", budget=0.1)
     _policy(tmp_path, "c_state", False, "curriculum", seed=5, obs="state", budget=0.1)
     _policy(tmp_path, "v_rotor", False, "vanilla", seed=1, obs="state+rotor", timesteps=None)
-    out = tmp_path / "c3"
-    assert main(["cases", "3", "--out", str(out), "--policy-dir", str(tmp_path), "--duration", "0.5",
-                 "--no-plots"]) == 0
-    capsys.readouterr()
-    names = sorted(p.name for p in (out / "runs").glob("*.mcap"))
+    names, report = _run_case3(tmp_path, capsys)
     assert names == ["policy_c_state.mcap", "policy_curriculum_no_tail.mcap", "policy_vanilla_no_tail.mcap"]
-    report = (out / "report.md").read_text()
     same = [line for line in report.splitlines() if "(the same recipe: only the strategy differs)" in line]
     assert len(same) == 1 and same[0].startswith("- PPO (curriculum), no tail against PPO (vanilla), no tail"), same
     assert "- PPO (curriculum, c_state), no tail against PPO (vanilla), no tail:" in report
