@@ -219,10 +219,10 @@ class MuxNode(Node):
             if core.choose() != core.active:
                 # A switch is due (a source went silent?): first serve what is still queued (a spin
                 # takes one message per subscription), so that a stalled mux does not judge a source
-                # dead whose answers are waiting.
+                # dead whose answers are waiting; then switch (update judges again).
                 while spin(0.0):
                     pass
-            core.update()  # a source that went silent falls back to the next
+                core.update()  # a source that went silent falls back to the next
             self._sync_select_parameter()
             if core.latest_tag is not None:
                 sim_clock.set(core.latest_tag)
