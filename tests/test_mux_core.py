@@ -133,3 +133,16 @@ def test_a_report_once_a_second_of_sim_time() -> None:
     assert h.reports == [0, 100 * STEP, 200 * STEP]
     h.answer("a", 0)  # a new run: reports start again
     assert h.reports[-1] == 0
+
+
+def test_silence_after_the_sims_run_finished_is_the_end_of_the_run_not_a_fault() -> None:
+    h = Harness()
+    for k in range(3):
+        h.answer("a", k)
+    h.core.sim_finished()
+    h.answer("a", 3)  # the answer to the last state may come after the sim's last report
+    h.now = 1.0  # every source silent
+    assert h.core.update() and h.reasons[-1] == "run finished"
+    h.answer("a", 0)  # a new run: silence is a fault again
+    h.now = 2.0
+    assert h.core.update() and h.reasons[-1] == "no source alive"
