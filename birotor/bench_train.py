@@ -141,17 +141,17 @@ def run(args: argparse.Namespace) -> int:
     print(f"PPO training, {'with' if vehicle_tail else 'without'} tail (env steps per second, learning included):")
     print(f"  {'ours (BirotorVecEnv, ' + batch + ')':74s} {ours_rate:8.0f}  ({ours_steps} steps)")
     print(f"  {'SB3 same settings (DummyVecEnv, ' + batch + ')':74s} {same_rate:8.0f}  ({same.num_timesteps} steps)")
-    print(f"  {'speedup, same settings (the pipeline alone)':74s} {ours_rate / same_rate:8.1f}x")
+    print(f"  {'speedup, same settings (the pipeline alone)':74s} {ours_rate / same_rate:8.2f}x")
     print(f"  {'SB3 default (DummyVecEnv, 1 env, n_steps 2048, batch 64)':74s} {sb3_rate:8.0f}  "
           f"({sb3.num_timesteps} steps)")
-    print(f"  {'speedup over the default pipeline (batch sizes included)':74s} {ours_rate / sb3_rate:8.1f}x")
+    print(f"  {'speedup over the default pipeline (batch sizes included)':74s} {ours_rate / sb3_rate:8.2f}x")
     print(f"env only (random actions, no learning; {args.n_envs} envs per vector env):")
     for name, rate in raw.items():
         print(f"  {name:74s} {rate:8.0f}")
     print(f"  {'speedup, ours_vec_env / sb3_dummy_vec_env':74s} {raw['ours_vec_env'] / raw['sb3_dummy_vec_env']:8.1f}x")
     for name, met in (("ours >= 5000 env steps/s", targets["ours_at_least_5000"]),
-                      ("ours >= 2x SB3's default pipeline (issue 5)", targets["at_least_2x_sb3_default"]),
-                      ("ours >= 2x SB3 with the same settings (not a target)",
-                       targets["at_least_2x_sb3_same_settings"])):
+                      ("ours >= 2x SB3's default pipeline (issue 5)", targets["at_least_2x_sb3_default"])):
         print(f"  {'PASS' if met else 'FAIL'}  {name}")
+    verdict = "at least" if targets["at_least_2x_sb3_same_settings"] else "below"
+    print(f"  info  with the same PPO settings ours is {verdict} 2x SB3's ({ours_rate / same_rate:.2f}x; not a target)")
     return 0

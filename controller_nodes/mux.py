@@ -19,9 +19,7 @@ the parameter ``select`` (settable at run time), or a schedule: ``swap_at`` (sim
 at each switch, a status on ``/diagnostics`` (recorded in the run file; name: the node's
 namespace and ``mux``, ``birotor/mux``; hardware_id: the namespace,
 ``birotor``): values ``active``, ``previous``, ``reason`` (``selected`` | ``timeout fallback`` |
-``recovered`` | ``no source alive`` | ``run finished``), ``switches``; level WARN for a fallback
-or no source (``run finished``: the sources fell silent after the sim's status said its run had
-finished, the mux reads /diagnostics for it; OK).
+``recovered`` | ``no source alive``), ``switches``; level WARN for a fallback or no source.
 Once a second of sim time a periodic status says how things stand now (``active``,
 ``selected``, ``switches``, ``forwarded``, ``alive.<source>``; WARN while no source is alive
 or a fallback flies; periodic reports follow the answers' tags, so a source that does not tag
@@ -146,10 +144,6 @@ class MuxNode(Node):
                 Float64MultiArray, f"{spec.topic}/thrust", partial(self.core.on_thrust, spec.name), RELIABLE,
                 raw=True))
         self.create_subscription(String, "mux/select", self._on_select, RELIABLE)
-        # The sim's status (1 Hz and at the end): when its run has finished, the silence of the
-        # controllers is the end of the run, not a fault (no WARN at the end of every run file).
-        self._sim_status = status_identity(self, "sim")[0]
-        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, RELIABLE)
         self.add_on_set_parameters_callback(self._on_parameters)
         self.sim_clock = SimClock(self)  # use_sim_time: the clock follows the newest answer's tag
         self.executor_ = LeanExecutor(self)
@@ -163,7 +157,7 @@ class MuxNode(Node):
         self.pub_active.publish(String(data=new or ""))
         reason = self.core.last_reason
         self.get_logger().info(f"{reason}: active source: {old} -> {new}")
-        ok = reason in ("selected", "recovered", "run finished")
+        ok = reason in ("selected", "recovered")
         self._publish_status(ok, f"{old} -> {new}: {reason}", {
             "active": new or "", "previous": old or "", "reason": reason, "switches": str(self.core.switches)})
 
@@ -182,12 +176,6 @@ class MuxNode(Node):
     def _on_swap(self, tag: int, to: str) -> None:
         self.get_logger().info(f"scheduled swap at t={tag / 1e9:.3f} s to {to}")
 
-    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
-        for status in msg.status:
-            if status.name == self._sim_status and any(kv.key == "state" and kv.value == "finished"
-                                                       for kv in status.values):
-                self.core.sim_finished()
-
     def _on_select(self, msg: String) -> None:
         problem = self.core.select(msg.data.strip())
         if problem:
@@ -204,9 +192,10 @@ class MuxNode(Node):
         for p in params:
             if p.name == "select":
                 value = p.value if isinstance(p.value, str) else ""
-                if value and value not in self.core.sources:
-                    return SetParametersResult(successful=False, reason=f"unknown source {value!r}")
-                self.core.selected = self._select_param = value
+                problem = self.core.select(value)  # the switch is the loop's, as for mux/select
+                if problem:
+                    return SetParametersResult(successful=False, reason=problem)
+                self._select_param = value
         return SetParametersResult(successful=True)  # the others are read-only (birotor.ros_util.param)
 
     def run(self) -> int:

@@ -6,7 +6,7 @@ the active source (the selected one if alive, else the alive source of highest p
 = its last thrust younger than its wall-clock timeout) and forwards through ``emit(tail,
 thrust)``; ``on_switch(old, new)`` hears every change of the active source (after the forward), whose reason
 (:meth:`MuxCore.switch_reason`: ``selected``, ``timeout fallback``, ``recovered``, ``no source
-alive``, ``run finished``) is then in :attr:`MuxCore.last_reason`; ``on_report()`` is called once a second of sim
+alive``) is then in :attr:`MuxCore.last_reason`; ``on_report()`` is called once a second of sim
 time (by the answers' tags). A timeout is judged only by :meth:`MuxCore.update` called on its own
 (the node drains its queues first when a switch is due), never while a message is served. An answer whose
 tag was already forwarded is dropped; a tag-0 answer starts a new run (forwarded-tag memory,
@@ -101,7 +101,6 @@ class MuxCore:
         self.open = False
         self.last_reason = ""
         self.latest_tag: int | None = None  # the newest tag any source answered (sim time, ns)
-        self.run_finished = False  # the simulator said its run ended (sim_finished); a new run clears it
         self._selecting = False
 
     # --- selection -----------------------------------------------------------------------
@@ -124,6 +123,7 @@ class MuxCore:
         if new == self.active:
             return False
         self.last_reason = self.switch_reason(self.active, new)
+        self._selecting = False
         old, self.active = self.active, new
         self.switches += 1
         if new is not None and self.sources[new].thrust is not None:
@@ -134,18 +134,12 @@ class MuxCore:
     def switch_reason(self, old: str | None, new: str | None) -> str:
         """Why the active source changes from ``old`` to ``new`` (before the change)."""
         if new is None:
-            # After the simulator's run ended its controllers fall silent as they should: not a fault.
-            return "run finished" if self.run_finished else "no source alive"
+            return "no source alive"
         if old is not None and not self.sources[old].alive(self._clock()):
             return "timeout fallback"
         if self._selecting or old is None or new == self.selected:
             return "selected"
         return "recovered"  # a preferred source is alive again
-
-    def sim_finished(self) -> None:
-        """The simulator reported its run finished: the sources falling silent now is the end of the
-        run (reason ``run finished``, not a fault) until a new run's first answer."""
-        self.run_finished = True
 
     def status(self) -> tuple[bool, str, dict[str, str]]:
         """A periodic report: (ok, message, values). Not ok while no source is alive or the active
@@ -165,15 +159,14 @@ class MuxCore:
         return ok, message, values
 
     def select(self, name: str) -> str:
-        """Select a source by name ("" = by priority); returns a problem, "" if none."""
+        """Select a source by name ("" = by priority; by topic or parameter alike); returns a
+        problem, "" if none. The switch itself is :meth:`update`'s (the node's loop), reported
+        as ``selected``."""
         if name and name not in self.sources:
             return f"unknown source {name!r}; sources: {list(self.sources)}"
-        self.selected = name
-        self._selecting = True
-        try:
-            self.update()
-        finally:
-            self._selecting = False
+        if name != self.selected:
+            self.selected = name
+            self._selecting = self.choose() != self.active
         return ""
 
     # --- forwarding ----------------------------------------------------------------------
@@ -209,8 +202,7 @@ class MuxCore:
             self.latest_tag = dated
         if tag == 0 and self.forwarded != 0:  # the first answer of a new run (sim start or reset)
             self.forwarded = None
-            self.run_finished = False
-            if first_of_run:  # (every source answers state 0: one periodic report at 0, not one per source)
+            if first_of_run:  # (every source answers state 0: usually one periodic report at 0, not one per source)
                 self._next_report_ns = 0
             # Every source is alive for one timeout from here, answer or not: the first answer of
             # a lower-priority source must not win the first step over a slower selected one.

@@ -70,9 +70,6 @@ def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_or
     for name in ("sim", "pd", "mux", "recorder"):
         params = yaml.safe_load((tmp_path / "logs" / f"{name}.yaml").read_text())["/**"]["ros__parameters"]
         assert params["use_sim_time"] is True, name
-    # the mux's reports: no WARN in a flight without faults (its sources falling silent at the end is the end)
-    mux = _mux_statuses(result.out)
-    assert mux and all(level == 0 for level, _ in mux), mux
     # the QoS the publishers offered, as rosbag2 records it: the same as a rollout's file says
     from runlog.writer import GRAPH_WRITER_QOS
 
@@ -83,17 +80,6 @@ def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_or
     # recorded into fly.mcap.part, renamed once complete: the rosbag2 record names the final file
     bag = yaml.safe_load(_metadata_records(result.out)["rosbag2"]["serialized_metadata"])
     assert bag["relative_file_paths"] == ["fly.mcap"]
-
-
-def _mux_statuses(path: Path) -> list[tuple[int, str]]:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        return [(int.from_bytes(s.level, "little") if isinstance(s.level, bytes) else int(s.level), s.message)
-                for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/diagnostics"])
-                for s in msg.status if s.name == "birotor/mux"]
 
 
 def _channel_qos(path: Path) -> dict[str, list]:

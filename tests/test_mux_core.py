@@ -54,7 +54,8 @@ def test_priority_forwarding_and_no_double_step_on_a_live_swap() -> None:
     assert h.tags() == [0, STEP, 2 * STEP]
     assert h.core.select("c").startswith("unknown source")
     h.answer("b", 3)
-    assert h.core.select("b") == "" and h.core.active == "b"
+    assert h.core.select("b") == "" and h.core.active == "a"  # the switch is update's (the node's loop)
+    assert h.core.update() and h.core.active == "b"
     assert h.tags()[-1] == 3 * STEP  # b's latest answer at once: the swap loses no step
     h.answer("a", 3)  # a's answer to the same state: not forwarded again
     assert h.tags().count(3 * STEP) == 1 and h.switches[-1] == ("a", "b")
@@ -85,7 +86,8 @@ def test_switch_reasons_of_a_live_selection() -> None:
     h = Harness()
     h.answer("a", 0)
     h.answer("b", 0)
-    assert h.core.select("b") == "" and h.core.select("") == ""
+    assert h.core.select("b") == "" and h.core.update()
+    assert h.core.select("") == "" and h.core.update()
     assert h.switches == [(None, "a"), ("a", "b"), ("b", "a")] and h.reasons == ["selected"] * 3
 
 
@@ -133,16 +135,3 @@ def test_a_report_once_a_second_of_sim_time() -> None:
     assert h.reports == [0, 100 * STEP, 200 * STEP]
     h.answer("a", 0)  # a new run: reports start again
     assert h.reports[-1] == 0
-
-
-def test_silence_after_the_sims_run_finished_is_the_end_of_the_run_not_a_fault() -> None:
-    h = Harness()
-    for k in range(3):
-        h.answer("a", k)
-    h.core.sim_finished()
-    h.answer("a", 3)  # the answer to the last state may come after the sim's last report
-    h.now = 1.0  # every source silent
-    assert h.core.update() and h.reasons[-1] == "run finished"
-    h.answer("a", 0)  # a new run: silence is a fault again
-    h.now = 2.0
-    assert h.core.update() and h.reasons[-1] == "no source alive"
