@@ -248,17 +248,25 @@ class Graph:
         self.close()
 
 
-def sim_diagnostics(path: str | Path) -> list[dict[str, str]]:
-    """Every sim status (name ``<namespace>/sim``: ``birotor/sim`` by default) recorded on
-    /diagnostics in a run file, as key -> value maps."""
+def recorded_statuses(path: str | Path, task: str = "sim", file_order: bool = False) -> list[dict[str, str]]:
+    """Every status of one of the graph's nodes (``task``: ``sim`` or ``mux``; name
+    ``<namespace>/<task>``, ``birotor/sim`` by default) recorded on /diagnostics in a run file,
+    as key -> value maps; in log-time order, or in the file's order (``file_order``: after a
+    sim restart log time goes backwards, and a log-time-ordered read interleaves the two runs)."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
     out: list[dict[str, str]] = []
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _schema, _channel, _message, msg in reader.iter_decoded_messages(topics=["/diagnostics"]):
+        for _schema, _channel, _message, msg in reader.iter_decoded_messages(
+                topics=["/diagnostics"], log_time_order=not file_order):
             for status in msg.status:
-                if status.name == "sim" or status.name.endswith("/sim"):
+                if status.name == task or status.name.endswith(f"/{task}"):
                     out.append({kv.key: kv.value for kv in status.values})
     return out
+
+
+def sim_diagnostics(path: str | Path) -> list[dict[str, str]]:
+    """Every sim status recorded on /diagnostics in a run file (:func:`recorded_statuses`)."""
+    return recorded_statuses(path, "sim")

@@ -21,7 +21,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from birotor.graph import SHM_DIR, Graph, clean_zombie_shm, free_domain_id, graph_env, sim_diagnostics
+from birotor.graph import (
+    SHM_DIR,
+    Graph,
+    clean_zombie_shm,
+    free_domain_id,
+    graph_env,
+    recorded_statuses,
+    sim_diagnostics,
+)
 from runlog.reader import read_run
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
@@ -58,20 +66,6 @@ def _state_messages(path: Path) -> list[tuple[int, np.ndarray]]:
         for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/birotor/state"], log_time_order=False):
             out.append((msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec,
                         np.array([*msg.position, *msg.velocity])))
-    return out
-
-
-def _sim_diagnostics_in_file_order(path: Path) -> list[dict[str, str]]:
-    """As :func:`birotor.graph.sim_diagnostics`, in arrival order: after a sim restart log time
-    goes backwards, and a log-time-ordered read would interleave the two runs."""
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    out = []
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/diagnostics"], log_time_order=False):
-            out.extend({kv.key: kv.value for kv in st.values} for st in msg.status if st.name == "birotor/sim")
     return out
 
 
@@ -147,18 +141,9 @@ def test_killed_controller_with_fallback_the_mux_switches_and_the_vehicle_settle
 
 
 def test_killed_controller_with_fallback_shows_on_diagnostics(controller_kills: dict) -> None:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    names: set[str] = set()
-    reasons: list[str | None] = []
-    with open(controller_kills["out"], "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/diagnostics"]):
-            names.update(s.name for s in msg.status)
-            reasons.extend({kv.key: kv.value for kv in s.values}.get("reason") for s in msg.status
-                           if s.name == "birotor/mux")
-    assert "birotor/mux" in names, names
+    statuses = recorded_statuses(controller_kills["out"], "mux")
+    assert statuses, "no birotor/mux status recorded"
+    reasons = [d.get("reason") for d in statuses]
     assert "timeout fallback" in reasons, reasons  # a -> b when a was killed
 
 
@@ -291,7 +276,7 @@ def sim_restart(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         alive = {n: g.procs[n].poll() for n in ("pd", "mux", "recorder")}
         assert g.stop(["recorder"], timeout=10) == {"recorder": 0}, g.log("recorder")
     return {"out": out, "dir": tmp, "alive": alive, "states": _state_messages(out),
-            "diags": _sim_diagnostics_in_file_order(out)}
+            "diags": recorded_statuses(out, "sim", file_order=True)}
 
 
 def test_sim_restart_controllers_follow_the_new_clock(sim_restart: dict) -> None:

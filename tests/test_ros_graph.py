@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from graph_helpers import processes_mentioning
 
-from birotor.graph import Graph, free_domain_id, graph_env, sim_diagnostics
+from birotor.graph import Graph, free_domain_id, graph_env, recorded_statuses, sim_diagnostics
 from runlog.reader import read_run
 from sim_node.node import ANSWER_KEY, tag_thrust, thrust_tag
 
@@ -123,17 +123,6 @@ def test_bad_node_parameter_is_a_one_line_error() -> None:
 TIMEOUT = 0.25  # the mux's source timeout in the fallback test, wall s
 
 
-def _mux_diagnostics(path: Path) -> list[dict[str, str]]:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        return [{kv.key: kv.value for kv in s.values}
-                for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/diagnostics"], log_time_order=False)
-                for s in msg.status if s.name == "birotor/mux"]
-
-
 def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, tmp_path: Path) -> None:
     """Two controllers through the mux, free-running (realtime); select live on mux/select; kill
     the active one: the backup takes over; SIGTERM the recorder: a complete, readable file."""
@@ -177,7 +166,7 @@ def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, 
     n = run.message_counts["/birotor/state"]
     # the fall-back costs about the source timeout (25 steps) of unanswered states (more on a busy machine)
     assert n > 50 and 0 <= n - run.message_counts["/birotor/cmd/thrust"] <= round(TIMEOUT / 0.01) + 25
-    statuses = _mux_diagnostics(out)
+    statuses = recorded_statuses(out, "mux", file_order=True)
     reasons = [d["reason"] for d in statuses if "reason" in d]  # the switch reports
     assert reasons == ["selected", "selected", "selected", "timeout fallback"], reasons  # in the run file
     periodic = [d for d in statuses if "reason" not in d]  # once a second of sim time: how things stand
