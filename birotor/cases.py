@@ -56,6 +56,7 @@ import numpy as np
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import InitialStateDistribution
 from training.export import FORMAT as POLICY_FORMAT
+from training.export import json_safe
 
 CASES = (1, 2, 3)
 CONTROLLER_KINDS = ("pd", "policy")
@@ -181,8 +182,6 @@ def recipe_text(config: dict) -> str:
     if isinstance(steps, int | float) and steps > 0:
         words.append(f"{steps / 1e6:g} M steps")
     return ", ".join(words)
-
-
 
 
 def find_policies(policy_dir: Path) -> list[PolicyFile]:
@@ -868,7 +867,7 @@ def run_case(options: CaseOptions, log=print) -> CaseResult:
     report_path = out / "report.md"
     report_path.write_text(report)
     results_json = out / "results.json"
-    results_json.write_text(json.dumps(_json_safe({
+    results_json.write_text(json.dumps(json_safe({
         "case": options.case, "command": options.command, "via": options.via, "modes": modes, "software": sw,
         "controllers": {label: {"kind": c.kind, "tail": c.tail, "strategy": c.strategy,
                                 "policy": None if c.policy_path is None else str(c.policy_path)}
@@ -881,20 +880,6 @@ def run_case(options: CaseOptions, log=print) -> CaseResult:
     log(f"case {options.case} done in {total:.1f} s: {report_path}", flush=True)
     runs = [e.path for eps in plan.groups.values() for e in eps]
     return CaseResult(report_path, results_json, plots, runs, tables)
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def _rel(path: Path, base: Path) -> str:

@@ -60,13 +60,19 @@ def action_layout(vehicle: VehicleParams) -> list[dict[str, Any]]:
 
 
 def json_safe(value: Any) -> Any:
-    """``value`` with every non-finite float as None, so that it is standard JSON (no NaN / Infinity)."""
+    """``value`` as standard JSON takes it: every non-finite float as None (no NaN / Infinity), numpy
+    scalars as Python numbers, paths as strings, tuples as lists, keys as strings. The one helper of
+    the policy description, the training records, ``birotor eval --json`` and ``birotor cases``."""
+    if isinstance(value, np.generic):
+        value = value.item()
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
         return [json_safe(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
     return value
 
 

@@ -95,20 +95,10 @@ def table(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _json_safe(value: Any) -> Any:
-    """NaN / inf are not JSON: they become null."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_json_safe(v) for v in value]
-    return value
-
-
 def run(args: argparse.Namespace) -> int:
     from runlog.metrics import evaluate
     from runlog.reader import read_run
+    from training.export import json_safe
 
     results: list[dict[str, Any]] = []
     failed = 0
@@ -128,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
             continue
         results.append(result)
         if args.json:
-            print(json.dumps(_json_safe(result)), flush=True)
+            print(json.dumps(json_safe(result)), flush=True)
     if results and not args.json:
         print(table(results))
     return 1 if failed else 0

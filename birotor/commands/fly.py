@@ -353,9 +353,9 @@ def run(args: argparse.Namespace) -> int:
     evaluation = evaluate(read_run(result.out))
     evaluation["graph"] = graph_summary(final, plan.mode, result)
     if args.json:
-        from birotor.commands.evaluate import _json_safe
+        from training.export import json_safe
 
-        print(json.dumps(_json_safe(evaluation)))
+        print(json.dumps(json_safe(evaluation)))
         return 0
     from birotor.commands.evaluate import table
 
