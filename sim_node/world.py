@@ -34,6 +34,7 @@ untouched; a finite value outside its range is clipped and counted.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pymunk
@@ -87,6 +88,17 @@ def _clip(values: list[float], lo: tuple[float, ...], hi: tuple[float, ...]) -> 
     return [min(max(v, a), b) for v, a, b in zip(values, lo, hi, strict=True)]
 
 
+def check_state(vehicle: VehicleParams, state: Any) -> np.ndarray:
+    """``state`` as the vehicle's state vector (SPEC order), or a ValueError saying what it must be."""
+    try:
+        x = np.asarray(state, dtype=float)
+    except (TypeError, ValueError):
+        x = np.zeros(0)
+    if x.shape != (vehicle.state_dim,) or not np.all(np.isfinite(x)):
+        raise ValueError(f"state must be {vehicle.state_dim} finite values {vehicle.state_names}, got {state!r}")
+    return x
+
+
 class World:
     """A pymunk space holding one vehicle; ``step`` advances one control step ``dt``."""
 
@@ -123,14 +135,7 @@ class World:
     # --- state ------------------------------------------------------------------------
     def reset(self, state: np.ndarray | list[float], rotor_speeds: np.ndarray | None = None) -> np.ndarray:
         """Place the vehicle in ``state`` (SPEC order); rotors at ``rotor_speeds`` (default: hover)."""
-        try:
-            x = np.asarray(state, dtype=float)
-        except (TypeError, ValueError):
-            x = np.zeros(0)
-        if x.shape != (self.vehicle.state_dim,) or not np.all(np.isfinite(x)):
-            raise ValueError(
-                f"state must be {self.vehicle.state_dim} finite values {self.vehicle.state_names}, got {state!r}"
-            )
+        x = check_state(self.vehicle, state)
         if rotor_speeds is not None:
             check_speeds(rotor_speeds)  # before anything moves: a bad reset leaves the world as it was
         px, py, theta, vx, vy, omega = (float(v) for v in x[:6])

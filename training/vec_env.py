@@ -33,7 +33,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import EPISODE_STEPS, InitialStateDistribution, RewardWeights, hover_action, out_of_box, reward
-from sim_node.world import World
+from sim_node.world import World, check_state
 from training.env import InitialStates, action_space, observation_space
 from training.observation import action_to_command, build_observation, check_obs_mode
 
@@ -101,12 +101,9 @@ class BirotorVecEnv(InitialStates, VecEnv):
         for i, opt in enumerate(options[: self.num_envs]):  # a bad start is refused before any world moves
             if opt and "state" in opt:
                 try:
-                    x = np.asarray(opt["state"], dtype=float)
-                except (TypeError, ValueError):
-                    x = np.zeros(0)
-                if x.shape != (self.vehicle.state_dim,) or not np.all(np.isfinite(x)):
-                    raise ValueError(f"reset options of world {i}: state must be {self.vehicle.state_dim} finite "
-                                     f"values {self.vehicle.state_names}, got {opt['state']!r}")
+                    check_state(self.vehicle, opt["state"])  # what World.reset checks
+                except ValueError as exc:
+                    raise ValueError(f"reset options of world {i}: {exc}") from None
         for i, seed in enumerate(self._seeds):
             if seed is not None:
                 self._rngs[i], _ = seeding.np_random(seed)
