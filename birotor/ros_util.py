@@ -222,12 +222,16 @@ def param(node: Node, name: str, default: Any, read_only: bool = True) -> Any:
     return node.get_parameter(name).value
 
 
+def parameter_overrides(node: Node) -> list[str]:
+    """The names of the parameters given to ``node`` (``-p name:=...``, params files), declared or not."""
+    # rclpy keeps them in _parameter_overrides (pinned rclpy, constraints.txt); Jazzy has no public getter.
+    return list(getattr(node, "_parameter_overrides", {}))
+
+
 def check_parameters(node: Node) -> None:
     """Reject a parameter override (``-p name:=...`` or a params file) the node does not declare:
     rclpy ignores one silently, so a typo (``comand_timeout``) would fly with the default."""
-    # rclpy keeps the overrides given to this node in _parameter_overrides (pinned rclpy,
-    # constraints.txt); Jazzy has no public getter. use_sim_time is declared by every node.
-    overrides = getattr(node, "_parameter_overrides", {})
+    overrides = parameter_overrides(node)  # use_sim_time is declared by every node
     accepted = [re.compile(p) for p in getattr(node, "ACCEPTED_UNDECLARED", ())]  # e.g. the mux's
     unknown = sorted(name for name in overrides
                      if not node.has_parameter(name) and not any(p.fullmatch(name) for p in accepted))

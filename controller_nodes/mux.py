@@ -70,6 +70,7 @@ from birotor.ros_util import (
     as_int,
     node_main,
     param,
+    parameter_overrides,
     status_identity,
 )
 from controller_nodes.mux_core import MuxConfig, MuxCore, MuxSource
@@ -88,7 +89,7 @@ def config_from_parameters(node: Node) -> MuxConfig:
     own layout is accepted too: ``topics.<name>.topic|priority|timeout`` without ``sources``
     (the sources are then the names under ``topics``, in the order given).
     """
-    overrides = list(getattr(node, "_parameter_overrides", {}))  # pinned rclpy (birotor.ros_util.check_parameters)
+    overrides = parameter_overrides(node)
     twist_mux = list(dict.fromkeys(m.group(1) for k in overrides if (m := _TWIST_MUX_KEY.fullmatch(k))))
     if twist_mux and "sources" in overrides:
         raise ValueError("give the sources either as sources + <name>.* or as twist_mux's topics.<name>.*, not both")
