@@ -496,6 +496,11 @@ class BestModelCallback(BaseCallback):
         self.best_return = score
         self.best_timesteps = self.num_timesteps
         self.best_state = copy.deepcopy(self.model.policy.state_dict())
+        self.save_best()
+
+    def save_best(self) -> None:
+        """The current parameters as the run's best: ``policy.npz`` (and, in a curriculum, the
+        stage's ``stage<k>_policy.npz``) and ``best_model.zip``."""
         self.export(self.out_dir / "policy.npz")
         if self.config.strategy == "curriculum":
             self.export(self.out_dir / f"stage{self.stage}_policy.npz")
@@ -715,10 +720,7 @@ def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any] | None, 
         return data, stored, str(path)
     run_dir = path.parent.parent if path.parent.name == "checkpoints" else path.parent
     beside = run_dir / "config.json"
-    try:
-        record = json.loads(beside.read_text()) if beside.is_file() else None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        record = None
+    record = _read_json(beside)
     if isinstance(record, dict):
         return data, record, str(beside)
     return data, None, None
@@ -940,9 +942,10 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
             raise ValueError(f"checkpoint {resume} is at {start} steps, already at or past this run's "
                              f"{config.total_timesteps} (--timesteps/--budget): nothing to train, nothing was "
                              "written; give a larger --timesteps to continue it")
-        if config.strategy == "curriculum" and config.skipped_stages(start):
+        skipped = config.skipped_stages(start) if config.strategy == "curriculum" else []
+        if skipped:
             raise ValueError(f"resuming {resume} at {start} steps would skip curriculum stages "
-                             f"{config.skipped_stages(start)} (each needs a rollout's end inside it, "
+                             f"{skipped} (each needs a rollout's end inside it, "
                              f"{config.rollout_size} steps): train longer or use fewer worlds")
     in_place = resumes_in_place(resume, out_dir)
     removals = check_out_dir(out_dir, in_place, overwrite)
@@ -1043,10 +1046,7 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         # Nothing scored (fewer than 20 episodes finished: a very short run; or the curriculum's last
         # stage): the final parameters, as policy.npz and best_model.zip, the score recorded as null.
         best.best_timesteps = model.num_timesteps
-        best.export(policy_path)
-        if config.strategy == "curriculum":
-            best.export(out_dir / f"stage{best.stage}_policy.npz")
-        model.save(out_dir / "best_model.zip")
+        best.save_best()
     record["trained_timesteps"] = int(model.num_timesteps)
     _write_record(out_dir, record)
     env.close()
