@@ -145,6 +145,7 @@ def rss_mb(pid: int | None = None) -> float:
 
 # --- configuration --------------------------------------------------------------------------
 MODES = ("lockstep", "realtime")
+_PROBLEM_NAMES = ("rejected commands", "late steps", "motor-cut steps", "missed steps", "clamped commands")
 MAX_DURATION_S = 1e9  # s: a run's sim time in nanoseconds stays well inside int64 (9.2e9 s)
 
 
@@ -504,6 +505,7 @@ class SimCore:
         self._last_tick = now
 
     def _problem_counts(self) -> tuple[int, int, int, int, int]:
+        """The counters :meth:`status` reports on, in the order of ``_PROBLEM_NAMES`` (clamps last)."""
         c = self.count
         return c.rejected_commands, c.late_steps, c.motor_cut_steps, c.missed_steps, c.clamped_commands
 
@@ -525,13 +527,11 @@ class SimCore:
         self._reported_counts = counts
         if self.terminated:
             return 2, f"left the box (+-5 m, Eq. 4.20) at t = {self.now_ns / 1e9:g} s"
-        news = [f"{n} {what}" for n, what in zip(
-            (a - b for a, b in zip(counts, since, strict=True)),
-            ("rejected commands", "late steps", "motor-cut steps", "missed steps", "clamped commands"),
-            strict=True) if n > 0]
+        deltas = [a - b for a, b in zip(counts, since, strict=True)]
+        news = [f"{n} {what}" for n, what in zip(deltas, _PROBLEM_NAMES, strict=True) if n > 0]
         when = " since start-up" if final else " since the last report"
         last = f"; last: {self.count.last_problem}" if self.count.last_problem else ""
-        if any(not n.endswith("clamped commands") for n in news):
+        if any(deltas[:-1]):  # a fault (the last counter, clamped commands, is saturation)
             return 1, ", ".join(news) + when + last
         if news:  # clamped only
             return 0, f"{self.run_state}; {news[0]}{when}{last}"

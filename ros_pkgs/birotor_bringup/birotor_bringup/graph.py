@@ -261,10 +261,9 @@ def run_metadata(opts: LaunchOptions) -> dict[str, Any]:
 
 def _sim(opts: LaunchOptions, plan: Any, controllers: int) -> NodeSpec:
     params = plan.sim_params()
-    params.update({
-        "use_sim_time": True,
-        # Lockstep starts when every state subscriber (controllers, recorder) is matched: no step
-        # is flown unanswered or unrecorded.
+    params.update({  # (use_sim_time: sim_params sets it, as for every node)
+        # Lockstep starts when every state subscriber (controllers, recorder, robot_state_publisher) is
+        # matched: no step is flown unanswered or unrecorded.
         "wait_for_subscribers": controllers + int(opts.record) + int(opts.robot_state_publisher),
         "wait_for_recorder": opts.record,
         "exit_when_done": opts.duration > 0,
