@@ -64,16 +64,16 @@ def recover(src: str | Path, dst: str | Path, overwrite: bool = False) -> Recove
         raise ValueError(f"refusing to write the recovered file over its source {src}")
     if dst.exists() and not overwrite:
         raise ValueError(f"{dst} exists; choose another output or allow overwriting")
-    RecordScanner(src)  # raises ValueError if src is not MCAP, before anything is written
+    first = RecordScanner(src, resync=True)  # raises ValueError if src is not MCAP, before anything is written
     summary = summary_records(src) or []
     schemas = {r.id: r for r in summary if isinstance(r, Schema)}
     channels = {r.id: r for r in summary if isinstance(r, Channel)}
     tmp = dst.with_name(dst.name + ".part")
     try:
-        copy = _copy(src, tmp, dst.name, schemas, channels)
+        copy = _copy(first, tmp, dst.name, schemas, channels)
         passes = 1
         if copy.late_channels:
-            copy = _copy(src, tmp, dst.name, copy.schemas, copy.channels)
+            copy = _copy(RecordScanner(src, resync=True), tmp, dst.name, copy.schemas, copy.channels)
             passes = 2
         tmp.replace(dst)
     except BaseException:
@@ -104,10 +104,12 @@ class _Copy:
         return any(c in self.channels and self.channels[c].schema_id in self.schemas for c in self.unrouted)
 
 
-def _copy(src: Path, tmp: Path, name: str, schemas: dict[int, Schema], channels: dict[int, Channel]) -> _Copy:
-    """Write every intact record of ``src`` to ``tmp`` (rosbag2 record listing ``name``), with
-    ``schemas`` and ``channels`` registered before any message and the others as they come."""
-    copy = _Copy(RecordScanner(src, resync=True), dict(schemas), dict(channels))
+def _copy(scanner: RecordScanner, tmp: Path, name: str, schemas: dict[int, Schema],
+          channels: dict[int, Channel]) -> _Copy:
+    """Write every intact record ``scanner`` reads (a resynchronising one, not yet read) to ``tmp``
+    (rosbag2 record listing ``name``), with ``schemas`` and ``channels`` registered before any
+    message and the others as they come."""
+    copy = _Copy(scanner, dict(schemas), dict(channels))
     topics: dict[int, str] = {}  # source channel id -> topic registered in the output
     writer: RunWriter | None = None
     header: Header | None = None
@@ -161,7 +163,7 @@ def _copy(src: Path, tmp: Path, name: str, schemas: dict[int, Schema], channels:
             writer = RunWriter(tmp, None, library=header.library if header is not None else None, file_name=name)
         scanner = copy.scanner
         writer.add_metadata_record(RECOVERY_RECORD, encode_metadata({
-            "source": src.name,
+            "source": scanner.path.name,
             "complete_source": scanner.complete,
             "damage": scanner.damage,
             "messages": copy.messages,
