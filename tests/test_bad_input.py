@@ -297,6 +297,29 @@ def _children() -> list[int]:
     return found
 
 
+def test_fly_never_truncates_a_recording_in_progress_or_cut_short(tmp_path: Path, monkeypatch: Any) -> None:
+    """The .part a running or cut-short flight holds is refused, bytes intact, before any process
+    starts; a flight that fails before its recorder wrote anything leaves no empty .part."""
+    out = tmp_path / "run.mcap"
+    part = tmp_path / "run.mcap.part"
+    part.write_bytes(b"\x89MCAP0\r\n what a killed recorder left")
+    before = set(_children())
+    with pytest.raises(ValueError, match=r"run\.mcap\.part exists: another flight is recording into it, or one was "
+                                         r"cut short \(`birotor recover .*run\.mcap\.part` reads what it holds\)"):
+        fly_cmd.fly(fly_cmd.plan_from_args(fly_args(out=out)), tmp_path / "work")
+    assert part.read_bytes() == b"\x89MCAP0\r\n what a killed recorder left" and not out.exists()
+    assert not (tmp_path / "work").exists() and set(_children()) <= before
+    part.unlink()
+
+    def no_domain(*_args: Any, **_kwargs: Any) -> int:
+        raise OSError("no free ROS_DOMAIN_ID in 1..101 on this host")
+
+    monkeypatch.setattr("birotor.graph.free_domain_id", no_domain)
+    with pytest.raises(OSError, match="no free ROS_DOMAIN_ID"):
+        fly_cmd.fly(fly_cmd.plan_from_args(fly_args(out=out)), tmp_path / "work")
+    assert not part.exists() and not out.exists()
+
+
 def test_bad_policy_files_fail_before_any_process(tmp_path: Path) -> None:
     before = set(_children())
     for case, path, message in _bad_policies(tmp_path):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 import tempfile
@@ -223,7 +224,6 @@ class FlyResult:
 
 def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = None) -> FlyResult:
     """Run one flight (see the module doc); ``monitor(graph)`` is called every 0.1 s while it flies."""
-    from birotor.graph import Graph, NodeFailed, free_domain_id, graph_env, rss_mb
     from runlog.metadata import run_metadata
 
     descriptions = [describe_controller(c, plan.vehicle, plan.config) for c in plan.controllers]
@@ -242,6 +242,32 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
     # run; its partial recording stays as RUN.mcap.part (``birotor recover`` reads it).
     part = out.with_name(out.name + ".part")
     out.parent.mkdir(parents=True, exist_ok=True)
+    claim_recording(part)
+    try:
+        return _fly(plan, workdir, monitor, descriptions, metadata, out, part)
+    finally:
+        # A flight that failed before its recorder wrote a byte leaves no empty .part behind
+        # (one with data stays, for `birotor recover`).
+        if part.exists() and part.stat().st_size == 0:
+            part.unlink(missing_ok=True)
+
+
+def claim_recording(part: Path) -> None:
+    """Create the recording's ``RUN.mcap.part`` exclusively (the recorder then writes into it): a
+    second flight into the same ``--out`` while one flies, or one that would truncate the
+    ``.part`` a cut-short flight left (what ``birotor recover`` reads), is refused."""
+    try:
+        os.close(os.open(part, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+    except FileExistsError:
+        raise ValueError(
+            f"{part} exists: another flight is recording into it, or one was cut short (`birotor recover "
+            f"{part}` reads what it holds); remove it or choose another --out") from None
+
+
+def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, descriptions: list[dict[str, Any]],
+         metadata: dict[str, Any], out: Path, part: Path) -> FlyResult:
+    from birotor.graph import Graph, NodeFailed, free_domain_id, graph_env, rss_mb
+
     domain = plan.domain_id if plan.domain_id is not None else free_domain_id()
     meta_file = workdir / "run_metadata.json"
     workdir.mkdir(parents=True, exist_ok=True)
