@@ -3,7 +3,9 @@
 No ``rclpy`` here: nodes run in their own processes (``python -m birotor.cli node KIND``) with
 their parameters in a ``ros__parameters`` YAML file each, on an isolated DDS domain:
 :func:`graph_env` sets ``ROS_DOMAIN_ID`` and limits discovery to this host unless asked
-otherwise (``ROS_AUTOMATIC_DISCOVERY_RANGE`` = ``LOCALHOST`` / ``SUBNET``).
+otherwise (``ROS_AUTOMATIC_DISCOVERY_RANGE`` = ``LOCALHOST`` / ``SUBNET``), and points Fast DDS
+at ``config/fastdds_profile.xml`` (reliable writers' NACK suppression and heartbeat: its comment
+says why) unless the environment names a profiles file of its own.
 
 :class:`Graph` never leaves a process behind: stopping is SIGINT, then SIGTERM, then SIGKILL
 after timeouts; it is a context manager (an exception or Ctrl-C in the caller stops every
@@ -44,6 +46,7 @@ _PB, _DG, _PG = 7400, 250, 2
 MAX_DOMAIN_ID = 101  # the range ROS 2 recommends on Linux (ephemeral ports above)
 
 SHM_DIR = Path("/dev/shm")
+DDS_PROFILE = Path(__file__).with_name("config") / "fastdds_profile.xml"  # graph_env: Fast DDS writer timings
 _SEGMENT_LOCK = re.compile(r"^fastrtps_[0-9a-z]{16}_el$")
 ZOMBIE_MIN_AGE_S = 5.0  # a lock file younger than this may belong to a participant still starting up
 
@@ -109,6 +112,23 @@ def free_domain_id(rng: random.Random | None = None, avoid: Sequence[int] = ()) 
     raise OSError("no free ROS_DOMAIN_ID in 1..101 on this host")
 
 
+def dds_env(env: Mapping[str, str]) -> dict[str, str]:
+    """The Fast DDS settings of the graph's processes that ``env`` does not already choose (also
+    the launch files', ``birotor_bringup.graph``): synchronous publication and the writer profile."""
+    out: dict[str, str] = {}
+    # Fast DDS's asynchronous publication (rmw_fastrtps's default here) hands every sample to a
+    # background thread: one more thread wake per hop. Synchronous writes in the caller's thread
+    # measured ~1.4x the lockstep rate: `birotor fly --duration 10` (sim + PD + mux + recorder, no
+    # tail; 2026-12-12, this 2-core machine at load ~1-2): 869 / 904 / 904 against 608 / 611 / 679 steps/s.
+    if "RMW_FASTRTPS_PUBLICATION_MODE" not in env:
+        out["RMW_FASTRTPS_PUBLICATION_MODE"] = "SYNCHRONOUS"
+    # Writer timings (the profile's comment says which and why); a profiles file the user names,
+    # under either of Fast DDS's variable names, is theirs to keep.
+    if not (env.get("FASTRTPS_DEFAULT_PROFILES_FILE") or env.get("FASTDDS_DEFAULT_PROFILES_FILE")):
+        out["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(DDS_PROFILE)
+    return out
+
+
 def graph_env(domain_id: int, network: bool = False, base: Mapping[str, str] | None = None) -> dict[str, str]:
     """Environment for the graph's processes: the domain, discovery range, ament prefix."""
     if not 0 <= domain_id <= 232:
@@ -120,11 +140,7 @@ def graph_env(domain_id: int, network: bool = False, base: Mapping[str, str] | N
     parts = [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
     if prefix not in parts:
         env["AMENT_PREFIX_PATH"] = os.pathsep.join([prefix, *parts])
-    # Fast DDS's asynchronous publication (rmw_fastrtps's default here) hands every sample to a
-    # background thread: one more thread wake per hop. Synchronous writes in the caller's thread
-    # measured ~1.4x the lockstep rate: `birotor fly --duration 10` (sim + PD + mux + recorder, no
-    # tail; 2026-12-12, this 2-core machine at load ~1-2): 869 / 904 / 904 against 608 / 611 / 679 steps/s.
-    env.setdefault("RMW_FASTRTPS_PUBLICATION_MODE", "SYNCHRONOUS")
+    env.update(dds_env(env))
     env.setdefault("OMP_NUM_THREADS", "1")
     env["PYTHONUNBUFFERED"] = "1"
     return env

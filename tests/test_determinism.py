@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 
 from birotor.commands import fly as fly_cmd
-from birotor.graph import free_domain_id, graph_env
+from birotor.graph import DDS_PROFILE, free_domain_id, graph_env
 from runlog.reader import read_run
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(150)]
@@ -116,6 +116,7 @@ def test_fly_discovers_on_localhost_and_its_own_domain_unless_told(two_flights: 
     for env in envs.env.values():
         assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
         assert env["ROS_DOMAIN_ID"] == str(first.domain_id)
+        assert env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(DDS_PROFILE)  # tests/test_dds_profile.py
     assert 1 <= first.domain_id <= 101
     for env in envs_net.env.values():  # --network --domain-id N
         assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"

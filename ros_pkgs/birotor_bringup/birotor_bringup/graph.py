@@ -330,16 +330,19 @@ GRAPHS = {"full": full_graph, "sim": sim_graph, "controller": controller_graph}
 
 
 def launch_description(graph: str) -> Any:
-    """The ``LaunchDescription`` of a launch file: its arguments, then one ``Node`` per :class:`NodeSpec`.
+    """The ``LaunchDescription`` of a launch file: its arguments, the Fast DDS environment of
+    ``birotor fly`` (``birotor.graph.dds_env``), then one ``Node`` per :class:`NodeSpec`.
 
     ``launch``/``launch_ros`` are imported here, not at module level, so that the graph above is
     importable (and tested) where they are not installed.
     """
     from ament_index_python.packages import get_package_share_directory
     from launch import LaunchDescription
-    from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
+    from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable, Shutdown
     from launch.substitutions import LaunchConfiguration
     from launch_ros.actions import Node
+
+    from birotor.graph import dds_env
 
     build = GRAPHS[graph]
     defaults = LaunchOptions.defaults_as_strings()
@@ -360,4 +363,6 @@ def launch_description(graph: str) -> Any:
             for spec in build(opts)
         ]
 
-    return LaunchDescription([*arguments, OpaqueFunction(function=nodes)])
+    # The Fast DDS settings birotor fly runs with, unless the caller's environment chooses its own.
+    environment = [SetEnvironmentVariable(k, v) for k, v in dds_env(os.environ).items()]
+    return LaunchDescription([*arguments, *environment, OpaqueFunction(function=nodes)])
