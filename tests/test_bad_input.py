@@ -408,13 +408,33 @@ def test_unknown_node_parameter_is_an_error() -> None:
 
 
 def test_node_failing_at_start_takes_the_graph_down(tmp_path: Path) -> None:
-    """The recorder cannot create its file (in /proc) after the controller and mux started:
-    the flight is a one-line error and no process of the graph survives."""
+    """The recorder dies (SIGKILL) as soon as it starts, after the controller and the mux, while
+    the sim waits for the graph: the flight is a one-line error naming it, and no process of the
+    graph survives. (A recording that cannot be created at all, e.g. in /proc, is refused before
+    any process starts.)"""
+    refused = subprocess.run([sys.executable, "-m", "birotor.cli", "fly", "--duration", "1", "--out",
+                              "/proc/birotor_h8_run.mcap", "--logs", str(tmp_path / "none")],
+                             capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 1 and refused.stderr.count("\n") == 1, refused.stderr
+    assert "cannot create the recording /proc/birotor_h8_run.mcap.part: No such file or directory" in refused.stderr
+    assert not (tmp_path / "none").exists()
     logs = tmp_path / "logs"
     proc = subprocess.Popen([sys.executable, "-m", "birotor.cli", "fly", "--duration", "1", "--out",
-                             "/proc/birotor_h8_run.mcap", "--logs", str(logs)],
+                             str(tmp_path / "run.mcap"), "--logs", str(logs)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
+        killed = None
+        deadline = time.monotonic() + 60
+        while killed is None and time.monotonic() < deadline and proc.poll() is None:
+            for pid in processes_mentioning(logs):
+                try:
+                    if b"node\0recorder" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                        os.kill(pid, signal.SIGKILL)
+                        killed = pid
+                except OSError:
+                    pass
+            time.sleep(0.005)
+        assert killed is not None, "the recorder never started"
         _, err = proc.communicate(timeout=100)
     finally:
         if proc.poll() is None:

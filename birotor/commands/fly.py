@@ -262,6 +262,8 @@ def claim_recording(part: Path) -> None:
         raise ValueError(
             f"{part} exists: another flight is recording into it, or one was cut short (`birotor recover "
             f"{part}` reads what it holds); remove it or choose another --out") from None
+    except OSError as exc:
+        raise ValueError(f"cannot create the recording {part}: {exc.strerror or exc}") from None
 
 
 def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, descriptions: list[dict[str, Any]],
