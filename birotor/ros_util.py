@@ -65,6 +65,31 @@ DIAGNOSTICS_TOPIC = "/diagnostics"
 DEFAULT_NAMESPACE = "/" + rm.NAMESPACE
 
 
+def realtime_scheduling(node: Node, priority: int) -> bool:
+    """SCHED_FIFO at ``priority`` for every thread of this process; 0 leaves the scheduling alone.
+
+    Every thread, not only the caller: a message reaches the node's own thread through the DDS
+    middleware's receive thread (Fast DDS: ``dds.shm.*``), and on a loaded machine that thread
+    at normal priority waits behind any busy process. Measured in a 30 s realtime flight beside
+    two busy loops: command latency p99 10.8-11.4 ms with the sim's main thread alone in
+    SCHED_FIFO, 1.45-1.52 ms with every thread of the sim, the controller and the mux (README,
+    "Speed of the graph"). Where it is not permitted (no CAP_SYS_NICE, RLIMIT_RTPRIO 0) the node
+    warns and keeps normal scheduling; returns whether the change was made."""
+    if priority <= 0:
+        return False
+    try:
+        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            except ProcessLookupError:  # a thread that has just ended
+                pass
+    except (OSError, AttributeError) as exc:
+        node.get_logger().warning(f"realtime_priority {priority}: SCHED_FIFO not permitted ({exc}); "
+                                  "normal scheduling")
+        return False
+    return True
+
+
 def stamp_ns(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 

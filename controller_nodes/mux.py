@@ -71,6 +71,7 @@ from birotor.ros_util import (
     node_main,
     param,
     parameter_overrides,
+    realtime_scheduling,
     status_identity,
 )
 from controller_nodes.mux_core import MuxConfig, MuxCore, MuxSource
@@ -115,6 +116,7 @@ def config_from_parameters(node: Node) -> MuxConfig:
         swap_to=str(param(node, "swap_to", "")),
         output=str(param(node, "output", "cmd")),
         wait_for_sources=as_bool(param(node, "wait_for_sources", True), "wait_for_sources"),
+        realtime_priority=as_int(param(node, "realtime_priority", 0), "realtime_priority"),
     )
 
 
@@ -213,6 +215,7 @@ class MuxNode(Node):
         if self.cfg.tail:
             self.pub_tail = self.create_publisher(Float64, f"{out}/tail_torque", RECORDED)
         self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RECORDED)
+        realtime_scheduling(self, self.cfg.realtime_priority)
         self.core.open = True
         sim_clock = self.sim_clock
         core = self.core

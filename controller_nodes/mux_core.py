@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from sim_node.lockstep import thrust_tag_raw
+from sim_node.lockstep import check_realtime_priority, thrust_tag_raw
 
 REPORT_PERIOD_NS = 1_000_000_000  # the mux's periodic /diagnostics report, sim time
 
@@ -49,8 +49,10 @@ class MuxConfig:
     swap_to: str = ""
     output: str = "cmd"
     wait_for_sources: bool = True
+    realtime_priority: int = 0  # SCHED_FIFO priority of every thread of the node (0: normal)
 
     def __post_init__(self) -> None:
+        check_realtime_priority(self.realtime_priority)
         names = [s.name for s in self.sources]
         if not names:
             raise ValueError("the mux needs at least one source (parameter sources)")

@@ -36,11 +36,14 @@ from birotor.ros_util import (
     Stop,
     as_float,
     as_floats,
+    as_int,
     node_main,
     param,
+    realtime_scheduling,
 )
 from controller_nodes.answering import Answerer, BadState, UnusableCommand
 from controller_nodes.base import Controller
+from sim_node.lockstep import check_realtime_priority
 from sim_node.node import vehicle_from_parameters
 from sim_node.params import SimConfig, VehicleParams
 
@@ -58,8 +61,10 @@ class ControllerNodeConfig:
     goal: tuple[float, float] = (0.0, 0.0)
     output: str = "cmd"
     sim: SimConfig = field(default_factory=SimConfig)
+    realtime_priority: int = 0  # SCHED_FIFO priority of every thread (0: normal; birotor.ros_util)
 
     def __post_init__(self) -> None:
+        check_realtime_priority(self.realtime_priority)
         if self.controller not in KINDS:
             raise ValueError(f"controller must be one of {KINDS}, got {self.controller!r}")
         if self.controller == "policy" and not self.policy_file:
@@ -85,6 +90,7 @@ def config_from_parameters(node: Node) -> ControllerNodeConfig:
         goal=as_floats(param(node, "goal", list(d.goal)), "goal"),  # type: ignore[arg-type]
         output=str(param(node, "output", d.output)),
         sim=SimConfig(dt=as_float(param(node, "dt", d.sim.dt), "dt")),
+        realtime_priority=as_int(param(node, "realtime_priority", d.realtime_priority), "realtime_priority"),
     )
 
 
@@ -142,6 +148,7 @@ class ControllerNode(Node):
         self._sim_clock.set(t)  # after the answer is out: off the loop's critical path
 
     def run(self) -> int:
+        realtime_scheduling(self, self.cfg.realtime_priority)
         spin = self.executor_.spin_once
         while not Stop.requested:
             spin(0.1)

@@ -92,6 +92,13 @@ def tag_from_label(label: str | None) -> int | None:
         return None
 
 
+def check_realtime_priority(priority: int) -> None:
+    """``realtime_priority``, a parameter of the sim, the controller and the mux: 0 (normal
+    scheduling) or a SCHED_FIFO priority 1..99 (birotor.ros_util.realtime_scheduling)."""
+    if not 0 <= priority <= 99:
+        raise ValueError(f"realtime_priority must be in 0..99, got {priority}")
+
+
 class SampleRing:
     """The last ``capacity`` float samples in one preallocated float64 array (8 B a sample, all
     of it written once at construction, so resident: the memory the sim's statistics take is flat
@@ -160,8 +167,9 @@ class SimNodeConfig:
     at once); ``wait_for_recorder`` also waits for subscribers of rotor_thrust, odom, /clock and
     /diagnostics; ``settle_time`` (wall s) the graph must stay ready before the first step (a reader
     sees its writer a moment before the writer sees the reader: until then nothing reaches it).
-    ``realtime_priority`` > 0: run the simulator thread SCHED_FIFO at that priority (needs
-    CAP_SYS_NICE; without it a warning and normal scheduling) for a steadier realtime period.
+    ``realtime_priority`` > 0: run every thread of the sim SCHED_FIFO at that priority (needs
+    CAP_SYS_NICE; without it a warning and normal scheduling) for a steadier realtime period
+    (:func:`birotor.ros_util.realtime_scheduling`; the controller and the mux take it too).
     ``stop_on_exit``: end the run when it leaves the 10 m box (4.20), as
     :func:`controller_nodes.runner.run` does. ``recorder_max_lag`` (sim s, 0 = off): in lockstep,
     how far the sim may run ahead of the recorder's ``recorder/progress`` (:class:`RecorderPacer`).
@@ -209,8 +217,7 @@ class SimNodeConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0 s, got {v!r}")
-        if not 0 <= self.realtime_priority <= 99:
-            raise ValueError(f"realtime_priority must be in 0..99, got {self.realtime_priority}")
+        check_realtime_priority(self.realtime_priority)
         if self.wait_for_subscribers < 0:
             raise ValueError(f"wait_for_subscribers must be >= 0, got {self.wait_for_subscribers}")
 

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 
@@ -70,6 +69,7 @@ from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
     as_int,
     node_main,
     param,
+    realtime_scheduling,
     stamp_ns,
     status_identity,
 )
@@ -324,19 +324,10 @@ class SimNode(Node):
             spin(max(0.0, min(next_pub - now, 0.02)))
         return True
 
-    def _raise_priority(self) -> None:
-        prio = self.cfg.realtime_priority
-        if prio > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            except (OSError, AttributeError) as exc:
-                self.get_logger().warning(f"realtime_priority {prio}: SCHED_FIFO not permitted ({exc}); "
-                                          "normal scheduling")
-
     def run(self) -> int:
         if not self._wait_for_graph():
             return 0
-        self._raise_priority()
+        realtime_scheduling(self, self.cfg.realtime_priority)  # every thread (birotor.ros_util)
         core, cfg = self.core, self.cfg
         self.get_logger().info(f"running {cfg.mode}, {'forever' if cfg.steps is None else f'{cfg.steps} steps'}, "
                                f"from {cfg.start_state.tolist()}")

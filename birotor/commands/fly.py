@@ -92,15 +92,26 @@ class FlyPlan:
             "duration": float(self.duration), "lockstep_timeout": self.lockstep_timeout,
             "command_timeout": self.command_timeout, "wait_for_subscribers": len(self.controllers) + 1,
             "wait_for_recorder": True, "settle_time": 0.5, "exit_when_done": True, "stop_on_exit": True,
-            # realtime: SCHED_FIFO for the clock-keeping sim when permitted (a warning otherwise)
-            "realtime_priority": 10 if self.mode == "realtime" else 0,
+            "realtime_priority": self.realtime_priority,
         }
+
+    @property
+    def realtime_priority(self) -> int:
+        # realtime: SCHED_FIFO for every thread of the sim, the controllers and the mux when
+        # permitted (a warning otherwise; birotor.ros_util.realtime_scheduling). Not in lockstep:
+        # there the loop runs flat out, and real-time priority would take the machine from
+        # everything else (the recorder yields instead, runlog.recorder_node).
+        return 10 if self.mode == "realtime" else 0
+
+    def controller_params(self, spec: ControllerSpec) -> dict[str, Any]:
+        return {**spec.params(self.vehicle, self.goal, self.config), "realtime_priority": self.realtime_priority}
 
     def mux_params(self) -> dict[str, Any]:
         # use_sim_time as every node (INTERFACES.md); no /clock subscription (birotor.ros_util.SimClock)
         params: dict[str, Any] = {
             "use_sim_time": True, "sources": [c.name for c in self.controllers], "tail": self.vehicle.tail,
             "select": self.controllers[0].name, "swap_at": float(self.swap_at), "swap_to": self.swap_to,
+            "realtime_priority": self.realtime_priority,
         }
         for i, c in enumerate(self.controllers):
             params[f"{c.name}.topic"] = f"controllers/{c.name}/cmd"
@@ -289,7 +300,7 @@ def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, de
                     PDGains.from_dict(desc["gains"]).to_yaml(gains_file, provenance=f"birotor fly: {source}",
                                                               tail=plan.vehicle.tail)
                     spec = replace(spec, gains_file=str(gains_file))
-                graph.start_node("controller", spec.name, spec.params(plan.vehicle, plan.goal, plan.config))
+                graph.start_node("controller", spec.name, plan.controller_params(spec))
             graph.start_node("mux", "mux", plan.mux_params())
             graph.start_node("recorder", "recorder", {
                 "use_sim_time": True, "out": str(part), "metadata_file": str(meta_file), "tail": plan.vehicle.tail,

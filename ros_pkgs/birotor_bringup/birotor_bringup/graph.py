@@ -282,7 +282,7 @@ def full_graph(opts: LaunchOptions) -> list[NodeSpec]:
     plan = fly_plan(opts)
     ns = opts.namespace
     specs = [_sim(opts, plan, len(plan.controllers))]
-    specs += [NodeSpec("birotor_control", "controller_node", c.name, ns, c.params(plan.vehicle, plan.goal, plan.config))
+    specs += [NodeSpec("birotor_control", "controller_node", c.name, ns, plan.controller_params(c))
               for c in plan.controllers]
     specs.append(NodeSpec("birotor_control", "cmd_mux", "mux", ns, plan.mux_params()))
     if opts.record:
@@ -321,7 +321,7 @@ def controller_graph(opts: LaunchOptions) -> list[NodeSpec]:
         raise ValueError(f"controller.launch.py runs one controller, got controllers={','.join(opts.controllers)}")
     plan = fly_plan(opts, record=False)
     (c,) = plan.controllers
-    params = c.params(plan.vehicle, plan.goal, plan.config)
+    params = plan.controller_params(c)
     params["output"] = "cmd"
     return [NodeSpec("birotor_control", "controller_node", c.name, opts.namespace, params)]
 
