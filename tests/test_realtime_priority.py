@@ -46,8 +46,9 @@ def _fifo_permitted() -> bool:
 
 
 class _Scheduling:
-    """``monitor`` of :func:`fly`: each node's threads as (policy, priority), the latest sample
-    taken while the sim was stepping (its log says so)."""
+    """``monitor`` of :func:`fly`: each node's threads as (policy, priority), sampled once the sim
+    is stepping (its log says so); of the samples, the one with the most threads (a process
+    shutting down has fewer)."""
 
     def __init__(self) -> None:
         self.threads: dict[str, list[tuple[int, int]]] = {}
@@ -62,7 +63,8 @@ class _Scheduling:
                     sample.append((os.sched_getscheduler(int(tid)), os.sched_getparam(int(tid)).sched_priority))
             except OSError:  # the process or a thread ended meanwhile
                 continue
-            self.threads[name] = sample
+            if len(sample) >= len(self.threads.get(name, [])):
+                self.threads[name] = sample
 
 
 @pytest.mark.ros
