@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from graph_helpers import fly_args, processes_mentioning
+from graph_helpers import close_probe, fly_args, processes_mentioning
 
 from birotor.commands import fly as fly_cmd
 from birotor.graph import Graph, free_domain_id, graph_env, sim_diagnostics
@@ -87,11 +87,7 @@ class _Hostile:
         return int(self.diags[-1][key]) if self.diags else 0
 
     def close(self) -> None:
-        self.executor.shutdown()
-        self.other.destroy_node()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.other_context)
-        self.rclpy.try_shutdown(context=self.context)
+        close_probe(self.rclpy, self.executor, [self.other, self.node], [self.other_context, self.context])
 
 
 REJECTED_THRUST = [[math.nan, 1.0], [math.inf, 0.0], [-math.inf, 1.0], [1.0, 2.0, 3.0], [], [2.0]]

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from graph_helpers import close_probe
 
 from birotor.graph import (
     SHM_DIR,
@@ -204,9 +205,7 @@ class _ClockProbe:
             self.executor.spin_once(timeout_sec=0.01)
 
     def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
+        close_probe(self.rclpy, self.executor, [self.node], [self.context])
 
 
 def test_recorder_killed_recovery_loses_at_most_the_last_second(tmp_path: Path) -> None:

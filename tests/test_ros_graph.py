@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from graph_helpers import processes_mentioning
+from graph_helpers import close_probe, processes_mentioning
 
 from birotor.graph import Graph, free_domain_id, graph_env, recorded_statuses, sim_diagnostics
 from runlog.reader import read_run
@@ -67,9 +67,7 @@ class _Probe:
         return condition()
 
     def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
+        close_probe(self.rclpy, self.executor, [self.node], [self.context])
 
 
 def test_bad_commands_on_the_live_topic_are_rejected_and_counted(graph: Graph, tmp_path: Path) -> None:
