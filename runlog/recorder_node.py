@@ -39,7 +39,7 @@ of the simulator would be the alternative; one file keeps ``birotor fly --out RU
 file it names, and a reader that wants the segments splits at the marks (states are written in
 arrival order, ``log_time_order=False``). Each topic is compared with itself: ``/clock`` (another
 writer) may arrive a step behind the state without any restart.
-SIGINT or SIGTERM: serve what is already queued (until the graph has been quiet for 0.2 s,
+SIGINT or SIGTERM: serve what is already queued (until the graph has been quiet for 0.5 s,
 at most 2 s), then close the file properly. Parameters (:func:`config_from_parameters`):
 ``out`` (the run file), ``metadata_file`` (a JSON file holding the run description,
 :func:`runlog.metadata.run_metadata`) or ``metadata_json`` (the same as a string), ``tail``,
@@ -101,6 +101,7 @@ DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 JUMP_SLACK_NS = 500_000_000  # a /diagnostics stamp this far behind the latest step: sim time jumped back
 PROGRESS_EVERY = 10  # states written between two recorder/progress reports (the sim's RecorderPacer)
 DEFAULT_NICE = 0  # the recorder's scheduling niceness: unchanged (module doc, "Priority")
+DRAIN_QUIET_S = 0.5  # at SIGINT/SIGTERM: serve until nothing arrived for this long (at most 2 s)
 
 
 @dataclass(frozen=True)
@@ -317,10 +318,13 @@ class RecorderNode(Node):
         while not Stop.requested:
             spin(0.1)
             self.sim_clock.set(self.last_step_ns)
-        # Drain what is already on its way, then close the file.
+        # Drain what is already on its way, then close the file. Quiet for DRAIN_QUIET_S: longer than
+        # a repair takes (a sample lost to a full shared-memory port is resent after the writer's
+        # next heartbeat, at most 100 ms, once its 50 ms NACK suppression is over:
+        # birotor/config/fastdds_profile.xml).
         deadline = time.monotonic() + 2.0
         quiet_since = time.monotonic()
-        while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.2:
+        while time.monotonic() < deadline and time.monotonic() - quiet_since < DRAIN_QUIET_S:
             if spin(0.05):
                 quiet_since = time.monotonic()
         return 0
