@@ -183,7 +183,10 @@ def run(args: argparse.Namespace) -> int:
         results["lockstep"] = max(flights, key=lambda f: f["steps_per_second"])
         results["rounds"] = [{"ping_pong_per_second": round(p["per_second"], 1),
                               "lockstep_steps_per_second": f["steps_per_second"],
-                              "fraction": round(f["steps_per_second"] / p["per_second"], 3)}
+                              "fraction": round(f["steps_per_second"] / p["per_second"], 3),
+                              # every round's recording, not only the best's: a short one names its topics
+                              "steps": f["steps"], "recorder_short": {t: n for t, n in f["recorder_counts"].items()
+                                                                      if n < f["steps"] + 1}}
                              for p, f in zip(pings, flights, strict=True)]
         results["recorder_complete_all_rounds"] = all(f["recorder_complete"] for f in flights)
         if not args.skip_realtime:
@@ -209,8 +212,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     pp = results["ping_pong"]
     for i, r in enumerate(results["rounds"]):
+        short = "; recorder short of steps + 1 = " + ", ".join(
+            f"{t} {n}/{r['steps'] + 1}" for t, n in r["recorder_short"].items()) if r["recorder_short"] else ""
         print(f"round {i + 1}: ping-pong {r['ping_pong_per_second']:8.0f} round trips/s, lockstep "
-              f"{r['lockstep_steps_per_second']:6.0f} steps/s ({r['fraction']:.0%})")
+              f"{r['lockstep_steps_per_second']:6.0f} steps/s ({r['fraction']:.0%}){short}")
     print(f"best of {len(results['rounds'])} rounds:")
     print(f"ping-pong      {pp['per_second']:8.0f} round trips/s  (rtt p50 {pp['rtt_p50_us']:.0f} us, "
           f"p99 {pp['rtt_p99_us']:.0f} us)")
