@@ -65,6 +65,14 @@ DIAGNOSTICS_TOPIC = "/diagnostics"
 DEFAULT_NAMESPACE = "/" + rm.NAMESPACE
 
 
+def process_threads() -> list[int]:
+    """The thread ids of this process now (Linux ``/proc/self/task``; ``[0]``, the calling thread,
+    where there is none). Scheduling settings are per thread on Linux, and the DDS threads exist
+    once the node does: :func:`realtime_scheduling` and the recorder's ``lower_priority`` walk these."""
+    task = "/proc/self/task"
+    return [int(t) for t in os.listdir(task)] if os.path.isdir(task) else [0]
+
+
 def realtime_scheduling(node: Node, priority: int) -> bool:
     """SCHED_FIFO at ``priority`` for every thread of this process; 0 leaves the scheduling alone.
 
@@ -78,7 +86,7 @@ def realtime_scheduling(node: Node, priority: int) -> bool:
     if priority <= 0:
         return False
     try:
-        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):
+        for tid in process_threads():
             try:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
             except ProcessLookupError:  # a thread that has just ended

@@ -90,6 +90,7 @@ from birotor.ros_util import (
     as_int,
     node_main,
     param,
+    process_threads,
 )
 from runlog.writer import GRAPH_WRITER_QOS, RunWriter, offered_qos
 from sim_node import cdr
@@ -162,8 +163,7 @@ def lower_priority(nice: int) -> int:
     if nice <= 0:
         return 0
     changed = 0
-    tids = [int(t) for t in os.listdir("/proc/self/task")] if os.path.isdir("/proc/self/task") else [0]
-    for tid in tids:
+    for tid in process_threads():
         try:
             if os.getpriority(os.PRIO_PROCESS, tid) < nice:
                 os.setpriority(os.PRIO_PROCESS, tid, nice)
