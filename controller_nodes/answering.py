@@ -19,6 +19,14 @@ from sim_node import ros_messages as rm
 from sim_node.lockstep import ANSWER_KEY
 from sim_node.params import VehicleParams
 
+# wall s after which a re-published state 0 is answered again (Answerer.repeat). An answer written
+# before the writer has matched a reader is lost (discovery completes on each side at its own
+# moment): on a loaded host the one answer to state 0 could miss the mux, or the mux's forward the
+# sim, and the sim then waited START_WAIT_S (10 s) and flew its first steps with the motors cut.
+# Far above the first answer's usual round trip (~1-10 ms), so a retry is a duplicate only when
+# that answer was delayed this long and not lost.
+START_RETRY_S = 1.0
+
 
 class BadState(ValueError):
     """A state message the controller cannot use (its stamp, when known, in ``t_ns``)."""
@@ -48,15 +56,27 @@ class Answerer:
         self._n = len(self._names)
         self._dim = vehicle.command_dim
         self._last: bytes | None = None
+        self._last_at = 0.0  # when _last was answered (the caller's clock, s)
         self._decoder = cdr.JointStateDecoder()  # the sim's fixed layout, read without a full parse
 
-    def repeat(self, data: bytes) -> bool:
+    def repeat(self, data: bytes, now: float | None = None) -> bool:
         """True if ``data`` is the very state message answered last (the sim re-publishes an
-        unanswered state 0 at start-up, :mod:`sim_node.node`): it is answered once only."""
+        unanswered state 0 at start-up, :mod:`sim_node.node`): it is answered once only, except
+        that state 0 still re-published :data:`START_RETRY_S` or more after its answer (``now``,
+        monotonic s; None: never) is answered again: that answer has not reached the sim. The
+        mux forwards such a retry (:class:`controller_nodes.mux_core.MuxCore`)."""
         if data == self._last:
-            return True
+            if now is None or now - self._last_at < START_RETRY_S or self._stamp(data) != 0:
+                return True
         self._last = bytes(data)
+        self._last_at = now if now is not None else 0.0
         return False
+
+    def _stamp(self, data: bytes) -> int | None:
+        try:
+            return self._decoder.decode(data)[0]
+        except ValueError:
+            return None
 
     def state(self, data: bytes) -> tuple[int, np.ndarray]:
         """The stamp (ns) and the SPEC state vector of a serialized JointState."""

@@ -33,7 +33,9 @@ No step is lost or doubled by a swap: every controller answers every state; the 
 each source's latest answer (tail torque and thrust: a source's tail torque is held until its
 thrust comes and the two are forwarded together, tail first) and, on a switch, forwards the
 new source's latest answer at once if it answers a state not yet forwarded; an answer whose
-tag was already forwarded is dropped (the simulator would count it stale anyway). A state
+tag was already forwarded is dropped (the simulator would count it stale anyway), except a
+source's repeated answer to state 0 while that is the newest forwarded: the controllers' start-up
+retry (:data:`controller_nodes.answering.START_RETRY_S`), for a first answer that was lost. A state
 stamped 0 starts a new run: the forwarded-tag memory, the selection and the schedule start again. The outputs are opened
 only once every source's thrust topic has a publisher (``wait_for_sources``, default true).
 A source is alive by its thrust messages (and, from the first answer to a state stamped 0,

@@ -9,8 +9,10 @@ thrust)``; ``on_switch(old, new)`` hears every change of the active source (afte
 alive``) is then in :attr:`MuxCore.last_reason`; ``on_report()`` is called once a second of sim
 time (by the answers' tags). A timeout is judged only by :meth:`MuxCore.update` called on its own
 (the node drains its queues first when a switch is due), never while a message is served. An answer whose
-tag was already forwarded is dropped; a tag-0 answer starts a new run (forwarded-tag memory,
-selection and schedule start again; every source is alive for one timeout from then).
+tag was already forwarded is dropped, except a source's repeated answer to state 0 while that is
+the newest forwarded (the controllers' start-up retry: the first may have been lost); a tag-0
+answer starts a new run (forwarded-tag memory, selection and schedule start again; every source
+is alive for one timeout from then).
 """
 
 from __future__ import annotations
@@ -72,6 +74,8 @@ class _Source:
     def __init__(self, spec: MuxSource) -> None:
         self.spec = spec
         self.thrust: bytes | None = None  # serialized: forwarded as it came
+        self.tag: int | None = None  # thrust's tag
+        self.retry = False  # thrust is this source's second answer to state 0 in a row (MuxCore.forward)
         self.tail: bytes | None = None
         self.seen: float | None = None  # steady clock
 
@@ -173,14 +177,19 @@ class MuxCore:
 
     # --- forwarding ----------------------------------------------------------------------
     def forward(self, src: _Source) -> None:
-        """Forward a source's latest answer: its tail torque, then its thrust (one pair, in that order)."""
+        """Forward a source's latest answer: its tail torque, then its thrust (one pair, in that order).
+        A source's second answer to state 0 in a row (``retry``: the controllers' start-up retry,
+        :meth:`controller_nodes.answering.Answerer.repeat`) goes out again while state 0's is the
+        newest forwarded (the first may not have reached the sim), also when it revives the source."""
         msg = src.thrust
         if not self.open or msg is None:
             return
         tag = thrust_tag_raw(msg)
-        if tag is not None and self.forwarded is not None and tag <= self.forwarded:
+        if tag is not None and self.forwarded is not None and tag <= self.forwarded \
+                and not (src.retry and tag == self.forwarded == 0):
             return
         self.emit(src.tail if self.cfg.tail else None, msg)  # type: ignore[misc]
+        src.retry = False  # forwarded once: a later switch back to this source does not send it again
         self.forwarded_count += 1
         if tag is not None:
             self.forwarded = tag
@@ -191,9 +200,10 @@ class MuxCore:
 
     def on_thrust(self, name: str, msg: bytes) -> None:
         src = self.sources[name]
-        src.thrust = msg
-        src.seen = self._clock()
         tag = thrust_tag_raw(msg)
+        src.retry = tag == 0 and src.tag == 0  # state 0 answered again: the start-up retry (forward)
+        src.thrust, src.tag = msg, tag
+        src.seen = self._clock()
         # The newest answer's tag dates the reports. Only the active (or selected) source moves it:
         # after a reset another source's answer to a state of the previous run can still arrive
         # after the new run's first answer (one source's answers arrive in order, two sources' not).

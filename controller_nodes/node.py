@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -131,7 +132,7 @@ class ControllerNode(Node):
         )
 
     def _on_state(self, data: bytes) -> None:
-        if self.answerer.repeat(data):
+        if self.answerer.repeat(data, time.monotonic()):
             return
         try:
             t, tail, thrust = self.answerer.answer(data)

@@ -23,10 +23,13 @@ Start-up: a subscriber that matched the sim's publisher is not yet one the sim's
 (discovery completes on both sides at different moments), so state 0 can be lost. Until state 0
 is answered the sim therefore re-publishes it (the state message alone, every ``REPUBLISH_S``
 wall seconds, for at most ``START_WAIT_S``; controllers and the recorder drop a repeated,
-byte-identical state). In lockstep this waiting is not counted as late steps (a state 0 still
-unanswered after ``START_WAIT_S`` then waits ``lockstep_timeout`` more and is a late step); in
-realtime the wall clock of the run starts at the first accepted command (or after
-``START_WAIT_S``, then flying the motor cut until one comes).
+byte-identical state). The answer can be lost the same way, controller to mux or mux to sim: a
+controller answers state 0 again when it is still re-published ``START_RETRY_S`` (1 s) after its
+answer, and the mux forwards that retry (:mod:`controller_nodes.answering`). In lockstep this
+waiting is not counted as late steps (a state 0 still unanswered after ``START_WAIT_S`` then
+waits ``lockstep_timeout`` more and is a late step); in realtime the wall clock of the run
+starts at the first accepted command (or after ``START_WAIT_S``, then flying the motor cut
+until one comes).
 
 The tail torque is served before the thrust when both are ready: :class:`LeanExecutor` serves
 subscriptions in creation order and the tail subscription is created first (writers of one

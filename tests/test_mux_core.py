@@ -135,3 +135,42 @@ def test_a_report_once_a_second_of_sim_time() -> None:
     assert h.reports == [0, 100 * STEP, 200 * STEP]
     h.answer("a", 0)  # a new run: reports start again
     assert h.reports[-1] == 0
+
+
+def test_a_repeated_answer_to_state_0_is_forwarded_again_but_a_swap_doubles_nothing() -> None:
+    """The controllers' start-up retry (controller_nodes.answering.START_RETRY_S): the active source's
+    second answer to state 0, while state 0's is the newest forwarded, goes out again (the first may not
+    have reached the sim); once a later state was forwarded it does not; a swap at tag 0 to a source
+    that answered state 0 does not forward it a second time (no retry of that source's)."""
+    h = Harness()
+    h.answer("a", 0, tail=0.1)
+    h.answer("a", 0, tail=0.1)
+    assert h.tags() == [0, 0]
+    h.answer("b", 0)
+    assert h.core.select("b") == "" and h.core.update() and h.core.active == "b"
+    assert h.tags() == [0, 0]  # b's answer to state 0: not a retry of b's, state 0 was forwarded
+    h.answer("b", 1)
+    h.answer("b", 0)  # a new run (a reset) starts at tag 0: forwarded as the run's first answer
+    assert h.tags() == [0, 0, STEP, 0]
+    h.answer("b", 1)
+    h.answer("a", 1)
+    h.answer("b", 1)  # a repeated answer to a later state: never forwarded twice
+    assert h.tags() == [0, 0, STEP, 0, STEP]
+
+
+def test_a_retry_that_revives_a_timed_out_source_is_forwarded_once() -> None:
+    """At start-up the retry comes a START_RETRY_S (1 s) after the lost first answer, beyond the source's
+    timeout: the source went silent and the retry revives it; the switch forwards it (once: switching
+    away and back does not send it a third time)."""
+    h = Harness()
+    h.answer("a", 0)
+    assert h.tags() == [0]
+    h.now += 1.0
+    h.core.update()
+    assert h.core.active is None  # both silent beyond their timeout
+    h.answer("a", 0)
+    assert h.core.active == "a" and h.tags() == [0, 0]
+    h.answer("b", 0)
+    assert h.core.select("b") == "" and h.core.update() and h.core.select("a") == "" and h.core.update()
+    assert h.core.active == "a" and h.tags() == [0, 0]
+

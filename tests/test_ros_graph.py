@@ -222,6 +222,52 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
     assert graph.wait("sim", 10) == 0
 
 
+def test_a_lost_first_answer_is_retried_through_the_mux(graph: Graph) -> None:
+    """The start-up race, staged: the controller's answer to state 0 goes through the mux while the
+    mux's output has no reader (as when its writer has not yet matched the sim's reader: the sample
+    is gone). The probe, as the sim does, keeps re-publishing state 0; once it subscribes to
+    ``cmd/thrust`` the answer to state 0 reaches it, by the controller's retry
+    (START_RETRY_S after its answer) and the mux's forwarding of it, not after the sim's 10 s."""
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from controller_nodes.answering import START_RETRY_S
+    from sim_node import ros_messages as rm
+    from sim_node.node import RELIABLE
+    from sim_node.params import VehicleParams
+
+    graph.start_node("controller", "pd", {"use_sim_time": True, "output": "controllers/pd/cmd"})
+    graph.start_node("mux", "mux", {"sources": ["pd"]})
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    answers: list[float] = []  # when the controller's answers to state 0 came
+    forwarded: list[int | None] = []
+    try:
+        vehicle = VehicleParams.no_tail()
+        state0 = rm.state_msg(vehicle, 0, np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0]), np.zeros(3))
+        pub = probe.node.create_publisher(JointState, "state", RELIABLE)
+        probe.node.create_subscription(Float64MultiArray, "controllers/pd/cmd/thrust",
+                                       lambda m: answers.append(time.monotonic()), RELIABLE)
+        assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 30), graph.log("pd")
+        assert probe.spin_until(lambda: probe.node.count_publishers("/birotor/cmd/thrust") >= 1, 30), graph.log("mux")
+        probe.spin_until(lambda: False, 0.5)  # the probe's answer subscription matched the controller's writer
+        pub.publish(state0)
+        assert probe.spin_until(lambda: bool(answers), 10), graph.log("pd")
+        probe.spin_until(lambda: False, 0.2)
+        assert len(answers) == 1  # forwarded by the mux to no one: lost
+        sub = probe.node.create_subscription(Float64MultiArray, "cmd/thrust",
+                                             lambda m: forwarded.append(thrust_tag(m)), RELIABLE)
+        assert probe.spin_until(lambda: sub.get_publisher_count() >= 1, 10)
+        start = time.monotonic()
+        while not forwarded and time.monotonic() - start < 5.0:  # the sim's REPUBLISH_S
+            pub.publish(state0)
+            probe.spin_until(lambda: bool(forwarded), 0.05)
+    finally:
+        probe.close()
+    assert forwarded[:1] == [0], (forwarded, graph.log("pd"), graph.log("mux"))
+    gaps = np.diff(answers)
+    assert len(answers) >= 2 and gaps.min() >= START_RETRY_S - 0.05, answers  # one retry a START_RETRY_S at most
+
+
 def test_reset_service_restarts_the_run(graph: Graph) -> None:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray

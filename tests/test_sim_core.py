@@ -289,6 +289,29 @@ def test_a_repeated_state_is_answered_once() -> None:
     assert not ans.repeat(nxt) and not ans.repeat(zero)
 
 
+def test_state_0_still_re_published_a_second_after_its_answer_is_answered_again() -> None:
+    """The start-up retry: an answer written before the writer matched the mux (or the mux's forward
+    before it matched the sim) is lost, and the sim keeps re-publishing state 0: a copy START_RETRY_S
+    or more after the answer is answered again, once per START_RETRY_S; a later state never is."""
+    from controller_nodes.answering import START_RETRY_S
+
+    v = VehicleParams.no_tail()
+    msgs = StepMessages(v)
+    ans = Answerer(v, PDController(v, PDGains.thesis(False)), (0.0, 0.0))
+    x = np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    zero = msgs.state(0, x, np.zeros(3))
+    t = 100.0
+    assert not ans.repeat(zero, t)
+    assert ans.repeat(zero, t + 0.05) and ans.repeat(zero, t + START_RETRY_S - 0.01)  # the answer may be in flight
+    assert not ans.repeat(zero, t + START_RETRY_S)  # a retry: answered again ...
+    assert ans.repeat(zero, t + START_RETRY_S + 0.5)  # ... and the next one a START_RETRY_S later
+    assert not ans.repeat(zero, t + 2 * START_RETRY_S)
+    first = ans.answer(zero)
+    assert ans.answer(zero) == first  # a retry's answer is the first one, byte for byte (the controller is reset)
+    later = msgs.state(10_000_000, x, np.zeros(3))
+    assert not ans.repeat(later, t + 3) and ans.repeat(later, t + 3 + 10 * START_RETRY_S)
+
+
 def test_recorder_pacer_holds_the_sim_within_the_lag_until_the_recorder_is_gone() -> None:
     from sim_node.lockstep import RecorderPacer
 
