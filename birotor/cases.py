@@ -155,7 +155,7 @@ class PolicyFile:
 # Training options that belong to the strategy itself (and provenance), not to the recipe both
 # strategies of a comparison share: the curriculum's budget scales its own schedule.
 STRATEGY_KEYS = frozenset({"strategy", "timesteps", "budget", "schedule", "total_timesteps", "requested_timesteps",
-                           "trained_timesteps", "command", "resumed_from"})
+                           "trained_timesteps", "command", "resumed_from", "stage_reset_std"})
 
 
 def same_recipe(a: dict, b: dict) -> bool:
@@ -176,6 +176,9 @@ def recipe_text(config: dict) -> str:
         return ""
     words = ["gSDE" if config.get("use_sde") else "Gaussian noise",
              "step size annealed" if config.get("lr_schedule") == "linear" else "constant step size"]
+    if config.get("strategy") == "curriculum" and config.get("stage_reset_std") in ("first", "none"):
+        words.append("std reset on leaving p_max 0 only" if config["stage_reset_std"] == "first"
+                     else "std never reset")
     if config.get("select") in SELECTION_WORDS:
         words.append(SELECTION_WORDS[config["select"]])
     steps = config.get("total_timesteps") or config.get("timesteps")

@@ -192,6 +192,34 @@ def test_each_curriculum_stage_starts_with_fresh_exploration(use_sde):
     assert env.distribution.px_high == config.schedule[1][0]
 
 
+@pytest.mark.parametrize(("reset", "after_stage_1", "after_stage_2"),
+                         [("every", -0.5, -0.5), ("first", -0.5, -1.5), ("none", -4.0, -1.5)])
+def test_stage_std_resets_at_every_first_or_no_boundary(reset, after_stage_1, after_stage_2):
+    """``stage_reset_std`` (``birotor train --stage-std``): the std is set back to log_std_init at every
+    stage boundary, only when leaving p_max 0 (stage 0), or never; a vanilla run refuses the option."""
+    from types import SimpleNamespace
+
+    from training.ppo import CurriculumCallback, make_model, make_vec_env
+
+    with pytest.raises(ValueError, match="applies only to the curriculum"):
+        TrainConfig(strategy="vanilla", stage_reset_std="first")
+    with pytest.raises(ValueError, match="stage_reset_std must be one of"):
+        TrainConfig(strategy="curriculum", stage_reset_std="sometimes")
+    config = TrainConfig(strategy="curriculum", timesteps=8192, stage_reset_std=reset, **{**SMALL, "n_steps": 64})
+    model = make_model(config, make_vec_env(config), None)
+    best = SimpleNamespace(best_state=None, restart=lambda stage: None)
+    cb = CurriculumCallback(config.schedule, best, config.log_std_init, config.stage_reset_std)
+    cb.init_callback(model)
+    for stage, std_before, expected in ((1, -4.0, after_stage_1), (2, -1.5, after_stage_2)):
+        with torch.no_grad():
+            model.policy.log_std.fill_(std_before)
+        model.num_timesteps = int(cb.bounds[stage - 1]) + 1
+        cb.on_step()
+        cb.on_rollout_end()
+        assert cb.stage == stage
+        assert torch.allclose(model.policy.log_std, torch.full_like(model.policy.log_std, expected)), (reset, stage)
+
+
 def test_linear_lr_schedule_anneals_to_zero_and_survives_a_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="lr_schedule must be one of"):
         TrainConfig(lr_schedule="cosine")

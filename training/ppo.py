@@ -84,6 +84,7 @@ from training.vec_env import BirotorVecEnv
 STRATEGIES = ("vanilla", "curriculum", "p2p")
 LR_SCHEDULES = ("constant", "linear")
 SELECTIONS = ("return20", "eval", "settling")
+STAGE_RESETS = ("every", "first", "none")  # TrainConfig.stage_reset_std
 SELECTION_TEXT = {
     "return20": "mean return of the last 20 training episodes (thesis 5.2.2)",
     "eval": "deterministic mean return over {n} validation starts",
@@ -171,7 +172,9 @@ class TrainConfig:
     gae_lambda: float = 0.95
     clip_range: float = 0.2
     ent_coef: float = 0.0
-    stage_reset_std: bool = True  # curriculum: each stage starts with log_std_init again (CurriculumCallback)
+    # curriculum: which stage boundaries set the exploration std back to log_std_init (CurriculumCallback):
+    # "every" one, only the "first" (leaving p_max 0, where hovering shrank it), or "none"
+    stage_reset_std: str = "every"
     select: str = "return20"  # or "eval" / "settling": scored on validation starts (BestModelCallback)
     eval_episodes: int = 50
     eval_every: int = 250_000
@@ -216,6 +219,11 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a positive finite number, got {v!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.stage_reset_std not in STAGE_RESETS:
+            raise ValueError(f"stage_reset_std must be one of {list(STAGE_RESETS)}, got {self.stage_reset_std!r}")
+        if self.strategy != "curriculum" and self.stage_reset_std != "every":
+            raise ValueError(f"--stage-std applies only to the curriculum (got stage_reset_std "
+                             f"{self.stage_reset_std!r} with strategy {self.strategy!r})")
         if self.select not in SELECTIONS:
             raise ValueError(f"select must be one of {list(SELECTIONS)}, got {self.select!r}")
         if self.init not in ("none", "pd"):
@@ -551,13 +559,14 @@ class CurriculumCallback(BaseCallback):
     """Advance the env's p_max through the (scaled) Table 6.4 stages; start each from the last stage's best."""
 
     def __init__(self, schedule: list[tuple[float, int]], best: BestModelCallback,
-                 stage_log_std: float | None = None) -> None:
+                 stage_log_std: float | None = None, reset: str = "every") -> None:
         super().__init__()
         self.schedule = schedule
         self.bounds = np.cumsum([n for _, n in schedule])
         self.best = best
         self.stage = 0
         self.stage_log_std = stage_log_std
+        self.reset = reset  # which boundaries set the std back to stage_log_std (STAGE_RESETS)
 
     def stage_at(self, timesteps: int) -> int:
         return min(int(np.searchsorted(self.bounds, timesteps, side="right")), len(self.schedule) - 1)
@@ -578,7 +587,7 @@ class CurriculumCallback(BaseCallback):
             return
         if self.best.best_state is not None:
             self.model.policy.load_state_dict(self.best.best_state)
-        if self.stage_log_std is not None:
+        if self.stage_log_std is not None and (self.reset == "every" or (self.reset == "first" and self.stage == 0)):
             # Fresh exploration for the new stage. Stage 0 (p_max 0: hovering at the goal) drives
             # the Gaussian's std from 0.61 to 0.02 (ent_coef 0), and from there PPO never learned
             # the tilting a horizontal start needs: every later stage left the box from (2, 0).
@@ -1014,8 +1023,7 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         )
     )
     if config.strategy == "curriculum":
-        callbacks.insert(0, CurriculumCallback(config.schedule, best,
-                                               config.log_std_init if config.stage_reset_std else None))
+        callbacks.insert(0, CurriculumCallback(config.schedule, best, config.log_std_init, config.stage_reset_std))
     handler_installed = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, stop.request) if handler_installed else None
     try:

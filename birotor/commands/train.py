@@ -83,6 +83,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "--log-std-init -2")
     parser.add_argument("--sde-sample-freq", type=int, default=None,
                         help="with --sde only: steps between new noise weights, -1 once per rollout (default 4)")
+    parser.add_argument("--stage-std", choices=("every", "first", "none"), default="every",
+                        help="curriculum only: the stage boundaries at which the exploration std is set back to "
+                             "--log-std-init: every one (default), only the first (leaving p_max 0, where hovering "
+                             "shrinks it to ~0.01), or none")
     parser.add_argument("--learning-rate", type=float, default=3e-4, help="Adam step size (default 3e-4)")
     parser.add_argument("--lr-schedule", choices=["constant", "linear"], default="constant",
                         help="linear: anneal the step size to 0 over the run (the curriculum: over each stage); "
@@ -137,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
         sde_sample_freq=args.sde_sample_freq if args.sde_sample_freq is not None else DEFAULT_SDE_SAMPLE_FREQ,
         learning_rate=args.learning_rate,
         lr_schedule=args.lr_schedule,
+        stage_reset_std=args.stage_std,
         target_kl=args.target_kl,
         select=args.select,
         checkpoint_every=args.checkpoint_every,
