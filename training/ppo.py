@@ -24,8 +24,9 @@
   1.25e7, 1e7, 1e7 steps, scaled by ``budget``. At each stage boundary (at a rollout's
   end) the envs switch to the next p_max and are reset, the policy is loaded with the
   finished stage's best parameters, its exploration noise is set back to ``log_std_init``
-  (``stage_reset_std``: hovering at p_max 0 shrinks the std to 0.02, too little to learn
-  the tilting of a horizontal start later), and the 20-episode window and the best return
+  (``stage_reset_std`` "every", the default: hovering at p_max 0 shrinks the std to 0.02, too
+  little to learn the tilting of a horizontal start later; "first": only on leaving p_max 0, so
+  that the later stages anneal it as a vanilla run does; "none"), and the 20-episode window and the best return
   are cleared (returns of different stages are not comparable). A schedule with a stage
   shorter than it takes to reach a rollout's end inside it is refused (the stage would be skipped).
 * **Steps**: learning goes in whole rollouts (``n_envs * n_steps`` steps), so a total that is
