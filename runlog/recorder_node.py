@@ -102,7 +102,6 @@ DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 JUMP_SLACK_NS = 500_000_000  # a /diagnostics stamp this far behind the latest step: sim time jumped back
 PROGRESS_EVERY = 10  # states written between two recorder/progress reports (the sim's RecorderPacer)
 DEFAULT_NICE = 0  # the recorder's scheduling niceness: unchanged (module doc, "Priority")
-BATCH_S = 0.005  # wall s the recorder lets messages gather after a wake-up (run)
 DRAIN_QUIET_S = 0.5  # at SIGINT/SIGTERM: serve until nothing arrived for this long (at most 2 s)
 
 
@@ -317,14 +316,7 @@ class RecorderNode(Node):
         if not Stop.requested:
             self.state_sub = self._subscribe("state", rm.JointState, rm.RELATIVE_TOPICS["state"], self._state)
         while not Stop.requested:
-            if spin(0.1):
-                # One wake-up for many messages: a lockstep step brings six or seven (state, /clock,
-                # odom, rotor_thrust, the commands) at different moments, and every wake-up costs a
-                # wait and a context switch on the two cores the loop's nodes share. The recorder's
-                # delay matters to no one (the sim paces on recorder/progress, recorder_max_lag).
-                time.sleep(BATCH_S)
-                while spin(0.0) and not Stop.requested:
-                    pass
+            spin(0.1)
             self.sim_clock.set(self.last_step_ns)
         # Drain what is already on its way, then close the file. Quiet for DRAIN_QUIET_S: longer than
         # a repair takes (a sample lost to a full shared-memory port is resent after the writer's
