@@ -142,7 +142,9 @@ def _flight(workdir: Path, tail: bool, mode: str, seconds: float) -> dict[str, A
     run = read_run(result.out)
     steps = int(final["steps"])
     counts = {t: n for t, n in run.message_counts.items() if t != "/diagnostics"}
+    short = [t for t, n in counts.items() if n < steps + 1]
     return {
+        "recorder_missing_s": _missing_steps(result.out, short, steps, plan.config.dt) if short else {},
         "steps": steps,
         "steps_per_second": float(final["steps_per_second"]),
         "late_steps": int(final["late_steps"]),
@@ -157,6 +159,18 @@ def _flight(workdir: Path, tail: bool, mode: str, seconds: float) -> dict[str, A
         "rss_mb": {k: round(v, 1) for k, v in result.rss_mb.items()},
         "wall_time": result.wall_time,
     }
+
+
+def _missing_steps(path: Path, topics: list[str], steps: int, dt: float) -> dict[str, list[float]]:
+    """Sim times (s) of the steps each of ``topics`` lacks in a lockstep recording (the recorder logs
+    a message at its stamp or answer tag: one per step), the first 10 per topic: where the loss was."""
+    from mcap.reader import make_reader
+
+    seen: dict[str, set[int]] = {t: set() for t in topics}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=topics):
+            seen[channel.topic].add(round(message.log_time / (dt * 1e9)))
+    return {t: [k * dt for k in sorted(set(range(steps + 1)) - ks)[:10]] for t, ks in seen.items()}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -186,7 +200,8 @@ def run(args: argparse.Namespace) -> int:
                               "fraction": round(f["steps_per_second"] / p["per_second"], 3),
                               # every round's recording, not only the best's: a short one names its topics
                               "steps": f["steps"], "recorder_short": {t: n for t, n in f["recorder_counts"].items()
-                                                                      if n < f["steps"] + 1}}
+                                                                      if n < f["steps"] + 1},
+                              "recorder_missing_s": f["recorder_missing_s"]}
                              for p, f in zip(pings, flights, strict=True)]
         results["recorder_complete_all_rounds"] = all(f["recorder_complete"] for f in flights)
         if not args.skip_realtime:
@@ -213,7 +228,8 @@ def run(args: argparse.Namespace) -> int:
     pp = results["ping_pong"]
     for i, r in enumerate(results["rounds"]):
         short = "; recorder short of steps + 1 = " + ", ".join(
-            f"{t} {n}/{r['steps'] + 1}" for t, n in r["recorder_short"].items()) if r["recorder_short"] else ""
+            f"{t} {n}/{r['steps'] + 1} (missing at t = {', '.join(f'{x:g}' for x in r['recorder_missing_s'][t])} s)"
+            for t, n in r["recorder_short"].items()) if r["recorder_short"] else ""
         print(f"round {i + 1}: ping-pong {r['ping_pong_per_second']:8.0f} round trips/s, lockstep "
               f"{r['lockstep_steps_per_second']:6.0f} steps/s ({r['fraction']:.0%}){short}")
     print(f"best of {len(results['rounds'])} rounds:")

@@ -430,3 +430,29 @@ def test_graph_writer_qos_is_what_the_graph_writers_offer() -> None:
     assert (mine["history"], mine["depth"]) == ("keep_last", 1000)  # the writer's own; discovery has neither
     assert {**mine, "history": "unknown", "depth": 0} == GRAPH_WRITER_QOS
     assert GRAPH_WRITER_QOS["reliability"] == "reliable"
+
+
+def test_bench_names_the_steps_a_short_recording_lacks(tmp_path):
+    """``birotor bench loop`` reports where a topic recorded fewer messages than steps + 1: the sim
+    times of the missing steps (by log time, the recorder's stamp or answer tag)."""
+    from rclpy.serialization import serialize_message
+
+    from birotor.bench_loop import _missing_steps
+    from runlog.writer import RunWriter
+    from sim_node import ros_messages as rm
+    from sim_node.params import VehicleParams
+
+    v = VehicleParams.no_tail()
+    path = tmp_path / "short.mcap"
+    w = RunWriter(path, {"vehicle": v.to_dict(), "mode": "lockstep"})
+    w.add_channel("/clock", rm.CLOCK_TYPE)
+    w.add_channel("/birotor/state", rm.RELATIVE_TOPICS["state"])
+    for k in range(11):
+        t = k * 10_000_000
+        if k not in (0, 7):
+            w.write("/clock", serialize_message(rm.clock_msg(t)), t)
+        w.write("/birotor/state", serialize_message(rm.state_msg(v, t, np.full(6, 0.1), np.zeros(3))), t)
+    w.close()
+    missing = _missing_steps(path, ["/clock", "/birotor/state"], 10, 0.01)
+    assert missing["/birotor/state"] == []
+    assert missing["/clock"] == pytest.approx([0.0, 0.07])
