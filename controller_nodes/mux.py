@@ -37,7 +37,12 @@ tag was already forwarded is dropped (the simulator would count it stale anyway)
 source's repeated answer to state 0 while that is the newest forwarded: the controllers' start-up
 retry (:data:`controller_nodes.answering.START_RETRY_S`), for a first answer that was lost. A state
 stamped 0 starts a new run: the forwarded-tag memory, the selection and the schedule start again. The outputs are opened
-only once every source's thrust topic has a publisher (``wait_for_sources``, default true).
+only once every source's thrust topic has a publisher (``wait_for_sources``, default true), and
+the first answer is forwarded only once each output has matched ``wait_for_subscribers`` readers
+(default 0; ``birotor fly``: 2, the sim's and the recorder's): discovery completes on each side
+at its own moment, and a sample written before the writer matched a reader never reaches it, so
+the recorder could miss the answer to state 0 though the sim saw the mux. Answers that come
+meanwhile are held, and the latest forwarded when the outputs open.
 A source is alive by its thrust messages (and, from the first answer to a state stamped 0,
 for one timeout before its own first one: a slow starter is not skipped for a faster backup). Messages are
 forwarded serialized, as they came (``raw=True``: no decoding on the loop's critical path).
@@ -118,6 +123,7 @@ def config_from_parameters(node: Node) -> MuxConfig:
         swap_to=str(param(node, "swap_to", "")),
         output=str(param(node, "output", "cmd")),
         wait_for_sources=as_bool(param(node, "wait_for_sources", True), "wait_for_sources"),
+        wait_for_subscribers=as_int(param(node, "wait_for_subscribers", 0), "wait_for_subscribers"),
         realtime_priority=as_int(param(node, "realtime_priority", 0), "realtime_priority"),
     )
 
@@ -218,7 +224,8 @@ class MuxNode(Node):
             self.pub_tail = self.create_publisher(Float64, f"{out}/tail_torque", RECORDED)
         self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RECORDED)
         realtime_scheduling(self, self.cfg.realtime_priority)
-        self.core.open = True
+        self._wait_for_subscribers()
+        self.core.start()  # forwards an answer held meanwhile
         sim_clock = self.sim_clock
         core = self.core
         while not Stop.requested:
@@ -234,6 +241,20 @@ class MuxNode(Node):
             if core.latest_tag is not None:
                 sim_clock.set(core.latest_tag)
         return 0
+
+    def _wait_for_subscribers(self) -> None:
+        """Until each output has matched ``wait_for_subscribers`` readers (on the writer's side: a
+        reader that sees the mux is not yet one its samples reach). The answers that come meanwhile
+        are held (MuxCore), not forwarded into a sample no reader gets."""
+        need = self.cfg.wait_for_subscribers
+        pubs = [p for p in (self.pub_tail, self.pub_thrust) if p is not None]
+        last_log = time.monotonic()
+        while not Stop.requested and any(p.get_subscription_count() < need for p in pubs):
+            self.executor_.spin_once(0.02)
+            if time.monotonic() - last_log > 5.0:
+                last_log = time.monotonic()
+                self.get_logger().info(f"waiting for {need} subscribers on "
+                                       f"{[p.topic_name for p in pubs if p.get_subscription_count() < need]}")
 
     def close(self) -> None:
         pass

@@ -51,10 +51,14 @@ class MuxConfig:
     swap_to: str = ""
     output: str = "cmd"
     wait_for_sources: bool = True
+    wait_for_subscribers: int = 0  # readers each output must have matched before the first forward
     realtime_priority: int = 0  # SCHED_FIFO priority of every thread of the node (0: normal)
 
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
+        if isinstance(self.wait_for_subscribers, bool) or not isinstance(self.wait_for_subscribers, int) \
+                or self.wait_for_subscribers < 0:
+            raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {self.wait_for_subscribers!r}")
         names = [s.name for s in self.sources]
         if not names:
             raise ValueError("the mux needs at least one source (parameter sources)")
@@ -108,6 +112,14 @@ class MuxCore:
         self.last_reason = ""
         self.latest_tag: int | None = None  # the newest tag any source answered (sim time, ns)
         self._selecting = False
+
+    def start(self) -> None:
+        """Open the outputs (the node's are matched): from now on answers are forwarded, first the
+        active source's latest answer if one came meanwhile (the answer to state 0 a sim that
+        started before the outputs were matched waits for)."""
+        self.open = True
+        if self.active is not None and self.sources[self.active].thrust is not None:
+            self.forward(self.sources[self.active])
 
     # --- selection -----------------------------------------------------------------------
     def choose(self, judge_timeouts: bool = True) -> str | None:

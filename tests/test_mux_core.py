@@ -174,3 +174,18 @@ def test_a_retry_that_revives_a_timed_out_source_is_forwarded_once() -> None:
     assert h.core.select("b") == "" and h.core.update() and h.core.select("a") == "" and h.core.update()
     assert h.core.active == "a" and h.tags() == [0, 0]
 
+
+def test_answers_before_the_outputs_open_are_held_and_the_latest_goes_out_at_start() -> None:
+    """wait_for_subscribers: the node opens the outputs (MuxCore.start) once they are matched; an answer
+    that came before is not lost: start forwards the active source's latest one, once."""
+    h = Harness()
+    h.core.open = False
+    h.answer("a", 0)
+    assert h.tags() == [] and h.core.active == "a"
+    h.core.start()
+    assert h.tags() == [0]
+    h.answer("a", 1)
+    assert h.tags() == [0, STEP]
+    with pytest.raises(ValueError, match="wait_for_subscribers"):
+        MuxConfig(sources=(MuxSource("a", "controllers/a/cmd", 1, 0.5),), wait_for_subscribers=-1)
+

@@ -222,12 +222,15 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
     assert graph.wait("sim", 10) == 0
 
 
-def test_a_lost_first_answer_is_retried_through_the_mux(graph: Graph) -> None:
-    """The start-up race, staged: the controller's answer to state 0 goes through the mux while the
-    mux's output has no reader (as when its writer has not yet matched the sim's reader: the sample
-    is gone). The probe, as the sim does, keeps re-publishing state 0; once it subscribes to
-    ``cmd/thrust`` the answer to state 0 reaches it, by the controller's retry
-    (START_RETRY_S after its answer) and the mux's forwarding of it, not after the sim's 10 s."""
+@pytest.mark.parametrize("wait_for_subscribers", [0, 1])
+def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wait_for_subscribers: int) -> None:
+    """The start-up race, staged: the controller answers state 0 while the mux's output has no
+    reader (as when its writer has not yet matched the sim's or the recorder's reader: a sample
+    written then is gone). The probe, as the sim does, keeps re-publishing state 0 and subscribes
+    to ``cmd/thrust`` later. With ``wait_for_subscribers`` 1 the mux holds the answer until its
+    output matched that reader and forwards it then (no retry needed); with 0 (a hand-started mux)
+    the answer is lost and the controller's retry (START_RETRY_S after its answer), forwarded by
+    the mux, brings it, not the sim's 10 s wait."""
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
@@ -237,10 +240,10 @@ def test_a_lost_first_answer_is_retried_through_the_mux(graph: Graph) -> None:
     from sim_node.params import VehicleParams
 
     graph.start_node("controller", "pd", {"use_sim_time": True, "output": "controllers/pd/cmd"})
-    graph.start_node("mux", "mux", {"sources": ["pd"]})
+    graph.start_node("mux", "mux", {"sources": ["pd"], "wait_for_subscribers": wait_for_subscribers})
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
     answers: list[float] = []  # when the controller's answers to state 0 came
-    forwarded: list[int | None] = []
+    forwarded: list[tuple[int | None, int]] = []  # (tag, controller answers so far)
     try:
         vehicle = VehicleParams.no_tail()
         state0 = rm.state_msg(vehicle, 0, np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0]), np.zeros(3))
@@ -253,9 +256,9 @@ def test_a_lost_first_answer_is_retried_through_the_mux(graph: Graph) -> None:
         pub.publish(state0)
         assert probe.spin_until(lambda: bool(answers), 10), graph.log("pd")
         probe.spin_until(lambda: False, 0.2)
-        assert len(answers) == 1  # forwarded by the mux to no one: lost
+        assert len(answers) == 1  # forwarded by the mux to no one (lost), or held
         sub = probe.node.create_subscription(Float64MultiArray, "cmd/thrust",
-                                             lambda m: forwarded.append(thrust_tag(m)), RELIABLE)
+                                             lambda m: forwarded.append((thrust_tag(m), len(answers))), RELIABLE)
         assert probe.spin_until(lambda: sub.get_publisher_count() >= 1, 10)
         start = time.monotonic()
         while not forwarded and time.monotonic() - start < 5.0:  # the sim's REPUBLISH_S
@@ -263,9 +266,12 @@ def test_a_lost_first_answer_is_retried_through_the_mux(graph: Graph) -> None:
             probe.spin_until(lambda: bool(forwarded), 0.05)
     finally:
         probe.close()
-    assert forwarded[:1] == [0], (forwarded, graph.log("pd"), graph.log("mux"))
-    gaps = np.diff(answers)
-    assert len(answers) >= 2 and gaps.min() >= START_RETRY_S - 0.05, answers  # one retry a START_RETRY_S at most
+    assert [tag for tag, _ in forwarded[:1]] == [0], (forwarded, graph.log("pd"), graph.log("mux"))
+    if wait_for_subscribers:
+        assert forwarded[0][1] == 1, (forwarded, answers)  # the held first answer, no retry
+    else:
+        assert forwarded[0][1] >= 2, (forwarded, answers)  # the retry
+        assert np.diff(answers).min() >= START_RETRY_S - 0.05, answers  # one retry a START_RETRY_S at most
 
 
 def test_reset_service_restarts_the_run(graph: Graph) -> None:

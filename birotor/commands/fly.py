@@ -106,12 +106,14 @@ class FlyPlan:
     def controller_params(self, spec: ControllerSpec) -> dict[str, Any]:
         return {**spec.params(self.vehicle, self.goal, self.config), "realtime_priority": self.realtime_priority}
 
-    def mux_params(self) -> dict[str, Any]:
-        # use_sim_time as every node (INTERFACES.md); no /clock subscription (birotor.ros_util.SimClock)
+    def mux_params(self, recorded: bool = True) -> dict[str, Any]:
+        # use_sim_time as every node (INTERFACES.md); no /clock subscription (birotor.ros_util.SimClock).
+        # wait_for_subscribers: the mux forwards once its outputs have matched the sim's command reader
+        # and (recorded) the recorder's, so that neither misses the answer to state 0.
         params: dict[str, Any] = {
             "use_sim_time": True, "sources": [c.name for c in self.controllers], "tail": self.vehicle.tail,
             "select": self.controllers[0].name, "swap_at": float(self.swap_at), "swap_to": self.swap_to,
-            "realtime_priority": self.realtime_priority,
+            "realtime_priority": self.realtime_priority, "wait_for_subscribers": 1 + int(recorded),
         }
         for i, c in enumerate(self.controllers):
             params[f"{c.name}.topic"] = f"controllers/{c.name}/cmd"

@@ -284,7 +284,7 @@ def full_graph(opts: LaunchOptions) -> list[NodeSpec]:
     specs = [_sim(opts, plan, len(plan.controllers))]
     specs += [NodeSpec("birotor_control", "controller_node", c.name, ns, plan.controller_params(c))
               for c in plan.controllers]
-    specs.append(NodeSpec("birotor_control", "cmd_mux", "mux", ns, plan.mux_params()))
+    specs.append(NodeSpec("birotor_control", "cmd_mux", "mux", ns, plan.mux_params(recorded=opts.record)))
     if opts.record:
         specs.append(_recorder(opts, plan))
     return specs + _tf(opts, plan)

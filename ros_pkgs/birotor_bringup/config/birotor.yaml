@@ -62,6 +62,7 @@
     swap_to: ""
     output: cmd                # forwards to cmd/thrust, cmd/tail_torque (the simulator's input)
     wait_for_sources: true
+    wait_for_subscribers: 0    # readers each output must match before the first forward (launch: sim + recorder)
     pd:
       topic: controllers/pd/cmd
       priority: 2              # the higher, the earlier it is chosen when the selected source is dead
