@@ -509,6 +509,7 @@ class SimCore:
             self.jitter.append(abs((now - self._last_tick) - period))
         if now - due > period:
             self.count.missed_steps += 1
+            self.problem(f"missed step {self.k}: its tick came {1e3 * (now - due):.1f} ms late")
         self._last_tick = now
 
     def _problem_counts(self) -> tuple[int, int, int, int, int]:
