@@ -8,10 +8,12 @@ Each command module defines ``HELP`` (one line), ``configure(parser)`` and
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import importlib.util
 import os
 import select
+import signal
 import sys
 
 from birotor import __version__
@@ -46,6 +48,9 @@ def _stdout_closed() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    # `kill -USR1 <pid>` prints every thread's Python stack to stderr (the nodes' stderr is their
+    # log): what a hung command or node is doing, without a debugger.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     commands = _available()
     top = argparse.ArgumentParser(
         prog="birotor",

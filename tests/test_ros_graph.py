@@ -327,7 +327,17 @@ def test_fly_interrupted_leaves_no_process_behind(tmp_path: Path) -> None:
         time.sleep(1.0)
         assert processes_mentioning(logs), "the graph did not start"
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        try:
+            _, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # seen once (2026-12-17, fresh clone): say where it hangs
+            report = _hang_report(proc.pid, logs)
+            proc.send_signal(signal.SIGUSR1)  # birotor.cli: every thread's Python stack to stderr
+            try:
+                _, err = proc.communicate(timeout=3)
+            except subprocess.TimeoutExpired as exc:
+                raw = exc.stderr or ""
+                err = raw.decode(errors="replace") if isinstance(raw, bytes) else raw
+            pytest.fail(f"fly did not end within 60 s of SIGINT:\n{report}\n--- fly's stderr:\n{err[-6000:]}")
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -336,6 +346,21 @@ def test_fly_interrupted_leaves_no_process_behind(tmp_path: Path) -> None:
     assert not processes_mentioning(logs)
     run = read_run(tmp_path / "run.mcap")  # the recorder finished what it had
     assert not run.partial and len(run.state) > 0
+
+
+def _hang_report(pid: int, logs: Path) -> str:
+    """A hung process's state, its threads' kernel wait channels, its children and the nodes' last log lines."""
+    lines = []
+    for name in ("status", "wchan"):
+        text = _read(Path(f"/proc/{pid}/{name}"))
+        lines.append(f"{name}: " + " ".join(ln for ln in text.splitlines() if name == "wchan" or
+                                            ln.startswith(("State", "Threads"))))
+    for task in sorted(Path(f"/proc/{pid}/task").glob("*")):
+        lines.append(f"thread {task.name} {_read(task / 'comm').strip()}: {_read(task / 'wchan')}")
+    lines.append(f"processes of the graph alive: {processes_mentioning(logs)}")
+    for log in sorted(logs.glob("*.log")):
+        lines += [f"--- {log.name}", *_read(log).splitlines()[-5:]]
+    return "\n".join(lines)
 
 
 def _read(path: Path) -> str:
