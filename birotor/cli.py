@@ -51,6 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     # `kill -USR1 <pid>` prints every thread's Python stack to stderr (the nodes' stderr is their
     # log): what a hung command or node is doing, without a debugger.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
+    # SIGINT stops every command (KeyboardInterrupt: fly stops its graph, train saves a checkpoint),
+    # also when it was started with SIGINT ignored, as a script's background job (`cmd &`) is: Python
+    # then leaves SIGINT ignored, and `kill -INT` did nothing (rclpy's tools override it too).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     commands = _available()
     top = argparse.ArgumentParser(
         prog="birotor",

@@ -316,10 +316,14 @@ def test_reset_service_restarts_the_run(graph: Graph) -> None:
 
 
 def test_fly_interrupted_leaves_no_process_behind(tmp_path: Path) -> None:
+    """SIGINT stops the flight, its nodes and keeps what was recorded; also for a fly started with
+    SIGINT ignored, as a script's background job (``birotor fly ... &``) is (Python then keeps it
+    ignored unless told otherwise: this test once flew its whole 60 s, run from such a job)."""
     logs = tmp_path / "flylogs"
     proc = subprocess.Popen([sys.executable, "-m", "birotor.cli", "fly", "--duration", "60", "--mode", "realtime",
                              "--out", str(tmp_path / "run.mcap"), "--logs", str(logs)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and "running realtime" not in _read(logs / "sim.log"):
