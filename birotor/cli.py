@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # `kill -USR1 <pid>` prints every thread's Python stack to stderr (the nodes' stderr is their
     # log): what a hung command or node is doing, without a debugger.
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    if sys.__stderr__ is not None:  # fd 2 itself: sys.stderr may be a capture without a file descriptor
+        faulthandler.register(signal.SIGUSR1, all_threads=True, file=sys.__stderr__)
     # SIGINT stops every command (KeyboardInterrupt: fly stops its graph, train saves a checkpoint),
     # also when it was started with SIGINT ignored, as a script's background job (`cmd &`) is: Python
     # then leaves SIGINT ignored, and `kill -INT` did nothing (rclpy's tools override it too).
