@@ -15,6 +15,7 @@ import os
 import select
 import signal
 import sys
+import threading
 
 from birotor import __version__
 
@@ -55,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     # SIGINT stops every command (KeyboardInterrupt: fly stops its graph, train saves a checkpoint),
     # also when it was started with SIGINT ignored, as a script's background job (`cmd &`) is: Python
     # then leaves SIGINT ignored, and `kill -INT` did nothing (rclpy's tools override it too).
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    if threading.current_thread() is threading.main_thread():  # (signal.signal works there only)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     commands = _available()
     top = argparse.ArgumentParser(
         prog="birotor",
