@@ -445,7 +445,18 @@ def test_parameters_are_readable_and_read_only_and_sim_time_needs_no_clock_subsc
         assert probe.spin_until(future.done, 10)
         (result,) = future.result().results
         assert not result.successful and "read-only" in result.reason, result
-        subs = dict(probe.node.get_subscriber_names_and_types_by_node("sim", "/birotor"))
+        # The graph cache learns a node's endpoints a moment after its services answer (seen once in a
+        # fresh clone: NodeNameNonExistentError): wait until it lists the sim's command subscription.
+        subs: dict[str, list[str]] = {}
+
+        def sim_subscriptions_known() -> bool:
+            try:
+                subs.update(probe.node.get_subscriber_names_and_types_by_node("sim", "/birotor"))
+            except Exception:  # rclpy's NodeNameNonExistentError: not in this participant's cache yet
+                return False
+            return "/birotor/cmd/thrust" in subs
+
+        assert probe.spin_until(sim_subscriptions_known, 10), subs
         assert "/clock" not in subs, subs  # no /clock subscription of its own
     finally:
         probe.close()
