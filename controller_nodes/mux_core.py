@@ -78,7 +78,7 @@ class _Source:
     def __init__(self, spec: MuxSource) -> None:
         self.spec = spec
         self.thrust: bytes | None = None  # serialized: forwarded as it came
-        self.tag: int | None = None  # thrust's tag
+        self.tag: int | None = None  # thrust's answer tag (thrust_tag_raw), set with it
         self.retry = False  # thrust is this source's second answer to state 0 in a row (MuxCore.forward)
         self.tail: bytes | None = None
         self.seen: float | None = None  # steady clock
@@ -193,10 +193,9 @@ class MuxCore:
         A source's second answer to state 0 in a row (``retry``: the controllers' start-up retry,
         :meth:`controller_nodes.answering.Answerer.repeat`) goes out again while state 0's is the
         newest forwarded (the first may not have reached the sim), also when it revives the source."""
-        msg = src.thrust
+        msg, tag = src.thrust, src.tag  # (the tag parsed once, in on_thrust)
         if not self.open or msg is None:
             return
-        tag = thrust_tag_raw(msg)
         if tag is not None and self.forwarded is not None and tag <= self.forwarded \
                 and not (src.retry and tag == self.forwarded == 0):
             return
