@@ -54,6 +54,7 @@ from __future__ import annotations
 import re
 import sys
 import time
+from collections.abc import Callable
 from functools import partial
 from typing import Any
 
@@ -212,19 +213,20 @@ class MuxNode(Node):
     def run(self) -> int:
         spin = self.executor_.spin_once
         if self.cfg.wait_for_sources:
-            last_log = time.monotonic()
-            while not Stop.requested and not all(s.get_publisher_count() >= 1 for s in self.subs):
-                spin(0.02)
-                if time.monotonic() - last_log > 5.0:
-                    last_log = time.monotonic()
-                    missing = [s.topic_name for s in self.subs if s.get_publisher_count() < 1]
-                    self.get_logger().info(f"waiting for source publishers on {missing}")
+            self._wait_while_missing(
+                lambda: [s.topic_name for s in self.subs if s.get_publisher_count() < 1], "source publishers")
         out = self.cfg.output
         if self.cfg.tail:
             self.pub_tail = self.create_publisher(Float64, f"{out}/tail_torque", RECORDED)
         self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RECORDED)
         realtime_scheduling(self, self.cfg.realtime_priority)
-        self._wait_for_subscribers()
+        # Each output must have matched wait_for_subscribers readers (on the writer's side: a reader
+        # that sees the mux is not yet one its samples reach); the answers that come meanwhile are
+        # held (MuxCore), not forwarded into a sample no reader gets.
+        need = self.cfg.wait_for_subscribers
+        pubs = [p for p in (self.pub_tail, self.pub_thrust) if p is not None]
+        self._wait_while_missing(
+            lambda: [p.topic_name for p in pubs if p.get_subscription_count() < need], f"{need} subscribers")
         self.core.start()  # forwards an answer held meanwhile
         sim_clock = self.sim_clock
         core = self.core
@@ -242,19 +244,15 @@ class MuxNode(Node):
                 sim_clock.set(core.latest_tag)
         return 0
 
-    def _wait_for_subscribers(self) -> None:
-        """Until each output has matched ``wait_for_subscribers`` readers (on the writer's side: a
-        reader that sees the mux is not yet one its samples reach). The answers that come meanwhile
-        are held (MuxCore), not forwarded into a sample no reader gets."""
-        need = self.cfg.wait_for_subscribers
-        pubs = [p for p in (self.pub_tail, self.pub_thrust) if p is not None]
+    def _wait_while_missing(self, missing: Callable[[], list[str]], what: str) -> None:
+        """Serve the node until ``missing()`` (topics still lacking their ``what``) is empty or a
+        stop is requested; every 5 s the log says which are still missing."""
         last_log = time.monotonic()
-        while not Stop.requested and any(p.get_subscription_count() < need for p in pubs):
+        while not Stop.requested and missing():
             self.executor_.spin_once(0.02)
             if time.monotonic() - last_log > 5.0:
                 last_log = time.monotonic()
-                self.get_logger().info(f"waiting for {need} subscribers on "
-                                       f"{[p.topic_name for p in pubs if p.get_subscription_count() < need]}")
+                self.get_logger().info(f"waiting for {what} on {missing()}")
 
     def close(self) -> None:
         pass
