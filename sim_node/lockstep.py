@@ -357,9 +357,10 @@ class SimCore:
         self._pub_wall: dict[int, float] = {}
         self.latency = SampleRing(100_000)  # the last ~17 min at 100 Hz
         self.jitter = SampleRing(100_000)
-        # numpy's first percentile takes ~20 ms (lazy set-up), later ones ~0.3 ms: it came with the
-        # first report that had samples, in a realtime run's first step, whose next tick then came
-        # 10-12 ms late (the missed step of about every other 60 s realtime benchmark).
+        # numpy's first percentile takes ~20 ms (lazy set-up, mostly importing numpy.ma), later ones
+        # ~0.3 ms: it came with the first report that had samples, in a realtime run's first step,
+        # whose next tick then came 10-12 ms late (the missed step of about every other 60 s
+        # realtime benchmark).
         percentile_ms([0.0], 50)
         self.wall_start: float | None = None
         self.wall_end: float | None = None

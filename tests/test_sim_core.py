@@ -391,16 +391,18 @@ def test_status_level_says_how_things_stand_now_and_the_counters_keep_the_histor
 
 def test_a_sim_core_is_built_with_numpy_percentile_warm() -> None:
     """The realtime loop's first report with samples must not pay numpy's first-percentile set-up
-    (~20 ms, two 10 ms periods): SimCore's construction pays it. Checked in a fresh interpreter."""
+    (~20 ms, two 10 ms periods: most of it the lazy import of ``numpy.ma``): SimCore's construction
+    pays it. Checked in a fresh interpreter by that import, not by a time (the machines are noisy)."""
     import subprocess
     import sys
 
     code = (
-        "import time\n"
-        "from sim_node.lockstep import SimCore, SimNodeConfig, percentile_ms\n"
+        "import sys\n"
+        "from sim_node.lockstep import SimCore, SimNodeConfig\n"
         "from sim_node.params import VehicleParams\n"
+        "before = 'numpy.ma' in sys.modules\n"
         "SimCore(SimNodeConfig(vehicle=VehicleParams.no_tail(), mode='realtime'))\n"
-        "t = time.perf_counter(); percentile_ms([1.0, 2.0, 3.0], 99); print(time.perf_counter() - t)\n"
+        "print(before, 'numpy.ma' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert float(out.stdout.split()[-1]) < 0.005, out.stdout  # a warm call takes ~0.3 ms; a cold one ~20
+    assert out.stdout.split()[-2:] == ["False", "True"], out.stdout  # not imported before; set up by SimCore
