@@ -226,11 +226,11 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
 def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wait_for_subscribers: int) -> None:
     """The start-up race, staged: the controller answers state 0 while the mux's output has no
     reader (as when its writer has not yet matched the sim's or the recorder's reader: a sample
-    written then is gone). The probe, as the sim does, keeps re-publishing state 0 and subscribes
-    to ``cmd/thrust`` later. With ``wait_for_subscribers`` 1 the mux holds the answer until its
-    output matched that reader and forwards it then (no retry needed); with 0 (a hand-started mux)
-    the answer is lost and the controller's retry (START_RETRY_S after its answer), forwarded by
-    the mux, brings it, not the sim's 10 s wait."""
+    written then is gone). The probe subscribes to ``cmd/thrust`` later. With ``wait_for_subscribers``
+    1 the mux holds the answer until its output matched that reader and forwards it then (state 0
+    is not re-published, so no retry can bring it); with 0 (a hand-started mux) the answer is lost,
+    the probe keeps re-publishing state 0 as the sim does, and the controller's retry
+    (START_RETRY_S after its answer), forwarded by the mux, brings it, not the sim's 10 s wait."""
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
@@ -261,8 +261,9 @@ def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wa
                                              lambda m: forwarded.append((thrust_tag(m), len(answers))), RELIABLE)
         assert probe.spin_until(lambda: sub.get_publisher_count() >= 1, 10)
         start = time.monotonic()
-        while not forwarded and time.monotonic() - start < 5.0:  # the sim's REPUBLISH_S
-            pub.publish(state0)
+        while not forwarded and time.monotonic() - start < 5.0:
+            if not wait_for_subscribers:  # as the sim does (REPUBLISH_S); held, the answer needs no retry
+                pub.publish(state0)
             probe.spin_until(lambda: bool(forwarded), 0.05)
     finally:
         probe.close()
@@ -333,7 +334,7 @@ def test_fly_interrupted_leaves_no_process_behind(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGINT)
         try:
             _, err = proc.communicate(timeout=60)
-        except subprocess.TimeoutExpired:  # seen once (2026-12-17, fresh clone): say where it hangs
+        except subprocess.TimeoutExpired:  # (once: the ignored SIGINT above) should it hang again, say where
             report = _hang_report(proc.pid, logs)
             proc.send_signal(signal.SIGUSR1)  # birotor.cli: every thread's Python stack to stderr
             try:
