@@ -28,6 +28,14 @@ from sim_node.params import VehicleParams
 START_RETRY_S = 1.0
 
 
+def _stamped_zero(data: bytes) -> bool:
+    """A serialized state's header stamp is 0 (False for one too short to hold a stamp)."""
+    try:
+        return cdr.stamp_ns(data) == 0
+    except ValueError:
+        return False
+
+
 class BadState(ValueError):
     """A state message the controller cannot use (its stamp, when known, in ``t_ns``)."""
 
@@ -66,17 +74,11 @@ class Answerer:
         monotonic s; None: never) is answered again: that answer has not reached the sim. The
         mux forwards such a retry (:class:`controller_nodes.mux_core.MuxCore`)."""
         if data == self._last:
-            if now is None or now - self._last_at < START_RETRY_S or self._stamp(data) != 0:
+            if now is None or now - self._last_at < START_RETRY_S or not _stamped_zero(data):
                 return True
         self._last = bytes(data)
         self._last_at = now if now is not None else 0.0
         return False
-
-    def _stamp(self, data: bytes) -> int | None:
-        try:
-            return self._decoder.decode(data)[0]
-        except ValueError:
-            return None
 
     def state(self, data: bytes) -> tuple[int, np.ndarray]:
         """The stamp (ns) and the SPEC state vector of a serialized JointState."""
