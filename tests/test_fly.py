@@ -204,10 +204,17 @@ def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: 
     import time
 
     frozen: dict[str, float] = {}
+    part = tmp_path / "run.mcap.part"
 
     def freeze(graph) -> None:
+        # Frozen once the loop steps: the recording has grown past what the recorder wrote before
+        # the first step (a chunk closes every second of sim time). Frozen at "running lockstep"
+        # instead, the recorder could stop before the mux's writer matched it, and the mux then
+        # holds the loop's first answer until it is thawed (wait_for_subscribers): no pacing to see.
         rec = graph.procs["recorder"]
-        if "at" not in frozen and "running lockstep" in graph.log("sim"):
+        if "start_size" not in frozen and "running lockstep" in graph.log("sim"):
+            frozen["start_size"] = part.stat().st_size
+        elif "at" not in frozen and "start_size" in frozen and part.stat().st_size > frozen["start_size"]:
             rec.send_signal(signal.SIGSTOP)
             frozen["at"] = time.monotonic()
         elif "at" in frozen and "thawed" not in frozen and time.monotonic() - frozen["at"] > 1.0:
