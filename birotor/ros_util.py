@@ -11,6 +11,7 @@ Profiling: with ``BIROTOR_PROFILE=DIR`` in the environment (the graph's processe
 
 from __future__ import annotations
 
+import faulthandler
 import gc
 import os
 import re
@@ -338,6 +339,10 @@ def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> in
     ``node.run()`` until done or SIGINT/SIGTERM, then a clean shutdown."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     Stop.install()
+    # `kill -USR1 <pid>`: every thread's Python stack to stderr (the node's log), also for the installed
+    # executables of ros_pkgs, which start here without birotor.cli (that registers the same).
+    if sys.__stderr__ is not None:
+        faulthandler.register(signal.SIGUSR1, all_threads=True, file=sys.__stderr__)
     node = None
     code = 0
     try:
