@@ -338,7 +338,12 @@ class SimNode(Node):
         self._restart()
         self.publish_diagnostics()
         if not core.lockstep:
+            waited = time.perf_counter()
             self._await_start()  # the run's wall clock starts with the first accepted command
+            waited = time.perf_counter() - waited
+            self.get_logger().info(f"first command after {waited:.3f} s: the realtime clock starts"
+                                   if core.answered or core.thrust_time_ns is not None else
+                                   f"no command after {waited:.3f} s: the realtime clock starts on cut motors")
         core.wall_start = time.perf_counter()
         self.pacer.start(core.wall_start)
         period = cfg.sim.dt

@@ -93,8 +93,8 @@ def _cuts_since(diags: list[dict[str, str]], step: int, until: int | None = None
 # --- 1. a controller SIGKILLed mid-flight, with a fallback source, then the fallback too ----------------
 @pytest.fixture(scope="module")
 def controller_kills(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """Controllers a and b through the mux, realtime from (0.5, 0): a SIGKILLed ~1 s in (b takes
-    over), then b ~3 s in (no source left: the sim cuts the motors, the vehicle leaves the box)."""
+    """Controllers a and b through the mux, realtime from (0.5, 0): a SIGKILLed at sim time 1 s (b takes
+    over), then b at 3 s (no source left: the sim cuts the motors, the vehicle leaves the box)."""
     tmp = tmp_path_factory.mktemp("kills")
     out = tmp / "run.mcap"
     names = ["a", "b"]
@@ -107,11 +107,19 @@ def controller_kills(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]
         g.start_node("sim", "sim", {"mode": "realtime", "duration": 10.0, "start": [0.5, 0.0],
                                     "wait_for_subscribers": len(names) + 1, "wait_for_recorder": True,
                                     "settle_time": SETTLE, "exit_when_done": True, "command_timeout": 0.1})
-        _wait_log(g, "sim", "running realtime")
-        time.sleep(1.0)
-        g.procs["a"].send_signal(signal.SIGKILL)
-        time.sleep(2.0)
-        g.procs["b"].send_signal(signal.SIGKILL)
+        # The kills go by sim time (/clock), not by wall time since "running realtime": the realtime
+        # clock starts only at the first accepted command. In CI (2026-12-17) a killed 1 s after
+        # "running realtime" died before step 10, so the switch gap fell out of what the test looks
+        # at (likely a first answer lost and retried 1 s later: not seen).
+        probe = _ClockProbe(int(g.env["ROS_DOMAIN_ID"]))
+        try:
+            _wait_log(g, "sim", "running realtime")
+            probe.spin_until(1_000_000_000, timeout=30.0)
+            g.procs["a"].send_signal(signal.SIGKILL)
+            probe.spin_until(3_000_000_000, timeout=30.0)
+            g.procs["b"].send_signal(signal.SIGKILL)
+        finally:
+            probe.close()
         rc = g.wait("sim", 60)
         assert rc == 0, g.log("sim")
         assert g.stop(["recorder"], timeout=10) == {"recorder": 0}, g.log("recorder")
@@ -198,6 +206,13 @@ class _ClockProbe:
 
     def _on_clock(self, msg: Any) -> None:
         self.latest = max(self.latest, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+
+    def spin_until(self, t_ns: int, timeout: float) -> None:
+        """Spin until /clock has reached ``t_ns`` (sim ns); an AssertionError after ``timeout`` wall s."""
+        deadline = time.monotonic() + timeout
+        while self.latest < t_ns:
+            assert time.monotonic() < deadline, f"/clock at {self.latest} ns after {timeout} s, waiting for {t_ns}"
+            self.executor.spin_once(timeout_sec=0.01)
 
     def spin_for(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
