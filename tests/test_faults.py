@@ -279,8 +279,12 @@ def sim_restart(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         g.start_node("mux", "mux", {"sources": ["pd"], "pd.timeout": 0.5})
         g.start_node("recorder", "recorder", {"out": str(out)})
         g.start_node("sim", "sim", {**sim, "duration": 0.0})
-        _wait_log(g, "sim", "running lockstep")
-        time.sleep(1.0)
+        probe = _ClockProbe(int(g.env["ROS_DOMAIN_ID"]))  # killed mid-run by sim time (see controller_kills)
+        try:
+            _wait_log(g, "sim", "running lockstep")
+            probe.spin_until(500_000_000, timeout=30.0)
+        finally:
+            probe.close()
         g.procs["sim"].send_signal(signal.SIGKILL)
         assert g.procs["sim"].wait(timeout=10) == -signal.SIGKILL
         time.sleep(0.5)
