@@ -17,6 +17,7 @@ import os
 import re
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -351,7 +352,8 @@ def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> in
             check_parameters(node)
         except (ValueError, OSError) as exc:
             print(f"{what}: error: {exc}", file=sys.stderr, flush=True)
-            return 2
+            code = 2
+            return code
         # Everything imported and built so far lives for the whole process: keep it out of the
         # cyclic collector, whose full passes would otherwise stall the loop for milliseconds.
         gc.freeze()
@@ -359,10 +361,43 @@ def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> in
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
-            try:
-                node.close()
-            finally:
-                node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            if node is not None:
+                try:
+                    node.close()  # the node's own ending (the recorder finishes its file here)
+                finally:
+                    _arm_teardown_watchdog(lambda: code, what)
+                    node.destroy_node()
+            else:
+                _arm_teardown_watchdog(lambda: code, what)
+        finally:
+            rclpy.try_shutdown()
     return code
+
+
+# Wall s the middleware's teardown may take before the process ends without it (inside the 5 s
+# SIGINT wait of birotor.graph.Graph.stop, so a stopped node still exits on its own; a normal teardown
+# takes well under 1 s).
+TEARDOWN_LIMIT_S = 3.0
+
+
+def _arm_teardown_watchdog(code: Callable[[], int], what: str) -> None:
+    """End the process if destroying the node and shutting rclpy down hangs for TEARDOWN_LIMIT_S.
+
+    Everything the node had to do is done by then (``close``: the recorder's file is complete), and
+    only the DDS participant's destruction is left. Once (2026-12-17, an installed ``cmd_mux``) it did
+    not return within 30 s of SIGINT, which left a process behind for whoever started the graph to
+    kill. The watchdog prints every thread's stack (the Python frames waiting in the middleware) and
+    exits with the run's own code; a daemon thread, so a normal teardown never waits for it."""
+
+    def expire() -> None:
+        print(f"{what}: the middleware's teardown did not end within {TEARDOWN_LIMIT_S:.0f} s; "
+              "exiting without it (the stacks follow)", file=sys.__stderr__ or sys.stderr, flush=True)
+        try:
+            faulthandler.dump_traceback(file=sys.__stderr__ or sys.stderr, all_threads=True)
+        finally:
+            os._exit(code())
+
+    timer = threading.Timer(TEARDOWN_LIMIT_S, expire)
+    timer.daemon = True
+    timer.start()

@@ -166,7 +166,11 @@ def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, 
     assert n > 50 and 0 <= n - run.message_counts["/birotor/cmd/thrust"] <= round(TIMEOUT / 0.01) + 25
     statuses = recorded_statuses(out, "mux", file_order=True)
     reasons = [d["reason"] for d in statuses if "reason" in d]  # the switch reports
-    assert reasons == ["selected", "selected", "selected", "timeout fallback"], reasons  # in the run file
+    # In the run file. After the fallback only b answers: on a loaded host it was once silent for more
+    # than its 0.25 s timeout during the recorder's drain (a fresh-clone run as a background job), which
+    # adds "no source alive" and its revival ("selected", from None): load, not the switching tested.
+    assert reasons[:4] == ["selected", "selected", "selected", "timeout fallback"], reasons
+    assert all(r in ("no source alive", "selected") for r in reasons[4:]), reasons
     periodic = [d for d in statuses if "reason" not in d]  # once a second of sim time: how things stand
     assert periodic and periodic[0]["active"] == "a" and periodic[-1]["alive.a"] == "false", periodic
     assert np.all(np.isfinite(run.state.values))
