@@ -44,7 +44,11 @@ at its own moment, and a sample written before the writer matched a reader never
 the recorder could miss the answer to state 0 though the sim saw the mux. Answers that come
 meanwhile are held, and the latest forwarded when the outputs open.
 A source is alive by its thrust messages (and, from the first answer to a state stamped 0,
-for one timeout before its own first one: a slow starter is not skipped for a faster backup). Messages are
+for one timeout before its own first one: a slow starter is not skipped for a faster backup). Once
+the simulator's status on ``/diagnostics`` (``<namespace>/sim``) says its run is ``finished``, the
+sources' silence is expected and no timeout is judged until a new run's answers come
+(:meth:`controller_nodes.mux_core.MuxCore.run_finished`): before, every run file ended with a
+``no source alive`` WARN, recorded while the recorder drained. Messages are
 forwarded serialized, as they came (``raw=True``: no decoding on the loop's critical path).
 The selection and forwarding logic is :class:`controller_nodes.mux_core.MuxCore` (no rclpy).
 """
@@ -62,6 +66,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from birotor.ros_util import (
@@ -156,6 +161,10 @@ class MuxNode(Node):
                 Float64MultiArray, f"{spec.topic}/thrust", partial(self.core.on_thrust, spec.name), RELIABLE,
                 raw=True))
         self.create_subscription(String, "mux/select", self._on_select, RELIABLE)
+        # The simulator's status says when its run is over (MuxCore.run_finished: from then on a
+        # silent source is not a dead one). A few reports a second, decoded only when one says so.
+        self._sim_status = status_identity(self, "sim")[0]
+        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, RELIABLE, raw=True)
         self.add_on_set_parameters_callback(self._on_parameters)
         self.sim_clock = SimClock(self)  # use_sim_time: the clock follows the newest answer's tag
         self.executor_ = LeanExecutor(self)
@@ -172,6 +181,18 @@ class MuxNode(Node):
         ok = reason in ("selected", "recovered")
         self._publish_status(ok, f"{old} -> {new}: {reason}", {
             "active": new or "", "previous": old or "", "reason": reason, "switches": str(self.core.switches)})
+
+    def _on_diagnostics(self, data: bytes) -> None:
+        if b"finished" not in data:  # (the sim's value "state": "finished"; most reports lack it)
+            return
+        try:
+            msg = deserialize_message(data, DiagnosticArray)
+        except Exception:  # not a report to act on (DDS hands well-formed CDR; best effort here)
+            return
+        for status in msg.status:
+            if status.name == self._sim_status and any(kv.key == "state" and kv.value == "finished"
+                                                       for kv in status.values):
+                self.core.run_finished(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
 
     def _on_report(self) -> None:
         self._publish_status(*self.core.status())

@@ -112,6 +112,7 @@ class MuxCore:
         self.last_reason = ""
         self.latest_tag: int | None = None  # the newest tag any source answered (sim time, ns)
         self._selecting = False
+        self.finished_at: int | None = None  # the sim's run finished at this sim time (run_finished)
 
     def start(self) -> None:
         """Open the outputs (the node's are matched): from now on answers are forwarded, first the
@@ -128,10 +129,20 @@ class MuxCore:
         behind the one being served; only :meth:`update` after the queues are drained may
         declare it dead (a host stall of one timeout made the mux fall back for a step)."""
         now = self._clock()
+        if self.finished_at is not None:
+            judge_timeouts = False  # the run is over: silent sources are not dead (run_finished)
         for name in ([self.selected] if self.selected else []) + self.priority_order:
             if self.sources[name].alive(now) or (not judge_timeouts and name == self.active):
                 return name
         return None
+
+    def run_finished(self, stamp_ns: int) -> None:
+        """The simulator reported its run finished at sim time ``stamp_ns``: no more states come, so
+        no more answers, and a source's silence is no longer a sign that it died. Timeouts are not
+        judged (no ``no source alive`` at the end of every run) until an answer starts a new run
+        (tag 0: a reset) or answers a state after ``stamp_ns``; a slower source's answer to an
+        earlier state, arriving after the report, changes nothing."""
+        self.finished_at = stamp_ns
 
     def update(self, judge_timeouts: bool = True) -> bool:
         """Re-evaluate the active source; on a switch forward its latest answer (before telling
@@ -215,6 +226,8 @@ class MuxCore:
         src.retry = tag == 0 and src.tag == 0  # state 0 answered again: the start-up retry (forward)
         src.thrust, src.tag = msg, tag
         src.seen = self._clock()
+        if self.finished_at is not None and (tag is None or tag == 0 or tag > self.finished_at):
+            self.finished_at = None  # a new run, or a state after the end: a run goes on (run_finished)
         # The newest answer's tag dates the reports. Only the active (or selected) source moves it:
         # after a reset another source's answer to a state of the previous run can still arrive
         # after the new run's first answer (one source's answers arrive in order, two sources' not).

@@ -82,6 +82,31 @@ def test_a_silent_source_falls_back_and_a_tag_0_starts_a_new_run() -> None:
     assert h.core.latest_tag == 0
 
 
+
+def test_after_the_run_finished_silence_is_not_death_until_the_next_run() -> None:
+    """The sim's ``finished`` report (MuxCore.run_finished): no ``no source alive`` at the end of a run;
+    a late answer to an earlier state keeps it so; a new run (tag 0) judges timeouts again."""
+    h = Harness()
+    for k in range(3):
+        h.answer("a", k)
+        h.answer("b", k)
+    h.core.run_finished(2 * STEP)
+    h.now = 1.0  # both silent for far longer than their timeouts
+    assert not h.core.update() and h.core.active == "a"
+    h.answer("b", 1)  # a slower source's late answer to an earlier state: still finished
+    h.now = 2.0
+    assert not h.core.update() and h.core.active == "a"
+    h.answer("b", 0)  # a reset: a new run begins, and b answers first
+    assert h.core.finished_at is None and h.core.active == "a"  # a is alive for one timeout from tag 0
+    h.now = 2.06  # a stays silent in the new run: it is dead, b takes over
+    h.answer("b", 1)
+    assert h.core.update() and h.core.active == "b" and h.reasons[-1] == "timeout fallback"
+    h.core.run_finished(STEP)
+    h.answer("b", 2)  # an answer to a state after the reported end: the run goes on
+    assert h.core.finished_at is None
+    assert h.switches == [(None, "a"), ("a", "b")]
+
+
 def test_switch_reasons_of_a_live_selection() -> None:
     h = Harness()
     h.answer("a", 0)
