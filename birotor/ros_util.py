@@ -122,12 +122,17 @@ class LeanExecutor:
     Services (``reset``, and the parameter services ``ros2 param`` talks to) are waited for
     only once every ``SERVICE_POLL_S`` (a request waits at most that long plus one wait):
     each entity in the wait set costs every spin, and seven services cost 24 us a spin
-    here, several spins a step, on the lockstep loop's critical path.
+    here, several spins a step, on the lockstep loop's critical path. Subscriptions the node
+    marks ``slow`` (:meth:`serve_slowly`: a few messages a second, e.g. the mux's ``mux/select``
+    and ``/diagnostics``) are served on the same cadence; ``spin_once(..., everything=True)``
+    serves them and the services at once.
     """
 
     def __init__(self, node: Node) -> None:
         self.node = node
         self._key: tuple[tuple[Any, ...], ...] | None = None
+        self._slow_marked: list[Any] = []  # subscriptions served every SERVICE_POLL_S (serve_slowly)
+        self._slow: list[Any] = []
         self._subs: list[Any] = []
         self._srvs: list[Any] = []
         self._tmrs: list[Any] = []
@@ -141,14 +146,27 @@ class LeanExecutor:
         n = self.node
         return tuple(n._subscriptions), tuple(n._services), tuple(n._timers)
 
+    def serve_slowly(self, subscription: Any) -> None:
+        """Serve ``subscription`` every ``SERVICE_POLL_S`` only (and at ``everything=True``), not
+        at every spin: for a low-rate topic beside a node's loop."""
+        self._slow_marked.append(subscription)
+        self._key = None
+
     def _rebuild(self) -> None:
         n = self.node
-        self._subs, self._srvs, self._tmrs = list(n._subscriptions), list(n._services), list(n._timers)
-        self._ws = _rclpy.WaitSet(len(self._subs), 0, len(self._tmrs), 0, len(self._srvs), 0, n.context.handle)
+        subs = list(n._subscriptions)
+
+        def slow(s: Any) -> bool:
+            return any(s is m for m in self._slow_marked)
+
+        self._subs, self._slow = [s for s in subs if not slow(s)], [s for s in subs if slow(s)]
+        self._srvs, self._tmrs = list(n._services), list(n._timers)
+        self._ws = _rclpy.WaitSet(len(subs), 0, len(self._tmrs), 0, len(self._srvs), 0, n.context.handle)
         self._key = self._entities()
 
-    def spin_once(self, timeout_sec: float) -> int:
-        """Wait up to ``timeout_sec`` (0: poll) and serve what is ready; returns the number served."""
+    def spin_once(self, timeout_sec: float, everything: bool = False) -> int:
+        """Wait up to ``timeout_sec`` (0: poll) and serve what is ready; returns the number served.
+        ``everything``: the slow subscriptions and the services too, whatever the cadence."""
         n = self.node
         if self._key != self._entities():
             self._rebuild()
@@ -160,19 +178,21 @@ class LeanExecutor:
             ws.add_subscription(s.handle)
         for t in self._tmrs:
             ws.add_timer(t.handle)
-        poll_services = False
-        if self._srvs:
+        poll_slow = False
+        if self._srvs or self._slow:
             now = time.monotonic()
-            if now >= self._next_service_poll:
+            if everything or now >= self._next_service_poll:
                 self._next_service_poll = now + SERVICE_POLL_S
-                poll_services = True
+                poll_slow = True
                 for s in self._srvs:
                     ws.add_service(s.handle)
+                for s in self._slow:
+                    ws.add_subscription(s.handle)
         ws.wait(max(0, int(timeout_sec * 1e9)))
         served = 0
         ready = ws.get_ready_entities("subscription")
         if ready:
-            for s in self._subs:
+            for s in (self._subs + self._slow) if poll_slow else self._subs:
                 if s.handle.pointer in ready:
                     taken = s.handle.take_message(s.msg_type, s.raw)
                     if taken is not None:
@@ -185,7 +205,7 @@ class LeanExecutor:
                     t.handle.call_timer()
                     t.callback()
                     served += 1
-        if poll_services:
+        if poll_slow and self._srvs:
             ready_s = ws.get_ready_entities("service")
             for s in self._srvs:
                 if s.handle.pointer in ready_s:

@@ -160,14 +160,19 @@ class MuxNode(Node):
             self.subs.append(self.create_subscription(
                 Float64MultiArray, f"{spec.topic}/thrust", partial(self.core.on_thrust, spec.name), RELIABLE,
                 raw=True))
-        self.create_subscription(String, "mux/select", self._on_select, RELIABLE)
+        select = self.create_subscription(String, "mux/select", self._on_select, RELIABLE)
         # The simulator's status says when its run is over (MuxCore.run_finished: from then on a
         # silent source is not a dead one). A few reports a second, decoded only when one says so.
         self._sim_status = status_identity(self, "sim")[0]
-        self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, RELIABLE, raw=True)
+        diagnostics = self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, RELIABLE,
+                                               raw=True)
         self.add_on_set_parameters_callback(self._on_parameters)
         self.sim_clock = SimClock(self)  # use_sim_time: the clock follows the newest answer's tag
         self.executor_ = LeanExecutor(self)
+        # Low-rate topics off the loop's path: served every SERVICE_POLL_S (0.05 s), and before any
+        # switch a timeout would make (run()), so a "finished" report is seen before it is judged.
+        self.executor_.serve_slowly(select)
+        self.executor_.serve_slowly(diagnostics)
 
     def _emit(self, tail: bytes | None, thrust: bytes) -> None:
         if tail is not None and self.pub_tail is not None:
@@ -257,7 +262,7 @@ class MuxNode(Node):
                 # A switch is due (a source went silent?): first serve what is still queued (a spin
                 # takes one message per subscription), so that a stalled mux does not judge a source
                 # dead whose answers are waiting; then switch (update judges again).
-                while spin(0.0):
+                while spin(0.0, everything=True):
                     pass
                 core.update()  # a source that went silent falls back to the next
             self._sync_select_parameter()
