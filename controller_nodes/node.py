@@ -9,7 +9,10 @@ command mux each controller gets its own, e.g. ``controllers/pd/cmd``.
 Parameters (one mapping, :func:`config_from_parameters`): ``controller`` (``pd`` | ``policy``),
 ``gains_file`` (PD gains YAML, "" = the shipped gains), ``policy_file`` (``.npz``/``.json`` or a
 shipped policy's name), ``tail``, ``vehicle_json``, ``dt``, ``goal`` ([g_x, g_y]: the controller
-sees the error state, thesis ch. 3.1), ``output``. It runs on sim time (``use_sim_time``); its
+sees the error state, thesis ch. 3.1), ``output``, ``wait_for_subscribers`` (default 1: the
+state is subscribed only once each command topic has that many readers, matched from this
+writer's side, so that the sim, which waits for its state subscribers, never starts before the
+answers can reach a reader; 0 = at once). It runs on sim time (``use_sim_time``); its
 law needs no clock: it is the state's stamp that dates an answer. With ``use_sim_time`` the
 node's ROS clock is set from each state's stamp (the sim publishes ``/clock`` with that same
 stamp right after the state) instead of by a ``/clock`` subscription: one message and one
@@ -63,9 +66,13 @@ class ControllerNodeConfig:
     output: str = "cmd"
     sim: SimConfig = field(default_factory=SimConfig)
     realtime_priority: int = 0  # SCHED_FIFO priority of every thread (0: normal; birotor.ros_util)
+    wait_for_subscribers: int = 1  # command readers each output must have matched before state is subscribed
 
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
+        if isinstance(self.wait_for_subscribers, bool) or not isinstance(self.wait_for_subscribers, int) \
+                or self.wait_for_subscribers < 0:
+            raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {self.wait_for_subscribers!r}")
         if self.controller not in KINDS:
             raise ValueError(f"controller must be one of {KINDS}, got {self.controller!r}")
         if self.controller == "policy" and not self.policy_file:
@@ -92,6 +99,8 @@ def config_from_parameters(node: Node) -> ControllerNodeConfig:
         output=str(param(node, "output", d.output)),
         sim=SimConfig(dt=as_float(param(node, "dt", d.sim.dt), "dt")),
         realtime_priority=as_int(param(node, "realtime_priority", d.realtime_priority), "realtime_priority"),
+        wait_for_subscribers=as_int(param(node, "wait_for_subscribers", d.wait_for_subscribers),
+                                    "wait_for_subscribers"),
     )
 
 
@@ -120,7 +129,7 @@ class ControllerNode(Node):
             self.create_publisher(Float64, f"{out}/tail_torque", RELIABLE) if self.vehicle.tail else None
         )
         self.pub_thrust = self.create_publisher(Float64MultiArray, f"{out}/thrust", RELIABLE)
-        self.create_subscription(JointState, "state", self._on_state, RELIABLE, raw=True)
+        self.sub_state: Any = None  # subscribed in run(), once the answers have a reader
         self.answerer = Answerer(self.vehicle, self.controller, self.cfg.goal)
         self._sim_clock = SimClock(self)  # use_sim_time: the clock follows the states
         self.executor_ = LeanExecutor(self)
@@ -149,11 +158,29 @@ class ControllerNode(Node):
         self._sim_clock.set(t)  # after the answer is out: off the loop's critical path
 
     def run(self) -> int:
+        self._wait_for_readers()
+        self.sub_state = self.create_subscription(JointState, "state", self._on_state, RELIABLE, raw=True)
         realtime_scheduling(self, self.cfg.realtime_priority)
         spin = self.executor_.spin_once
         while not Stop.requested:
             spin(0.1)
         return 0
+
+    def _wait_for_readers(self) -> None:
+        """Subscribe to the state only once each command writer has matched ``wait_for_subscribers``
+        readers (the mux's or the sim's), seen from the writer's side: a sample reaches only the
+        readers its writer has matched, and the sim starts when it has matched the state readers
+        it waits for. So the first answer has somewhere to go (it was once lost, and under load a
+        backup controller's answers reached the mux only 2 s into a flight)."""
+        need = self.cfg.wait_for_subscribers
+        pubs = [p for p in (self.pub_tail, self.pub_thrust) if p is not None]
+        last_log = time.monotonic()
+        while not Stop.requested and any(p.get_subscription_count() < need for p in pubs):
+            self.executor_.spin_once(0.02)
+            if time.monotonic() - last_log > 5.0:
+                last_log = time.monotonic()
+                missing = [p.topic_name for p in pubs if p.get_subscription_count() < need]
+                self.get_logger().info(f"waiting for {need} subscriber(s) on {missing} before subscribing to state")
 
     def close(self) -> None:
         pass

@@ -232,6 +232,29 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
     assert graph.wait("sim", 10) == 0
 
 
+def test_a_controller_subscribes_to_the_state_only_once_its_answers_have_a_reader(graph: Graph) -> None:
+    """``wait_for_subscribers`` (default 1): the controller's state subscription appears only once its
+    command writer has matched a reader, so a sim waiting for its state subscribers cannot start
+    before the first answer has somewhere to go."""
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from sim_node.node import RELIABLE
+
+    graph.start_node("controller", "pd", {"use_sim_time": True, "output": "controllers/pd/cmd"})
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    try:
+        state = probe.node.create_publisher(JointState, "state", RELIABLE)
+        assert probe.spin_until(lambda: "pd controller" in graph.log("pd"), 30), graph.log("pd")
+        assert probe.spin_until(lambda: probe.node.count_publishers("/birotor/controllers/pd/cmd/thrust") >= 1, 30)
+        probe.spin_until(lambda: False, 1.0)  # discovery has had its time: still no state subscriber
+        assert state.get_subscription_count() == 0
+        probe.node.create_subscription(Float64MultiArray, "controllers/pd/cmd/thrust", lambda m: None, RELIABLE)
+        assert probe.spin_until(lambda: state.get_subscription_count() == 1, 30), graph.log("pd")
+    finally:
+        probe.close()
+
+
 @pytest.mark.parametrize("wait_for_subscribers", [0, 1])
 def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wait_for_subscribers: int) -> None:
     """The start-up race, staged: the controller answers state 0 while the mux's output has no

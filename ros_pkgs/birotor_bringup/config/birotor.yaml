@@ -39,6 +39,7 @@
     policy_file: ""
     goal: [0.0, 0.0]
     output: controllers/pd/cmd  # topic prefix: <output>/thrust, <output>/tail_torque
+    wait_for_subscribers: 1    # readers (the mux) each command topic must match before the state is subscribed
 
 /**/policy:
   ros__parameters:
@@ -51,6 +52,7 @@
     goal: [0.0, 0.0]
     dt: 0.01
     output: controllers/policy/cmd
+    wait_for_subscribers: 1
 
 /**/mux:
   ros__parameters:
