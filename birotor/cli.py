@@ -8,7 +8,6 @@ Each command module defines ``HELP`` (one line), ``configure(parser)`` and
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import importlib
 import importlib.util
 import os
@@ -17,7 +16,7 @@ import signal
 import sys
 import threading
 
-from birotor import __version__
+from birotor import __version__, stacks_on_sigusr1
 
 # name -> (module, one-line help). Order is the order of ``birotor --help``.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -49,10 +48,7 @@ def _stdout_closed() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    # `kill -USR1 <pid>` prints every thread's Python stack to stderr (the nodes' stderr is their
-    # log): what a hung command or node is doing, without a debugger.
-    if sys.__stderr__ is not None:  # fd 2 itself: sys.stderr may be a capture without a file descriptor
-        faulthandler.register(signal.SIGUSR1, all_threads=True, file=sys.__stderr__)
+    stacks_on_sigusr1()
     # SIGINT stops every command (KeyboardInterrupt: fly stops its graph, train saves a checkpoint),
     # also when it was started with SIGINT ignored, as a script's background job (`cmd &`) is: Python
     # then leaves SIGINT ignored, and `kill -INT` did nothing (rclpy's tools override it too).

@@ -33,6 +33,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
 
+from birotor import stacks_on_sigusr1
 from sim_node import ros_messages as rm
 
 
@@ -360,10 +361,7 @@ def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> in
     ``node.run()`` until done or SIGINT/SIGTERM, then a clean shutdown."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     Stop.install()
-    # `kill -USR1 <pid>`: every thread's Python stack to stderr (the node's log), also for the installed
-    # executables of ros_pkgs, which start here without birotor.cli (that registers the same).
-    if sys.__stderr__ is not None:
-        faulthandler.register(signal.SIGUSR1, all_threads=True, file=sys.__stderr__)
+    stacks_on_sigusr1()  # also for ros_pkgs' installed executables, which do not start in birotor.cli
     node = None
     code = 0
     try:
@@ -383,15 +381,14 @@ def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> in
     finally:
         try:
             if node is not None:
-                try:
-                    node.close()  # the node's own ending (the recorder finishes its file here)
-                finally:
-                    _arm_teardown_watchdog(lambda: code, what)
-                    node.destroy_node()
-            else:
-                _arm_teardown_watchdog(lambda: code, what)
+                node.close()  # the node's own ending (the recorder finishes its file here)
         finally:
-            rclpy.try_shutdown()
+            _arm_teardown_watchdog(lambda: code, what)  # what is left is the middleware's teardown
+            try:
+                if node is not None:
+                    node.destroy_node()
+            finally:
+                rclpy.try_shutdown()
     return code
 
 
