@@ -217,6 +217,18 @@ class LeanExecutor:
         return served
 
 
+def wait_while_missing(node: Node, executor: LeanExecutor, missing: Callable[[], list[str]], what: str) -> None:
+    """Serve ``node`` until ``missing()`` (the topics still lacking their ``what``) is empty or a
+    stop is requested; every 5 s its log says which are still missing. The start-up waits of the
+    mux (its sources, its outputs' readers) and of the controller (its commands' readers)."""
+    last_log = time.monotonic()
+    while not Stop.requested and missing():
+        executor.spin_once(0.02)
+        if time.monotonic() - last_log > 5.0:
+            last_log = time.monotonic()
+            node.get_logger().info(f"waiting for {what} on {missing()}")
+
+
 # --- sim time -------------------------------------------------------------------------------
 class SimClock:
     """``use_sim_time`` without rclpy's own ``/clock`` subscription.

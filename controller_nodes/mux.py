@@ -57,8 +57,6 @@ from __future__ import annotations
 
 import re
 import sys
-import time
-from collections.abc import Callable
 from functools import partial
 from typing import Any
 
@@ -86,6 +84,7 @@ from birotor.ros_util import (
     parameter_overrides,
     realtime_scheduling,
     status_identity,
+    wait_while_missing,
 )
 from controller_nodes.mux_core import MuxConfig, MuxCore, MuxSource
 
@@ -239,8 +238,9 @@ class MuxNode(Node):
     def run(self) -> int:
         spin = self.executor_.spin_once
         if self.cfg.wait_for_sources:
-            self._wait_while_missing(
-                lambda: [s.topic_name for s in self.subs if s.get_publisher_count() < 1], "source publishers")
+            wait_while_missing(self, self.executor_,
+                               lambda: [s.topic_name for s in self.subs if s.get_publisher_count() < 1],
+                               "source publishers")
         out = self.cfg.output
         if self.cfg.tail:
             self.pub_tail = self.create_publisher(Float64, f"{out}/tail_torque", RECORDED)
@@ -251,8 +251,9 @@ class MuxNode(Node):
         # held (MuxCore), not forwarded into a sample no reader gets.
         need = self.cfg.wait_for_subscribers
         pubs = [p for p in (self.pub_tail, self.pub_thrust) if p is not None]
-        self._wait_while_missing(
-            lambda: [p.topic_name for p in pubs if p.get_subscription_count() < need], f"{need} subscribers")
+        wait_while_missing(self, self.executor_,
+                           lambda: [p.topic_name for p in pubs if p.get_subscription_count() < need],
+                           f"{need} subscribers")
         self.core.start()  # forwards an answer held meanwhile
         sim_clock = self.sim_clock
         core = self.core
@@ -269,16 +270,6 @@ class MuxNode(Node):
             if core.latest_tag is not None:
                 sim_clock.set(core.latest_tag)
         return 0
-
-    def _wait_while_missing(self, missing: Callable[[], list[str]], what: str) -> None:
-        """Serve the node until ``missing()`` (topics still lacking their ``what``) is empty or a
-        stop is requested; every 5 s the log says which are still missing."""
-        last_log = time.monotonic()
-        while not Stop.requested and missing():
-            self.executor_.spin_once(0.02)
-            if time.monotonic() - last_log > 5.0:
-                last_log = time.monotonic()
-                self.get_logger().info(f"waiting for {what} on {missing()}")
 
     def close(self) -> None:
         pass

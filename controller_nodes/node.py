@@ -44,6 +44,7 @@ from birotor.ros_util import (
     node_main,
     param,
     realtime_scheduling,
+    wait_while_missing,
 )
 from controller_nodes.answering import Answerer, BadState, UnusableCommand
 from controller_nodes.base import Controller
@@ -174,13 +175,9 @@ class ControllerNode(Node):
         backup controller's answers reached the mux only 2 s into a flight)."""
         need = self.cfg.wait_for_subscribers
         pubs = [p for p in (self.pub_tail, self.pub_thrust) if p is not None]
-        last_log = time.monotonic()
-        while not Stop.requested and any(p.get_subscription_count() < need for p in pubs):
-            self.executor_.spin_once(0.02)
-            if time.monotonic() - last_log > 5.0:
-                last_log = time.monotonic()
-                missing = [p.topic_name for p in pubs if p.get_subscription_count() < need]
-                self.get_logger().info(f"waiting for {need} subscriber(s) on {missing} before subscribing to state")
+        wait_while_missing(self, self.executor_,
+                           lambda: [p.topic_name for p in pubs if p.get_subscription_count() < need],
+                           f"{need} subscriber(s) before subscribing to state")
 
     def close(self) -> None:
         pass
