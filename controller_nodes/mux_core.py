@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from sim_node.lockstep import check_realtime_priority, thrust_tag_raw
+from sim_node.lockstep import check_realtime_priority, check_subscriber_count, thrust_tag_raw
 
 REPORT_PERIOD_NS = 1_000_000_000  # the mux's periodic /diagnostics report, sim time
 
@@ -56,9 +56,7 @@ class MuxConfig:
 
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
-        if isinstance(self.wait_for_subscribers, bool) or not isinstance(self.wait_for_subscribers, int) \
-                or self.wait_for_subscribers < 0:
-            raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {self.wait_for_subscribers!r}")
+        check_subscriber_count(self.wait_for_subscribers)
         names = [s.name for s in self.sources]
         if not names:
             raise ValueError("the mux needs at least one source (parameter sources)")

@@ -48,7 +48,7 @@ from birotor.ros_util import (
 )
 from controller_nodes.answering import Answerer, BadState, UnusableCommand
 from controller_nodes.base import Controller
-from sim_node.lockstep import check_realtime_priority
+from sim_node.lockstep import check_realtime_priority, check_subscriber_count
 from sim_node.node import vehicle_from_parameters
 from sim_node.params import SimConfig, VehicleParams
 
@@ -71,9 +71,7 @@ class ControllerNodeConfig:
 
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
-        if isinstance(self.wait_for_subscribers, bool) or not isinstance(self.wait_for_subscribers, int) \
-                or self.wait_for_subscribers < 0:
-            raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {self.wait_for_subscribers!r}")
+        check_subscriber_count(self.wait_for_subscribers)
         if self.controller not in KINDS:
             raise ValueError(f"controller must be one of {KINDS}, got {self.controller!r}")
         if self.controller == "policy" and not self.policy_file:

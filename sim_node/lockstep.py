@@ -99,6 +99,13 @@ def check_realtime_priority(priority: int) -> None:
         raise ValueError(f"realtime_priority must be in 0..99, got {priority}")
 
 
+def check_subscriber_count(count: int) -> None:
+    """``wait_for_subscribers`` of the mux and of the controller: an integer >= 0 (readers each of
+    their command outputs must have matched)."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+        raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {count!r}")
+
+
 class SampleRing:
     """The last ``capacity`` float samples in one preallocated float64 array (8 B a sample, all
     of it written once at construction, so resident: the memory the sim's statistics take is flat
