@@ -83,6 +83,7 @@ from birotor.ros_util import (
     param,
     parameter_overrides,
     realtime_scheduling,
+    stamp_ns,
     status_identity,
     wait_while_missing,
 )
@@ -196,7 +197,7 @@ class MuxNode(Node):
         for status in msg.status:
             if status.name == self._sim_status and any(kv.key == "state" and kv.value == "finished"
                                                        for kv in status.values):
-                self.core.run_finished(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+                self.core.run_finished(stamp_ns(msg.header.stamp))
 
     def _on_report(self) -> None:
         self._publish_status(*self.core.status())
