@@ -494,6 +494,12 @@ class SimCore:
         self.awaiting = self.now_ns
         self.answered = False
 
+    @property
+    def commanded(self) -> bool:
+        """A command came for the current state (lockstep) or is held (realtime): the start-up wait
+        for state 0's answer is over (sim_node.node)."""
+        return self.answered or self.thrust_time_ns is not None
+
     def published(self, t_ns: int, wall: float) -> None:
         """The state stamped ``t_ns`` went out at ``wall``: its answer's latency is measured from here."""
         pub = self._pub_wall

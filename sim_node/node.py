@@ -316,7 +316,7 @@ class SimNode(Node):
         started = time.perf_counter()
         next_pub = started + REPUBLISH_S
         while not Stop.requested:
-            if core.answered or core.thrust_time_ns is not None:
+            if core.commanded:
                 return True
             now = time.perf_counter()
             if now - started >= START_WAIT_S:
@@ -342,7 +342,7 @@ class SimNode(Node):
             self._await_start()  # the run's wall clock starts with the first accepted command
             waited = time.perf_counter() - waited
             self.get_logger().info(f"first command after {waited:.3f} s: the realtime clock starts"
-                                   if core.answered or core.thrust_time_ns is not None else
+                                   if core.commanded else
                                    f"no command after {waited:.3f} s: the realtime clock starts on cut motors")
         core.wall_start = time.perf_counter()
         self.pacer.start(core.wall_start)
