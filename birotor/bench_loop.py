@@ -142,9 +142,9 @@ def _flight(workdir: Path, tail: bool, mode: str, seconds: float) -> dict[str, A
     run = read_run(result.out)
     steps = int(final["steps"])
     counts = {t: n for t, n in run.message_counts.items() if t != "/diagnostics"}
-    short = [t for t, n in counts.items() if n < steps + 1]
+    short = {t: n for t, n in counts.items() if n < steps + 1}  # topics with fewer than steps + 1 messages
     return {
-        "recorder_missing_s": _missing_steps(result.out, short, steps, plan.config.dt) if short else {},
+        "recorder_missing_s": _missing_steps(result.out, list(short), steps, plan.config.dt) if short else {},
         "steps": steps,
         "steps_per_second": float(final["steps_per_second"]),
         "late_steps": int(final["late_steps"]),
@@ -155,7 +155,8 @@ def _flight(workdir: Path, tail: bool, mode: str, seconds: float) -> dict[str, A
         "latency_p50_ms": float(final["latency_p50_ms"]),
         "latency_p99_ms": float(final["latency_p99_ms"]),
         "recorder_counts": counts,
-        "recorder_complete": all(n >= steps + 1 for t, n in counts.items()),
+        "recorder_short": short,
+        "recorder_complete": not short,
         "rss_mb": {k: round(v, 1) for k, v in result.rss_mb.items()},
         "wall_time": result.wall_time,
     }
@@ -199,8 +200,7 @@ def run(args: argparse.Namespace) -> int:
                               "lockstep_steps_per_second": f["steps_per_second"],
                               "fraction": round(f["steps_per_second"] / p["per_second"], 3),
                               # every round's recording, not only the best's: a short one names its topics
-                              "steps": f["steps"], "recorder_short": {t: n for t, n in f["recorder_counts"].items()
-                                                                      if n < f["steps"] + 1},
+                              "steps": f["steps"], "recorder_short": f["recorder_short"],
                               "recorder_missing_s": f["recorder_missing_s"]}
                              for p, f in zip(pings, flights, strict=True)]
         results["recorder_complete_all_rounds"] = all(f["recorder_complete"] for f in flights)
