@@ -93,8 +93,8 @@ def _cuts_since(diags: list[dict[str, str]], step: int, until: int | None = None
 # --- 1. a controller SIGKILLed mid-flight, with a fallback source, then the fallback too ----------------
 @pytest.fixture(scope="module")
 def controller_kills(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """Controllers a and b through the mux, realtime from (0.5, 0): a SIGKILLed at sim time 1 s or later,
-    once the mux hears both (b takes over), then b 2 s later (no source left: the sim cuts the motors, the
+    """Controllers a and b through the mux, realtime from (0.5, 0): a SIGKILLed ~1 s after the first
+    answer went out (b takes over), then b 2 s later (no source left: the sim cuts the motors, the
     vehicle leaves the box)."""
     tmp = tmp_path_factory.mktemp("kills")
     out = tmp / "run.mcap"
@@ -108,25 +108,22 @@ def controller_kills(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]
         g.start_node("sim", "sim", {"mode": "realtime", "duration": 10.0, "start": [0.5, 0.0],
                                     "wait_for_subscribers": len(names) + 1, "wait_for_recorder": True,
                                     "settle_time": SETTLE, "exit_when_done": True, "command_timeout": 0.1})
-        # The kills go by sim time (/clock), not by wall time since "running realtime": the realtime
-        # clock starts only at the first accepted command. In CI (2026-12-17) a killed 1 s after
-        # "running realtime" died before step 10, so the switch gap fell out of what the test looks
-        # at (likely a first answer lost and retried 1 s later: not seen).
-        # And a dies only once the mux hears both: on a loaded host b's answers once reached it only
-        # ~2 s into the flight (its writer had not matched the mux's reader yet), so there was no
-        # fallback to take when a died at 1 s (2026-12-17). The mux's periodic report at 1 s of sim
-        # time or later, with both alive, says b is there.
-        probe = _ClockProbe(int(g.env["ROS_DOMAIN_ID"]))
-        try:
-            _wait_log(g, "sim", "running realtime")
-            probe.spin_until(1_000_000_000, timeout=30.0)
-            probe.spin_until_mux(lambda t, r: t >= 1_000_000_000 and r.get("alive.a") == r.get("alive.b") == "true",
-                                 timeout=30.0)
-            g.procs["a"].send_signal(signal.SIGKILL)
-            probe.spin_until(probe.latest + 2_000_000_000, timeout=30.0)
-            g.procs["b"].send_signal(signal.SIGKILL)
-        finally:
-            probe.close()
+        # The kills are timed from the mux's first forward ("-> a" in its log), not from "running
+        # realtime": the realtime clock starts only at the first accepted command, and in CI
+        # (2026-12-17) a killed 1 s after "running realtime" died before step 10, so the switch gap
+        # fell out of what the test looks at (likely a first answer lost and retried 1 s later: not
+        # seen). b's answers reach the mux from the first state on: a controller subscribes to the
+        # state only once its commands' writer has matched the mux (controller_nodes.node). No probe
+        # node joins this graph: with one subscribed to /clock and /diagnostics the sim's loop stood
+        # still for ~320 ms in 3 of about 10 flights (39-42 missed ticks, a switch gap of 36 steps),
+        # not seen without it; plausibly Fast DDS's shared-memory port health check
+        # (eProsima/Fast-DDS#6535: ~333 ms).
+        _wait_log(g, "sim", "running realtime")
+        _wait_log(g, "mux", "-> a")
+        time.sleep(1.0)
+        g.procs["a"].send_signal(signal.SIGKILL)
+        time.sleep(2.0)
+        g.procs["b"].send_signal(signal.SIGKILL)
         rc = g.wait("sim", 60)
         assert rc == 0, g.log("sim")
         assert g.stop(["recorder"], timeout=10) == {"recorder": 0}, g.log("recorder")
@@ -190,7 +187,6 @@ class _ClockProbe:
 
     def __init__(self, domain: int) -> None:
         import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rosgraph_msgs.msg import Clock
@@ -211,31 +207,9 @@ class _ClockProbe:
         self.answers: list[int] = []
         self.node.create_subscription(Float64MultiArray, "/birotor/cmd/thrust",
                                       lambda m: self.answers.append(thrust_tag(m) or -1), RELIABLE)
-        self.mux_reports: list[tuple[int, dict[str, str]]] = []  # (stamp ns, values) of birotor/mux
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, RELIABLE)
-
-    def _on_diagnostics(self, msg: Any) -> None:
-        t = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        self.mux_reports.extend((t, {kv.key: kv.value for kv in st.values}) for st in msg.status
-                                if st.name == "birotor/mux")
 
     def _on_clock(self, msg: Any) -> None:
         self.latest = max(self.latest, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
-
-    def spin_until(self, t_ns: int, timeout: float) -> None:
-        """Spin until /clock has reached ``t_ns`` (sim ns); an AssertionError after ``timeout`` wall s."""
-        deadline = time.monotonic() + timeout
-        while self.latest < t_ns:
-            assert time.monotonic() < deadline, f"/clock at {self.latest} ns after {timeout} s, waiting for {t_ns}"
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def spin_until_mux(self, condition: Any, timeout: float) -> None:
-        """Spin until a mux status ``(stamp ns, values)`` satisfies ``condition``; an AssertionError
-        after ``timeout`` wall s."""
-        deadline = time.monotonic() + timeout
-        while not any(condition(t, r) for t, r in self.mux_reports):
-            assert time.monotonic() < deadline, f"no such mux status in {timeout} s: {self.mux_reports[-3:]}"
-            self.executor.spin_once(timeout_sec=0.01)
 
     def spin_for(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
@@ -302,12 +276,8 @@ def sim_restart(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         g.start_node("mux", "mux", {"sources": ["pd"], "pd.timeout": 0.5})
         g.start_node("recorder", "recorder", {"out": str(out)})
         g.start_node("sim", "sim", {**sim, "duration": 0.0})
-        probe = _ClockProbe(int(g.env["ROS_DOMAIN_ID"]))  # killed mid-run by sim time (see controller_kills)
-        try:
-            _wait_log(g, "sim", "running lockstep")
-            probe.spin_until(500_000_000, timeout=30.0)
-        finally:
-            probe.close()
+        _wait_log(g, "sim", "running lockstep")
+        time.sleep(1.0)
         g.procs["sim"].send_signal(signal.SIGKILL)
         assert g.procs["sim"].wait(timeout=10) == -signal.SIGKILL
         time.sleep(0.5)
