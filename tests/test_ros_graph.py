@@ -131,20 +131,13 @@ def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, 
     # spurious a -> b fallbacks with 0.05 s); the fallback below then costs ~25 steps
     graph.start_node("mux", "mux", {"sources": ["a", "b"], "a.timeout": TIMEOUT, "b.timeout": TIMEOUT})
     graph.start_node("recorder", "recorder", {"out": str(out)})
-    from diagnostic_msgs.msg import DiagnosticArray
     from std_msgs.msg import String
 
     from sim_node.node import RELIABLE
 
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]  # joins before the run (see above)
-    mux_reports: list[dict[str, str]] = []  # the mux's periodic statuses (no "reason"), as the probe hears them
-
-    def on_diagnostics(msg: DiagnosticArray) -> None:
-        mux_reports.extend({kv.key: kv.value for kv in st.values} for st in msg.status if st.name == "birotor/mux")
-
     try:  # live selection on mux/select: to b and back to a
         select = probe.node.create_publisher(String, "mux/select", RELIABLE)
-        probe.node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, RELIABLE)
         assert probe.spin_until(lambda: select.get_subscription_count() >= 1, 30)
         graph.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "wait_for_subscribers": 3,
                                         "wait_for_recorder": True, "settle_time": 0.5})
@@ -156,10 +149,11 @@ def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, 
         probe.spin_until(lambda: False, 0.3)
         graph.procs["a"].kill()  # the active controller dies
         assert probe.spin_until(lambda: graph.log("mux").count("a -> b") == 2, 10), graph.log("mux")
-        # Until the mux's next periodic report (once a second of sim time) says a is dead: a fixed
-        # wait of 0.5 s here once ended the recording before any (a loaded host, 2026-12-17).
-        assert probe.spin_until(lambda: any("reason" not in r and r.get("alive.a") == "false"
-                                            for r in mux_reports), 10), mux_reports
+        # Past the mux's next periodic report (once a second of sim time, realtime): a wait of 0.5 s
+        # here once ended the recording before any (a loaded host, 2026-12-17). Not by a /diagnostics
+        # subscription of the probe: a probe subscribed to the sim's topics came with ~320 ms stalls
+        # of its loop (tests/test_faults.py, controller_kills).
+        probe.spin_until(lambda: False, 1.5)
     finally:
         probe.close()
     graph.procs["recorder"].send_signal(signal.SIGTERM)
