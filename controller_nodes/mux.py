@@ -42,7 +42,11 @@ the first answer is forwarded only once each output has matched ``wait_for_subsc
 (default 0; ``birotor fly``: 2, the sim's and the recorder's): discovery completes on each side
 at its own moment, and a sample written before the writer matched a reader never reaches it, so
 the recorder could miss the answer to state 0 though the sim saw the mux. Answers that come
-meanwhile are held, and the latest forwarded when the outputs open.
+meanwhile are held, and the latest forwarded when the outputs open. With ``wait_for_recorder``
+(``birotor fly`` and the launch graph, when recorded) ``/diagnostics`` must also have matched a
+reader besides the mux's own subscription (the recorder's), and the reports made meanwhile (the
+first switch, ``None -> pd: selected``, and the periodic report at sim time 0) are held too and
+sent once the outputs open: before, a run file could lack them (1 in 18 flights, 2026-12-17).
 A source is alive by its thrust messages (and, from the first answer to a state stamped 0,
 for one timeout before its own first one: a slow starter is not skipped for a faster backup). Once
 the simulator's status on ``/diagnostics`` (``<namespace>/sim``) says its run is ``finished``, the
@@ -57,6 +61,7 @@ from __future__ import annotations
 
 import re
 import sys
+from collections import deque
 from functools import partial
 from typing import Any
 
@@ -93,6 +98,9 @@ __all__ = ["MuxConfig", "MuxNode", "MuxSource", "config_from_parameters", "main"
 
 
 _TWIST_MUX_KEY = re.compile(r"topics\.([^./]+)\.(topic|priority|timeout)")
+# Reports kept while the outputs are not yet open (MuxNode.run): a switch or two and the report at
+# sim time 0 in practice; the oldest are dropped past this (a mux that never opens).
+HELD_REPORTS = 100
 
 
 def config_from_parameters(node: Node) -> MuxConfig:
@@ -130,6 +138,7 @@ def config_from_parameters(node: Node) -> MuxConfig:
         output=str(param(node, "output", "cmd")),
         wait_for_sources=as_bool(param(node, "wait_for_sources", True), "wait_for_sources"),
         wait_for_subscribers=as_int(param(node, "wait_for_subscribers", 0), "wait_for_subscribers"),
+        wait_for_recorder=as_bool(param(node, "wait_for_recorder", False), "wait_for_recorder"),
         realtime_priority=as_int(param(node, "realtime_priority", 0), "realtime_priority"),
     )
 
@@ -152,6 +161,8 @@ class MuxNode(Node):
         self.pub_thrust: Any = None
         self.pub_active = self.create_publisher(String, "mux/active", LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, RECORDED)
+        # Reports made before the outputs open (run()): sent when they open, once their readers are matched.
+        self._held_reports: deque[DiagnosticArray] | None = deque(maxlen=HELD_REPORTS)
         self.subs: list[Any] = []
         for spec in self.cfg.sources:
             if self.cfg.tail:  # tail first: served before the thrust (the lockstep protocol)
@@ -209,6 +220,9 @@ class MuxNode(Node):
         msg = DiagnosticArray(status=[status])
         tag = self.core.latest_tag or 0
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(tag, 1_000_000_000)
+        if self._held_reports is not None:
+            self._held_reports.append(msg)
+            return
         self.pub_diag.publish(msg)
 
     def _on_swap(self, tag: int, to: str) -> None:
@@ -252,10 +266,16 @@ class MuxNode(Node):
         # held (MuxCore), not forwarded into a sample no reader gets.
         need = self.cfg.wait_for_subscribers
         pubs = [p for p in (self.pub_tail, self.pub_thrust) if p is not None]
+        # /diagnostics: the mux's own subscription is one of its writer's matched readers.
+        diag_need = 2 if self.cfg.wait_for_recorder else 0
         wait_while_missing(self, self.executor_,
-                           lambda: [p.topic_name for p in pubs if p.get_subscription_count() < need],
-                           f"{need} subscribers")
+                           lambda: [p.topic_name for p in pubs if p.get_subscription_count() < need]
+                           + ([self.pub_diag.topic_name] if self.pub_diag.get_subscription_count() < diag_need else []),
+                           f"{need} subscribers" + (" and a /diagnostics reader" if diag_need else ""))
         self.core.start()  # forwards an answer held meanwhile
+        held, self._held_reports = self._held_reports, None
+        for report in held or ():  # after the forward: it is on the loop's critical path, they are not
+            self.pub_diag.publish(report)
         sim_clock = self.sim_clock
         core = self.core
         while not Stop.requested:

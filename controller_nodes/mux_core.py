@@ -52,6 +52,7 @@ class MuxConfig:
     output: str = "cmd"
     wait_for_sources: bool = True
     wait_for_subscribers: int = 0  # readers each output must have matched before the first forward
+    wait_for_recorder: bool = False  # /diagnostics must also have matched a reader besides the mux's own
     realtime_priority: int = 0  # SCHED_FIFO priority of every thread of the node (0: normal)
 
     def __post_init__(self) -> None:

@@ -302,6 +302,62 @@ def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wa
         assert np.diff(answers).min() >= START_RETRY_S - 0.05, answers  # one retry a START_RETRY_S at most
 
 
+@pytest.mark.parametrize("wait_for_recorder", [False, True])
+def test_the_mux_holds_its_first_reports_until_diagnostics_has_a_reader(graph: Graph, wait_for_recorder: bool) -> None:
+    """``wait_for_recorder``: the mux's first forward also waits until ``/diagnostics`` has matched a
+    reader besides the mux's own (the recorder's), and the reports made meanwhile, the first switch
+    among them, are sent then. Without it a reader that matched late (as a recorder's once did, 1 in
+    18 flights) never gets them. The probe reads ``cmd/thrust`` from the start and ``/diagnostics``
+    only after a second of the answer to state 0 being held (or forwarded)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from sim_node import ros_messages as rm
+    from sim_node.node import RELIABLE
+    from sim_node.params import VehicleParams
+
+    graph.start_node("controller", "pd", {"use_sim_time": True, "output": "controllers/pd/cmd"})
+    graph.start_node("mux", "mux", {"sources": ["pd"], "wait_for_subscribers": 1,
+                                    "wait_for_recorder": wait_for_recorder})
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    answers: list[float] = []
+    forwarded: list[int | None] = []
+    reports: list[tuple[str, dict[str, str]]] = []  # the mux's (message, values), as they came
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        reports.extend((s.message, {kv.key: kv.value for kv in s.values}) for s in msg.status
+                       if s.name.endswith("mux"))
+
+    try:
+        state0 = rm.state_msg(VehicleParams.no_tail(), 0, np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0]), np.zeros(3))
+        pub = probe.node.create_publisher(JointState, "state", RELIABLE)
+        probe.node.create_subscription(Float64MultiArray, "controllers/pd/cmd/thrust",
+                                       lambda m: answers.append(time.monotonic()), RELIABLE)
+        sub = probe.node.create_subscription(Float64MultiArray, "cmd/thrust",
+                                             lambda m: forwarded.append(thrust_tag(m)), RELIABLE)
+        assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 30), graph.log("pd")
+        assert probe.spin_until(lambda: sub.get_publisher_count() >= 1, 30), graph.log("mux")
+        probe.spin_until(lambda: False, 0.5)  # the probe's readers matched the writers
+        pub.publish(state0)
+        assert probe.spin_until(lambda: bool(answers), 10), graph.log("pd")
+        probe.spin_until(lambda: False, 1.0)
+        assert forwarded == ([] if wait_for_recorder else [0]), (forwarded, graph.log("mux"))
+        probe.node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, RELIABLE)
+        if wait_for_recorder:
+            assert probe.spin_until(lambda: bool(forwarded) and bool(reports), 10), (forwarded, graph.log("mux"))
+        probe.spin_until(lambda: False, 0.5)
+    finally:
+        probe.close()
+    assert forwarded == [0], (forwarded, answers)  # one answer to state 0, no retry needed
+    switches = [m for m, v in reports if "reason" in v]
+    if wait_for_recorder:
+        # held, then sent in the order made (then, with no more states, the source times out)
+        assert reports[0][0] == "None -> pd: selected" and switches[0] == reports[0][0], reports
+    else:
+        assert "None -> pd: selected" not in switches, reports  # made before the probe read /diagnostics: gone
+
+
 def test_reset_service_restarts_the_run(graph: Graph) -> None:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray

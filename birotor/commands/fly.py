@@ -114,6 +114,7 @@ class FlyPlan:
             "use_sim_time": True, "sources": [c.name for c in self.controllers], "tail": self.vehicle.tail,
             "select": self.controllers[0].name, "swap_at": float(self.swap_at), "swap_to": self.swap_to,
             "realtime_priority": self.realtime_priority, "wait_for_subscribers": 1 + int(recorded),
+            "wait_for_recorder": recorded,  # and its first reports (the first switch) reach the recorder too
         }
         for i, c in enumerate(self.controllers):
             params[f"{c.name}.topic"] = f"controllers/{c.name}/cmd"

@@ -65,6 +65,7 @@
     output: cmd                # forwards to cmd/thrust, cmd/tail_torque (the simulator's input)
     wait_for_sources: true
     wait_for_subscribers: 0    # readers each output must match before the first forward (launch: sim + recorder)
+    wait_for_recorder: false   # also a /diagnostics reader besides its own (the recorder's) before the first forward
     pd:
       topic: controllers/pd/cmd
       priority: 2              # the higher, the earlier it is chosen when the selected source is dead
