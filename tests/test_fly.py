@@ -143,11 +143,12 @@ def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None
     # and it did swap: without it the flight would differ
     plain = run_loop(PDController(vehicle, gains_a), np.array([2.0, 0, 0, 0, 0, 0]), duration=DURATION)
     assert np.max(np.abs(run.state.values - plain.states)) > 1e-3
-    # The mux's switches in the run file end with the swap: nothing at the end of the run (once the sim
-    # reports its run finished, the sources' silence is no longer "no source alive").
+    # The mux's switches in the run file: the first selection (held until the recorder reads /diagnostics,
+    # wait_for_recorder), then the swap, and nothing at the end of the run (once the sim reports its run
+    # finished, the sources' silence is no longer "no source alive").
     reasons = [(d["previous"], d["active"], d["reason"]) for d in recorded_statuses(out, "mux", file_order=True)
                if "reason" in d]
-    assert reasons[-1:] == [("pd", "pd_2", "selected")] and len(reasons) <= 2, reasons
+    assert reasons == [("", "pd", "selected"), ("pd", "pd_2", "selected")], reasons
 
 
 @pytest.mark.parametrize(
