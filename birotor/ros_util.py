@@ -217,6 +217,12 @@ class LeanExecutor:
         return served
 
 
+def short_of_readers(writers: list[Any], need: int) -> list[str]:
+    """The topics of ``writers`` that have matched fewer than ``need`` readers (seen from the writer's
+    side: the readers its samples reach); for :func:`wait_while_missing`."""
+    return [w.topic_name for w in writers if w.get_subscription_count() < need]
+
+
 def wait_while_missing(node: Node, executor: LeanExecutor, missing: Callable[[], list[str]], what: str) -> None:
     """Serve ``node`` until ``missing()`` (the topics still lacking their ``what``) is empty or a
     stop is requested; every 5 s its log says which are still missing. The start-up waits of the

@@ -44,6 +44,7 @@ from birotor.ros_util import (
     node_main,
     param,
     realtime_scheduling,
+    short_of_readers,
     wait_while_missing,
 )
 from controller_nodes.answering import Answerer, BadState, UnusableCommand
@@ -173,8 +174,7 @@ class ControllerNode(Node):
         backup controller's answers reached the mux only 2 s into a flight)."""
         need = self.cfg.wait_for_subscribers
         pubs = [p for p in (self.pub_tail, self.pub_thrust) if p is not None]
-        wait_while_missing(self, self.executor_,
-                           lambda: [p.topic_name for p in pubs if p.get_subscription_count() < need],
+        wait_while_missing(self, self.executor_, lambda: short_of_readers(pubs, need),
                            f"{need} subscriber(s) before subscribing to state")
 
     def close(self) -> None:
