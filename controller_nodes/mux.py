@@ -88,6 +88,7 @@ from birotor.ros_util import (
     param,
     parameter_overrides,
     realtime_scheduling,
+    short_of_readers,
     stamp_ns,
     status_identity,
     wait_while_missing,
@@ -162,7 +163,7 @@ class MuxNode(Node):
         self.pub_active = self.create_publisher(String, "mux/active", LATCHED)
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, RECORDED)
         # Reports made before the outputs open (run()): sent when they open, once their readers are matched.
-        self._held_reports: deque[DiagnosticArray] | None = deque(maxlen=HELD_REPORTS)
+        self._held_reports: deque[DiagnosticArray] = deque(maxlen=HELD_REPORTS)
         self.subs: list[Any] = []
         for spec in self.cfg.sources:
             if self.cfg.tail:  # tail first: served before the thrust (the lockstep protocol)
@@ -220,7 +221,7 @@ class MuxNode(Node):
         msg = DiagnosticArray(status=[status])
         tag = self.core.latest_tag or 0
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(tag, 1_000_000_000)
-        if self._held_reports is not None:
+        if not self.core.open:
             self._held_reports.append(msg)
             return
         self.pub_diag.publish(msg)
@@ -269,13 +270,11 @@ class MuxNode(Node):
         # /diagnostics: the mux's own subscription is one of its writer's matched readers.
         diag_need = 2 if self.cfg.wait_for_recorder else 0
         wait_while_missing(self, self.executor_,
-                           lambda: [p.topic_name for p in pubs if p.get_subscription_count() < need]
-                           + ([self.pub_diag.topic_name] if self.pub_diag.get_subscription_count() < diag_need else []),
+                           lambda: short_of_readers(pubs, need) + short_of_readers([self.pub_diag], diag_need),
                            f"{need} subscribers" + (" and a /diagnostics reader" if diag_need else ""))
         self.core.start()  # forwards an answer held meanwhile
-        held, self._held_reports = self._held_reports, None
-        for report in held or ():  # after the forward: it is on the loop's critical path, they are not
-            self.pub_diag.publish(report)
+        while self._held_reports:  # after the forward: it is on the loop's critical path, they are not
+            self.pub_diag.publish(self._held_reports.popleft())
         sim_clock = self.sim_clock
         core = self.core
         while not Stop.requested:
