@@ -27,6 +27,23 @@ import yaml
 from sim_node.params import VehicleParams
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
+BODY_GAINS = ("k_px", "k_dx", "k_py", "k_dy", "k_ptheta", "k_dtheta")
+TAIL_GAINS = ("k_ptheta_tail", "k_dtheta_tail", "k_pphi", "k_dphi")
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the last silently:
+    a gains file with ``k_px`` twice would fly a value the reader of the file may not have meant)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def yaml_error_line(exc: yaml.YAMLError) -> str:
@@ -72,6 +89,10 @@ class PDGains:
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"gain {f.name} must be a finite number, got {value!r}")
+            if f.name in BODY_GAINS and value < 0:
+                # The law's signs are built in (SPEC section 3): a negative body gain pushes away from the goal. The
+                # tail gains have no fixed sign (Table 6.1's k_pphi is negative; the tuner searches both).
+                raise ValueError(f"gain {f.name} must be >= 0 (the signs are in the law), got {value!r}")
         if not 0.0 < self.theta_max < math.pi / 2:
             raise ValueError(f"theta_max must be in (0, pi/2) rad, got {self.theta_max!r}")
 
@@ -89,7 +110,7 @@ class PDGains:
     @classmethod
     def default(cls, tail: bool) -> PDGains:
         """The gains shipped with this project (found by ``birotor tune-pd``)."""
-        return cls.from_yaml(default_gains_path(tail), tail=tail)
+        return cls.from_yaml(default_gains_path(tail), tail=tail, base=cls())  # (a complete file: the base is unused)
 
     # --- YAML (ros__parameters layout) ------------------------------------------------
     @classmethod
@@ -101,23 +122,31 @@ class PDGains:
         return replace(cls(), **values)
 
     @classmethod
-    def from_yaml(cls, path: str | Path, tail: bool | None = None) -> PDGains:
+    def from_yaml(cls, path: str | Path, tail: bool | None = None, base: PDGains | None = None) -> PDGains:
         """Read gains from ``<node>: {ros__parameters: {gains...}}`` or a flat mapping.
 
-        Every problem (unreadable file, malformed YAML, unknown key, non-finite or
-        non-numeric value) is a ``ValueError`` naming the file and what is wrong. ``tail``:
-        the vehicle the gains are for; a file whose own ``tail`` key (written by
-        :meth:`to_yaml`, e.g. by ``birotor tune-pd``) names the other vehicle is refused:
-        gains tuned for one vehicle fly the other badly or not at all (no-tail gains leave
-        the tail passive).
+        Every problem (unreadable file, malformed YAML, a key given twice, unknown key,
+        non-finite or non-numeric value, a negative body gain) is a ``ValueError`` naming
+        the file and what is wrong. ``tail``: the vehicle the gains are for; a file whose own
+        ``tail`` key (written by :meth:`to_yaml`, e.g. by ``birotor tune-pd``) names the
+        other vehicle is refused: gains tuned for one vehicle fly the other badly or not at
+        all (no-tail gains leave the tail passive); so are non-zero tail gains for the
+        vehicle without tail (it has no tail to move).
+
+        A file may give some gains only, as a ROS parameter file overrides a node's
+        defaults: the others come from ``base``, by default the shipped gains of the
+        vehicle when it is known (``tail``, or the file's ``tail`` key), else Table 6.1's
+        no-tail column (:class:`PDGains`' field defaults).
         """
         path = Path(path)
         try:
-            data = yaml.safe_load(path.read_text())
+            data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # a SafeLoader subclass: no arbitrary objects
         except yaml.YAMLError as exc:
             raise ValueError(f"{path}: not valid YAML: {yaml_error_line(exc)}") from exc
         except (OSError, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: cannot read gains file: {exc}") from exc
+        except RecursionError as exc:  # PyYAML's composer recurses per nesting level
+            raise ValueError(f"{path}: nested too deeply to be a gains file") from exc
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a mapping of gains, got {type(data).__name__}")
         if len(data) == 1:
@@ -143,8 +172,15 @@ class PDGains:
         extra = set(data) - set(params) - {"use_sim_time", "controller", "tail", "provenance"}
         if extra:
             raise ValueError(f"{path}: unknown PD gain(s) {sorted(map(str, extra))}; known: {sorted(known)}")
+        vehicle_tail = tail if tail is not None else file_tail
+        if vehicle_tail is False:
+            moved = [k for k in TAIL_GAINS if params.get(k, 0.0) != 0.0]
+            if moved:
+                raise ValueError(f"{path}: tail gain(s) {moved} set, but the vehicle flies without tail")
+        if base is None:
+            base = cls.default(vehicle_tail) if vehicle_tail is not None else cls()
         try:
-            return cls.from_dict(params)
+            return replace(base, **params)  # (replace validates, as construction does)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{path}: {exc}") from exc
 

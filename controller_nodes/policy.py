@@ -86,12 +86,21 @@ def _read_description(json_path: Path) -> dict[str, Any]:
         desc = json.loads(json_path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"policy description {json_path} is not valid JSON: {exc}") from exc
+    except RecursionError as exc:  # json's parser recurses per nesting level
+        raise ValueError(f"policy description {json_path} is nested too deeply to be a policy description") from exc
     if not isinstance(desc, dict) or desc.get("format") != FORMAT:
         got = desc.get("format") if isinstance(desc, dict) else type(desc).__name__
         raise ValueError(f"policy description {json_path} has format {got!r}, expected {FORMAT!r}")
     for key in ("weights", "sha256", "network", "observation", "action", "vehicle"):
         if key not in desc:
             raise ValueError(f"policy description {json_path} lacks the {key!r} entry")
+    # The training record is optional (a hand-made policy may have none), but what describe() reads from it must
+    # have the layout training.export writes: checked here, before anything flies, not when the run is reported.
+    training = desc.get("training", {})
+    if not isinstance(training, dict):
+        _refuse(json_path, f"training must be a mapping, got {training!r}")
+    if not isinstance(training.get("config") or {}, dict):
+        _refuse(json_path, f"training.config must be a mapping, got {training['config']!r}")
     return desc
 
 
@@ -202,6 +211,9 @@ def _read_weights(npz_path: Path, expected_sha: str) -> dict[str, np.ndarray]:
     if data.startswith(b"\x80"):
         raise ValueError(f"policy weights {npz_path} are a Python pickle, refused (unpickling can run code; "
                          "birotor train writes a plain .npz)")
+    if data.startswith(b"PK") and _is_torch_archive(data):
+        raise ValueError(f"policy weights {npz_path} are a torch.save archive (it holds a pickle), refused; "
+                         "export the actor with birotor train (training.export) to a plain .npz")
     if not data.startswith(b"PK"):
         raise ValueError(f"policy weights {npz_path} are not an .npz archive (a pickle or another format is refused)")
     try:
@@ -218,6 +230,16 @@ def _read_weights(npz_path: Path, expected_sha: str) -> dict[str, np.ndarray]:
         problem = exc
     raise ValueError(f"policy weights {npz_path} cannot be read: not a valid .npz archive (truncated or not written "
                      f"by birotor train): {problem}") from problem
+
+
+def _is_torch_archive(data: bytes) -> bool:
+    """torch.save writes a zip whose members sit in one folder beside a ``data.pkl`` (and, since torch 1.6,
+    a ``version`` or ``.format_version`` record); an .npz holds ``NAME.npy`` members only."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            return any(name.endswith("data.pkl") for name in archive.namelist())
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error):
+        return False
 
 
 def _check_weights(arrays: dict[str, np.ndarray], shapes: list[tuple[int, int]], where: Path) -> list[tuple]:
@@ -354,7 +376,7 @@ def resolve_policy(text: str) -> Path:
         raise ValueError(f"policy {text!r} is a folder without a policy.npz (a birotor train output has one)")
     if path.suffix == "" and path.with_suffix(".npz").is_file():
         return path.with_suffix(".npz")
-    if path.parent == Path(".") and path.suffix in ("", ".npz"):
+    if path.parent == Path(".") and path.suffix in ("", ".npz", ".json"):  # a shipped policy names either file
         shipped = POLICY_DIR / f"{path.stem}.npz"
         if shipped.is_file():
             return shipped

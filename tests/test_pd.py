@@ -280,6 +280,44 @@ def test_gains_for_the_other_vehicle_are_refused(tail: bool, tmp_path) -> None:
         PDGains.from_yaml(path)
 
 
+@TAILS
+def test_a_partial_file_overrides_the_shipped_gains_of_its_vehicle(tail: bool, tmp_path) -> None:
+    """A file giving some gains only works as a ROS parameter file does: it overrides the defaults the node
+    would fly without it, the shipped gains of the vehicle, not Table 6.1's (with tail that would leave the
+    tail gains 0, a passive tail nobody asked for)."""
+    path = tmp_path / "g.yaml"
+    path.write_text("k_px: 5.0\n")
+    g = PDGains.load(path, tail)
+    assert g == replace(PDGains.default(tail), k_px=5.0)
+    assert PDGains.from_yaml(path, tail=tail) == g
+    path.write_text(f"tail: {str(tail).lower()}\nk_px: 5.0\n")  # the file's own tail key names the vehicle too
+    assert PDGains.from_yaml(path) == g
+
+
+@pytest.mark.parametrize(
+    ("text", "tail", "message"),
+    [
+        ("k_px: 1.0\nk_px: 2.0\n", None, r"key 'k_px' given twice"),
+        ("k_dx: -0.5\n", None, r"gain k_dx must be >= 0 \(the signs are in the law\), got -0\.5"),
+        ("k_pphi: 1.0\n", False, r"tail gain\(s\) \['k_pphi'\] set, but the vehicle flies without tail"),
+        ("tail: false\nk_dphi: 0.2\n", None, r"tail gain\(s\) \['k_dphi'\] set, but the vehicle flies without"),
+        ("a: " + "[" * 100_000 + "\n", None, r"nested too deeply to be a gains file"),
+    ],
+)
+def test_more_bad_gains_files_are_refused_naming_the_file(tmp_path, text: str, tail: bool | None, message: str) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message) as info:
+        PDGains.from_yaml(path, tail=tail)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_tail_gains_may_be_negative_body_gains_not() -> None:
+    assert PDGains.thesis(True).k_pphi < 0  # Table 6.1's own
+    with pytest.raises(ValueError, match="k_ptheta must be >= 0"):
+        replace(PDGains(), k_ptheta=-1.0)
+
+
 def test_missing_gains_file(tmp_path) -> None:
     with pytest.raises(ValueError, match="cannot read gains file"):
         PDGains.from_yaml(tmp_path / "nope.yaml")

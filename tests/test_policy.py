@@ -222,7 +222,7 @@ def test_a_policy_argument_is_a_file_a_file_without_suffix_or_a_shipped_name(tmp
     from controller_nodes.policy import POLICY_DIR, resolve_policy
 
     shipped = POLICY_DIR / "p2p_tail.npz"
-    assert resolve_policy("p2p_tail") == resolve_policy("p2p_tail.npz") == shipped
+    assert resolve_policy("p2p_tail") == resolve_policy("p2p_tail.npz") == resolve_policy("p2p_tail.json") == shipped
     assert resolve_policy(str(shipped)) == shipped
     (tmp_path / "x.npz").write_bytes(b"")
     assert resolve_policy(str(tmp_path / "x")) == tmp_path / "x.npz"  # DIR/NAME for DIR/NAME.npz

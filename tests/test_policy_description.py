@@ -110,6 +110,10 @@ REFUSED = [
     ("vehicle_unknown", _set("vehicle", "wings", value=2), r"vehicle: unknown vehicle parameter\(s\): \['wings'\]"),
     ("vehicle_null", _set("vehicle", value=None), r"p\.json: vehicle must be a mapping, got None"),
     ("network_null", _set("network", value=None), r"p\.json: network must be a mapping, got None"),
+    # the training record: optional, but describe() reads it once the run is over, so its layout is checked first
+    ("training_list", _set("training", value=[1]), r"p\.json: training must be a mapping, got \[1\]"),
+    ("training_config_list", _set("training", value={"config": [1]}),
+     r"p\.json: training\.config must be a mapping, got \[1\]"),
 ]
 
 
@@ -123,6 +127,36 @@ def test_a_description_that_disagrees_is_refused(tmp_path: Path, edit, message: 
     text = str(err.value)
     assert "\n" not in text
     assert str(tmp_path / "p.") in text  # names the file (the .json, or the .npz for the arrays' shapes)
+
+
+def test_a_description_without_a_training_record_loads(tmp_path: Path) -> None:
+    npz, desc = _copy(tmp_path)
+    del desc["training"]
+    _save(npz, desc)
+    assert load_policy_controller(npz, NO_TAIL).describe()["strategy"] is None
+
+
+def test_a_description_nested_too_deeply_is_refused_in_one_line(tmp_path: Path) -> None:
+    npz, _ = _copy(tmp_path)
+    npz.with_suffix(".json").write_text("[" * 100_000)
+    with pytest.raises(ValueError, match=r"p\.json is nested too deeply"):
+        load_policy_controller(npz, NO_TAIL)
+
+
+def test_a_torch_save_archive_is_refused_as_one(tmp_path: Path) -> None:
+    """torch.save writes a zip holding a pickle: refused by name before numpy looks inside (numpy would list the
+    archive's members as a puzzle of a message)."""
+    import hashlib
+    import zipfile
+
+    npz, desc = _copy(tmp_path)
+    with zipfile.ZipFile(npz, "w") as archive:  # the layout torch.save writes (torch itself is not needed)
+        archive.writestr("p/data.pkl", b"\x80\x02}q\x00.")
+        archive.writestr("p/version", b"3\n")
+    desc["sha256"] = hashlib.sha256(npz.read_bytes()).hexdigest()
+    _save(npz, desc)
+    with pytest.raises(ValueError, match=r"p\.npz are a torch\.save archive \(it holds a pickle\), refused"):
+        load_policy_controller(npz, NO_TAIL)
 
 
 @pytest.mark.parametrize("key", ["weights", "network", "action", "observation", "vehicle", "sha256"])
