@@ -22,6 +22,7 @@ Definitions (SPEC.md section 5):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import PurePath
 from typing import TYPE_CHECKING, Any
@@ -36,6 +37,7 @@ if TYPE_CHECKING:
 
 SETTLING_FRACTION = 0.02
 STEADY_STATE_WINDOW = 0.5  # s
+NOTHING_TO_EVALUATE = "no state samples: nothing to evaluate"
 
 
 def settling_time(times: np.ndarray, signal: np.ndarray, band: float) -> float | None:
@@ -150,9 +152,10 @@ def step_rewards(vehicle: VehicleParams, errors: np.ndarray, commands: np.ndarra
 
 
 def _describe_one(desc: Any) -> str:
-    if not isinstance(desc, dict):
+    # What is no controller description is "unknown" (runlog.reader reports the bad value).
+    if not isinstance(desc, dict) or not isinstance(desc.get("type"), str) or not desc["type"]:
         return "unknown"
-    kind = str(desc.get("type", "unknown"))
+    kind = desc["type"]
     if kind == "policy" and desc.get("file"):
         stem = str(desc["file"]).rsplit(".", 1)[0]
         folder = PurePath(str(desc.get("path") or "")).parent.name
@@ -176,7 +179,8 @@ def controller_label(metadata: dict[str, Any]) -> str:
     swap = metadata.get("swap")
     if isinstance(swap, dict):
         at = swap.get("at")
-        when = f" from {at:g} s" if isinstance(at, (int, float)) else ""
+        timed = isinstance(at, (int, float)) and not isinstance(at, bool) and math.isfinite(at) and at >= 0
+        when = f" from {at:g} s" if timed else ""
         label += f", then {_describe_one(swap.get('controller'))}{when}"
     return label
 
@@ -187,6 +191,12 @@ def _swap_summary(swap: Any) -> dict[str, Any] | None:
     desc = swap.get("controller")
     return {"at": swap.get("at"), "to": swap.get("to"),
             "controller": desc.get("type") if isinstance(desc, dict) else None, "policy": _policy_of(desc)}
+
+
+def evaluated(result: dict[str, Any]) -> bool:
+    """Whether :func:`evaluate` had states to evaluate (``birotor eval`` fails a run without: a header-only
+    or foreign file, one cut before its first chunk, or one whose every state was unusable)."""
+    return result.get("start") is not None
 
 
 def evaluate(run: Run) -> dict[str, Any]:
@@ -215,7 +225,7 @@ def evaluate(run: Run) -> dict[str, Any]:
         "problems": problems,
     }
     if vehicle is None or len(run.state) == 0:
-        problems.append("no state samples: nothing to evaluate")
+        problems.append(NOTHING_TO_EVALUATE)
         return out
     t = run.state.t
     states = run.state.values

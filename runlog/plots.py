@@ -20,7 +20,8 @@ def plot_run(run: Run, out_dir: str | Path, stem: str | None = None) -> list[Pat
     """Write ``<stem>_states.png``, ``<stem>_angles.png``, ``<stem>_commands.png``; return their paths.
 
     ``stem`` defaults to the run file's stem; ``birotor eval`` passes a longer one when two runs
-    given together share a file name (``exp1/pd.mcap`` and ``exp2/pd.mcap``)."""
+    given together share a file name (``exp1/pd.mcap`` and ``exp2/pd.mcap``), and one with a numeric
+    suffix when two would still write the same files (``birotor.commands.evaluate.plot_stems``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -100,11 +101,13 @@ def plot_run(run: Run, out_dir: str | Path, stem: str | None = None) -> list[Pat
 def _save(fig, axes, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
-    for ax in np.atleast_1d(axes):
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        for ax in np.atleast_1d(axes):
+            ax.grid(True, alpha=0.3)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(loc="best", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+    finally:  # also when saving fails: pyplot keeps every open figure, and eval goes on with the next run
+        plt.close(fig)
     return path

@@ -9,11 +9,18 @@ first damage ends the read (``birotor recover`` is the tool that reads past it),
 ``Run.problems`` and evaluation goes on with what there is. Metadata records of other names
 are kept in ``Run.other_metadata`` and otherwise ignored.
 
+Complete (:attr:`RecordScanner.complete`) means what an MCAP reader needs, which reads a file
+from its end: the footer, right before the closing magic, pointing at a summary that parses
+and whose CRC matches (when one is written). A file damaged only there (cut inside its closing
+magic, a damaged footer or summary: :attr:`RecordScanner.data_intact`) had every message read:
+it is not partial, and the first problem says ``damaged file end: ...`` and points to
+``birotor recover``.
+
 ``partial`` means: data of the run is known to be missing from what was read, so figures such
 as a settling time of ``None`` ("never settled") or the total reward may be artefacts of the
 loss. It is set when
 
-* the file is damaged (the read stopped before the footer);
+* the file is damaged (the read stopped before the end of its data section);
 * the file is a ``birotor recover`` copy (``birotor_recovery`` record) from which messages in
   the middle were cut out: the states have a hole. That is decided per skipped span, from what
   it lost (:attr:`SkippedSpan.lost`, the ``lost`` key of its entry): a damaged chunk loses its
@@ -25,15 +32,36 @@ loss. It is set when
   only its last, is outside the box, which is how the simulator ends such a run early. An
   intact file that falls short the same way is a run that was stopped (Ctrl-C on ``birotor
   fly``, whose recorder then closes the file cleanly): not partial, but ``problems`` says
-  ``recorded X s of the Y s the run was meant to last (stopped early; the file is complete)``.
+  ``recorded X s of the Y s the run was meant to last (stopped early; the file is complete)``;
+  the same with state messages skipped (they may be the missing end) is partial;
+* the state stamps have a hole: neighbours more than 1.5 control steps apart (``sim_config.dt``,
+  else the median step of the stamps), within one run of the simulator, that no recovery's
+  skipped span accounts for (``states missing: ...``, with counts and times).
+
+The state series is also checked for stamps recorded twice and for stamps earlier than the one
+before them in the file; both are reported (not partial). A stamp going back is a restarted
+simulator when the recorder marked it (``time_jump``, ``time_jump.<n>`` records with
+``from_ns`` and ``to_ns``, :mod:`runlog.recorder_node`): the states then split into one segment
+per run of the simulator, checked each on its own, and nothing is reported. The series are
+evaluated sorted by stamp either way, as before.
 
 A recovered copy always says so in ``problems`` (``recovered from a damaged file (...)``). One
 whose source was only cut at its end is partial through the duration check when the intended
-duration is known; a run of open duration (``duration`` null: flown until stopped) or without a
-run record has no end it could fall short of, so losing its last second leaves it a complete,
-shorter run, and only the problem line tells.
+duration is known; a run of open duration or without a run record has no end it could fall
+short of, so losing its last second leaves it a complete, shorter run, and only the problem
+line tells.
 
-A file that is not MCAP at all raises ``ValueError``; a missing file raises ``OSError``.
+The run record's fields are checked where they are read (``Run.goal``, ``Run.controller``, the
+vehicle, ``duration``, ``sim_config.dt``, ``start``, ``swap``, ``namespace``): a value that is not
+one gives a problem line naming the field and the value and what is used instead (the goal
+(0, 0), controller ``unknown``, the vehicle inferred from the state's joint names with default
+parameters, or a missing vehicle parameter's default, an unknown duration, the median state
+step). An open duration (flown until stopped) is ``null`` (what ``birotor fly`` and the launch
+graph write), ``"forever"``, ``Infinity`` or more than a run's sim time can count
+(:data:`MAX_DURATION_S`): no problem, and no duration is printed for it.
+
+A file that is not MCAP at all, a directory, or no regular file (a pipe: the file is mapped and
+read by seeking) raises ``ValueError``; a missing file raises ``OSError``.
 
 Conventions (see :mod:`runlog.rollout`): the state's time is its ``header.stamp``; every
 other series uses the message's log time (sim time). A command logged at ``t`` acts on the
@@ -42,15 +70,17 @@ simulator step that ends at the first state time after ``t``.
 
 from __future__ import annotations
 
+import json
 import math
 import mmap
+import stat
 import struct
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from itertools import pairwise
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeGuard
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -84,6 +114,9 @@ from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import out_of_box
 
 NS_PER_S = 1_000_000_000
+# What a run's sim time can count (sim_node.lockstep.MAX_DURATION_S, not imported: it would bring the
+# physics in): a longer intended duration is one no run reaches, an open one.
+MAX_DURATION_S = 1e9
 SHORTFALL_STEPS = 1.5  # control steps a run's states may fall short of its duration unflagged
 GAP_STEPS = 1.5  # message steps the times either side of a skipped span may be apart with nothing lost
 
@@ -117,6 +150,7 @@ class Run:
     profile: str = ""
     library: str = ""
     metadata: dict[str, Any] = field(default_factory=dict)
+    metadata_not_json: set[str] = field(default_factory=set)  # keys of the run record whose value is not JSON
     rosbag2: dict[str, Any] | None = None
     other_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     recoveries: list[dict[str, Any]] = field(default_factory=list)  # birotor_recovery records, decoded
@@ -158,17 +192,14 @@ class Run:
 
     @property
     def goal(self) -> tuple[float, float]:
-        g = self.metadata.get("goal")
-        if isinstance(g, list) and len(g) == 2:
-            return float(g[0]), float(g[1])
-        return (0.0, 0.0)
+        """The run record's goal; (0, 0) without a usable one (``problems`` says which)."""
+        goal = _goal_of(self.metadata)
+        return goal if goal is not None else (0.0, 0.0)
 
     @property
     def controller(self) -> str:
-        c = self.metadata.get("controller")
-        if isinstance(c, dict) and "type" in c:
-            return str(c["type"])
-        return "unknown"
+        """The type of the run record's controller; ``unknown`` without a usable one."""
+        return _controller_of(self.metadata) or "unknown"
 
 
 # --- record scanning ------------------------------------------------------------------------
@@ -176,6 +207,7 @@ RECOVERY_RECORD = "birotor_recovery"
 
 _CHUNK_FIXED = 40  # bytes of a chunk record's fields besides the compression name and the data
 _FOOTER_LENGTH = 20  # a footer's fields: summary start, summary offset start (u64 each), summary CRC (u32)
+_DATA_END_LENGTH = 4  # a data end record's one field: the data section CRC (u32)
 _RECORD_READERS: dict[int, Callable[[ReadDataStream], McapRecord]] = {
     Opcode.HEADER: Header.read,
     Opcode.FOOTER: Footer.read,
@@ -366,7 +398,10 @@ class RecordScanner:
       summary is damaged. :class:`SkippedSpan` tells whether messages were lost. A file written
       without chunk CRCs cannot be resynchronised: the scan then stops.
 
-    After iteration: ``complete`` (the footer was reached and nothing was damaged), ``damage``
+    After iteration: ``complete`` (the footer was reached, nothing was damaged, and the file ends as
+    an MCAP reader needs: see :func:`_end_damage`), ``data_intact`` (every record up to the end of
+    the data section was read: at most what follows it, the summary, the footer or the closing
+    magic, is damaged; then no message is missing), ``damage``
     (every skipped span, repaired chunk and the damage that ended the read, as one message;
     ``None`` if none), ``skipped`` (:class:`SkippedSpan` list), ``repaired`` (offset and
     message per chunk read by its own fields), ``damage_offset`` (where reading ended),
@@ -382,7 +417,17 @@ class RecordScanner:
         self.repaired: list[tuple[int, str]] = []
         self.damage_offset = 0
         self.chunks = 0
-        self.size = self.path.stat().st_size
+        self.data_intact = False
+        self._data_end: int | None = None  # offset after the DataEnd record read, while no chunk followed it
+        info = self.path.stat()
+        # Checked before opening: opening a FIFO would block until a writer comes, and the scan maps
+        # the file (mmap), which a pipe or a character device cannot be.
+        if stat.S_ISDIR(info.st_mode):
+            raise ValueError(f"{self.path}: is a directory, not a run file")
+        if not stat.S_ISREG(info.st_mode):
+            raise ValueError(f"{self.path}: not a regular file (a pipe or a device?): a run file is read by seeking "
+                             "in it; save it to a file first (`cat > run.mcap`)")
+        self.size = info.st_size
         with open(self.path, "rb") as f:
             magic = f.read(len(MCAP0_MAGIC))
         if magic != MCAP0_MAGIC:
@@ -407,23 +452,34 @@ class RecordScanner:
                     resume = self._skip(data, pos, damage, last_ns, last_chunk)
                     if resume is None:
                         self.damage_offset = pos
+                        # Damage after the data section (in the summary: indexes and statistics, no
+                        # message) loses nothing of the run, provided no chunk lies beyond it.
+                        self.data_intact = (self._data_end is not None and not self.skipped and not self.repaired
+                                            and not _frames_a_chunk(data, pos))
                         return
                     pos = resume
                     continue
                 if isinstance(record, Chunk):
                     self.chunks += 1
+                    self._data_end = None  # a chunk after a DataEnd: that one was no end of the data
                     last_chunk = records
                     if self.skipped and self.skipped[-1].after_ns is None:
                         self.skipped[-1].note_after(records)
+                elif isinstance(record, DataEnd) and end - pos == 9 + _DATA_END_LENGTH:
+                    self._data_end = end
                 for inner in records:
                     if isinstance(inner, Message):
                         last_ns = inner.log_time if last_ns is None else max(last_ns, inner.log_time)
                     yield inner
-                pos = end
                 if isinstance(record, Footer):
-                    self.complete = not self.skipped and not self.repaired
-                    self.damage_offset = pos
+                    # What an MCAP reader needs besides the records before it (it reads the file from its
+                    # end): the footer right before the closing magic, pointing at an intact summary.
+                    self.end_damage, at_end = _end_damage(data, pos, record, end - pos - 9)
+                    self.complete = not self.skipped and not self.repaired and self.end_damage is None
+                    self.data_intact = at_end and not self.skipped and not self.repaired
+                    self.damage_offset = end
                     return
+                pos = end
 
     def _read_at(self, data: mmap.mmap, pos: int) -> tuple[McapRecord | None, int, list[McapRecord]]:
         """The record at ``pos``, the offset after it and the records it yields (a chunk's, opened)."""
@@ -494,6 +550,12 @@ class RecordScanner:
         if self.resync or damage.truncated:
             resume = damage.end if damage.chunk is not None else _find_chunk(data, pos + 1)
         if damage.truncated and resume is None:
+            if pos + 9 <= len(data) and _ends_in_a_footer(data, pos):
+                # The length field runs past the end, yet the file goes on to a footer and the closing
+                # magic: not cut short, the length (or the opcode before it) is damaged.
+                self.end_damage = (f"damaged record at byte {pos}: {damage.reason}, yet the file goes on to its "
+                                   f"footer (it is not cut short)")
+                return None
             where = "inside a record" if pos < len(data) else "before its footer"
             self.end_damage = f"the file ends {where} at byte {pos} of {len(data)}"
             return None
@@ -618,6 +680,56 @@ def _exact_records(data: mmap.mmap, pos: int, stop: int,
     return records if pos == stop else None  # a start past ``stop`` leads nowhere
 
 
+def _frames_a_chunk(data: mmap.mmap, start: int) -> bool:
+    """Whether some chunk opcode at or after ``start`` frames a chunk (intact or not): data may lie there."""
+    return any(_chunk_framing_consistent(data, pos) for pos in _chunk_opcodes(data, start))
+
+
+def _ends_in_a_footer(data: mmap.mmap, after: int) -> bool:
+    """Whether the file ends in a footer record (after byte ``after``) and the closing magic."""
+    footer = len(data) - len(MCAP0_MAGIC) - 9 - _FOOTER_LENGTH
+    if footer <= after or data[len(data) - len(MCAP0_MAGIC):] != MCAP0_MAGIC:
+        return False
+    opcode, length = struct.unpack_from("<BQ", data, footer)
+    return opcode == Opcode.FOOTER and length == _FOOTER_LENGTH
+
+
+def _end_damage(data: mmap.mmap, pos: int, footer: Footer, length: int) -> tuple[str | None, bool]:
+    """What is wrong with the end of a file whose front-to-back scan reached a footer at ``pos``
+    (``length``: its record length), for an MCAP reader, which reads the footer from the end of
+    the file and the summary it points at: ``None`` if nothing. And whether that footer is the
+    file's last record (only the closing magic, whole or cut, after it): else it may be a damaged
+    record in the middle that only parses as a footer, and data may follow."""
+    size = len(data)
+    if length != _FOOTER_LENGTH:
+        # Its fields are read by their fixed size: where they end tells whether it is the last record.
+        last = pos + 9 + _FOOTER_LENGTH + len(MCAP0_MAGIC) == size
+        return (f"damaged footer at byte {pos}: its length is {length} bytes, not {_FOOTER_LENGTH}" if last else
+                f"damaged record at byte {pos}: a footer of length {length}, yet not at the end of the file"), last
+    end = pos + 9 + length
+    tail = bytes(data[end:])
+    if not (MCAP0_MAGIC.startswith(tail) or tail.startswith(MCAP0_MAGIC)):
+        return f"damaged record at byte {pos}: a footer, yet {len(tail)} bytes follow it, not the closing magic", False
+    if len(tail) < len(MCAP0_MAGIC):
+        return (f"the file ends inside its closing magic bytes at byte {size} ({len(tail)} of {len(MCAP0_MAGIC)} "
+                "bytes there): cut short after its footer"), True
+    if len(tail) > len(MCAP0_MAGIC):
+        return f"{len(tail) - len(MCAP0_MAGIC)} bytes follow the closing magic at byte {end}", True
+    start, offsets, crc = footer.summary_start, footer.summary_offset_start, footer.summary_crc
+    if start == 0:  # no summary section: a valid file, readers then scan it from the front
+        if offsets != 0:
+            return f"damaged footer at byte {pos}: a summary offset section ({offsets}) without a summary", True
+        return None, True
+    if not len(MCAP0_MAGIC) < start <= pos or not (offsets == 0 or start <= offsets <= pos):
+        return (f"damaged footer at byte {pos}: its summary offsets (summary at byte {start}, summary offsets at "
+                f"byte {offsets}) lie outside the file before it"), True
+    if crc != 0 and zlib.crc32(data[start:pos + 9 + 16]) != crc:  # the summary and the footer up to its CRC
+        return f"damaged summary section (bytes {start}-{pos}) or footer: the summary CRC does not match", True
+    if _exact_records(data, start, pos) is None:
+        return f"damaged summary section (bytes {start}-{pos}): its records do not parse", True
+    return None, True
+
+
 def _chains_to(data: mmap.mmap, pos: int, stop: int) -> bool:
     """Whether intact records that may stand between chunks lead from ``pos`` exactly to ``stop``,
     each filling its length exactly: then a damaged record ending at ``pos`` had its length right."""
@@ -648,29 +760,38 @@ def summary_records(path: str | Path) -> list[McapRecord] | None:
     it exactly. A killed recorder's file has no summary; a file without a summary CRC gets ``None``
     too (nothing tells its summary is intact). Reads only the end of the file: no chunk is opened.
     """
-    footer_size = 9 + _FOOTER_LENGTH
     with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
-        footer = len(data) - len(MCAP0_MAGIC) - footer_size
-        if footer < len(MCAP0_MAGIC) or data[footer + footer_size:] != MCAP0_MAGIC:
+        pos = len(data) - len(MCAP0_MAGIC) - 9 - _FOOTER_LENGTH
+        if pos < len(MCAP0_MAGIC) or not _ends_in_a_footer(data, pos - 1):
             return None
-        opcode, length, start, _offsets, crc = struct.unpack_from("<BQQQI", data, footer)
-        if opcode != Opcode.FOOTER or length != _FOOTER_LENGTH or crc == 0 or not len(MCAP0_MAGIC) < start <= footer:
+        footer = Footer(*struct.unpack_from("<QQI", data, pos + 9))
+        damage, _ = _end_damage(data, pos, footer, _FOOTER_LENGTH)
+        if damage is not None or footer.summary_crc == 0 or footer.summary_start == 0:
             return None
-        if zlib.crc32(data[start:footer + footer_size - 4]) != crc:  # the summary and the footer up to its CRC
-            return None
-        found = _exact_records(data, start, footer)
+        found = _exact_records(data, footer.summary_start, pos)
         return None if found is None else [r for r in found if r is not None]
 
 
 # --- decoding -------------------------------------------------------------------------------
 class _Collector:
-    """Per-topic decoding into lists; failures are counted with the first error kept."""
+    """Per-topic decoding into lists; failures are counted with the first error kept.
+
+    ``t`` and ``rows`` stay in step: a message is added (:meth:`add`) only once all of it decoded
+    and validated, never its time first (a skipped message then left a time without a row)."""
 
     def __init__(self) -> None:
         self.t: list[int] = []
         self.rows: list[Any] = []
         self.failures = 0
         self.first_error = ""
+
+    def add(self, t: int, row: Any) -> None:
+        self.t.append(t)
+        self.rows.append(row)
+
+    def fail(self, error: str) -> None:
+        self.failures += 1
+        self.first_error = self.first_error or error
 
     def series(self, width: int | None) -> Series:
         if not self.t:
@@ -694,17 +815,18 @@ def read_run(path: str | Path) -> Run:
     efforts: list[np.ndarray] = []
     counts: dict[int, int] = {}
     inferred_vehicle = False
+    header_read = False
+    metadata_problems: list[str] = []
 
     for record in scanner:
         if isinstance(record, Header):
+            header_read = True
             run.profile, run.library = record.profile, record.library
         elif isinstance(record, Metadata):
             if record.name == RUN_RECORD:
                 run.metadata = decode_metadata(record.metadata)
-                try:
-                    run.vehicle = vehicle_from_metadata(run.metadata)
-                except ValueError as exc:
-                    run.problems.append(f"run metadata: {exc}")
+                run.metadata_not_json = _not_json(record.metadata)
+                run.vehicle, metadata_problems = _vehicle_of(run.metadata, run.metadata_not_json)
             elif record.name == ROSBAG2_RECORD:
                 run.rosbag2 = _parse_rosbag2(record.metadata, run.problems)
             elif record.name == RECOVERY_RECORD:  # a copy of a recovered copy has one per recovery
@@ -730,32 +852,28 @@ def read_run(path: str | Path) -> Run:
             decoder = decoders[cid]
             coll = collectors[role]
             if decoder is None:
-                coll.failures += 1
-                coll.first_error = coll.first_error or "no usable ros2msg schema for the channel"
+                coll.fail("no usable ros2msg schema for the channel")
                 continue
+            # Everything of a message is decoded and validated before any of it is kept (_Collector).
             try:
                 msg = decoder(record.data)
                 if role == "state":
+                    used = run.vehicle or VehicleParams.for_tail("phi" in list(msg.name))
+                    state = rm.state_from_msg(used, msg)
+                    effort = rm.effort_from_msg(used, msg)
+                    stamp = rm.time_to_ns(msg.header.stamp)
                     if run.vehicle is None:
-                        run.vehicle = VehicleParams.for_tail("phi" in list(msg.name))
-                        inferred_vehicle = True
-                    state = rm.state_from_msg(run.vehicle, msg)
-                    effort = rm.effort_from_msg(run.vehicle, msg)
-                    coll.t.append(rm.time_to_ns(msg.header.stamp))
-                    coll.rows.append(state)
+                        run.vehicle, inferred_vehicle = used, True
+                    coll.add(stamp, state)
                     efforts.append(effort)
                 elif role == "clock":
-                    coll.t.append(record.log_time)
-                    coll.rows.append(rm.time_to_ns(msg.clock))
+                    coll.add(record.log_time, rm.time_to_ns(msg.clock))
                 elif role == "cmd/tail_torque":
-                    coll.t.append(record.log_time)
-                    coll.rows.append(rm.tail_from_msg(msg))
+                    coll.add(record.log_time, rm.tail_from_msg(msg))
                 else:
-                    coll.t.append(record.log_time)
-                    coll.rows.append(rm.thrust_from_msg(msg))
+                    coll.add(record.log_time, rm.thrust_from_msg(msg))
             except Exception as exc:  # a message that does not decode or validate is skipped and counted
-                coll.failures += 1
-                coll.first_error = coll.first_error or f"{type(exc).__name__}: {exc}"
+                coll.fail(f"{type(exc).__name__}: {exc}")
 
     # --- assemble ---------------------------------------------------------------------------
     run.message_counts = {channels[c].topic: n for c, n in counts.items() if c in channels}
@@ -781,9 +899,18 @@ def read_run(path: str | Path) -> Run:
 
     # --- problems ---------------------------------------------------------------------------
     # What makes the run partial comes first, in this order: the file's damage, its recovery, a
-    # shortfall against the intended duration.
+    # shortfall against the intended duration, holes in the states.
     first: list[str] = []
-    if not scanner.complete:
+    if not scanner.complete and scanner.data_intact:
+        # Only what follows the data section is damaged: the summary (indexes, statistics), the footer
+        # or the closing magic. Every message was read, so nothing is partial; but readers that start
+        # from the end of the file (the mcap library, rosbag2) reject it.
+        first.append(
+            f"damaged file end: {scanner.damage}; every message was read (the data section is intact), but "
+            f"MCAP readers that start from the file's end (the mcap library, rosbag2) may reject it. "
+            f"`birotor recover` writes a complete copy."
+        )
+    elif not scanner.complete:
         run.partial = True
         last = f"{run.state.t[-1]:.2f} s" if len(run.state) else "no state"
         first.append(
@@ -796,24 +923,39 @@ def read_run(path: str | Path) -> Run:
             first.append(f"recovered from a damaged file ({recovery['damage']})")
         if _lost_messages(recovery):
             run.partial = True  # messages cut out of the middle: a hole in the states
-    shortfall = _shortfall(run)
+    dt, dt_problem = _control_step(run)
+    shortfall = _shortfall(run, dt)
     if shortfall is not None:
         # Lost to damage (a recovered copy) is partial; an intact file that ends early is a run
         # that was stopped (Ctrl-C on `birotor fly`: the recorder closes the file cleanly), a
-        # shorter but complete run, and only the problem line says so.
-        intact = scanner.complete and not run.recoveries
+        # shorter but complete run, and only the problem line says so. States that were in the file
+        # but could not be used are missing too: not a stopped run.
+        intact = scanner.complete and not run.recoveries and not state_coll.failures
         if not intact:
             run.partial = True
-        first.append(shortfall + (" (stopped early; the file is complete)" if intact else ""))
+        if intact:
+            shortfall += " (stopped early; the file is complete)"
+        elif state_coll.failures:
+            shortfall += f" ({state_coll.failures} state message(s) skipped, see below)"
+        first.append(shortfall)
+    checks = _check_states(run, state_coll.t, dt)
+    if checks.missing:
+        run.partial = True
+        first.append(checks.missing)
     run.problems[0:0] = first
-    if run.profile != "ros2":
+    if not header_read:
+        run.problems.append("the header record is damaged or missing: the file's profile is unknown")
+    elif run.profile != "ros2":
         run.problems.append(f"header profile is {run.profile!r}, expected 'ros2'")
     if not run.metadata:
         run.problems.append(
             f"no '{RUN_RECORD}' metadata record: controller unknown, goal assumed (0, 0)"
             + (", vehicle inferred from the joint names with default parameters" if inferred_vehicle else "")
         )
-    if run.rosbag2 is None and scanner.complete:  # rosbag2 writes it on close: a damaged file has none
+    run.problems += metadata_problems + _metadata_problems(run, run.metadata_not_json)
+    if dt_problem:
+        run.problems.append(dt_problem)
+    if run.rosbag2 is None and (scanner.complete or scanner.data_intact):  # rosbag2 writes it on close
         run.problems.append(f"no '{ROSBAG2_RECORD}' metadata record")
     expected = ["state", "rotor_thrust", "odom", "cmd/thrust", "clock"]
     if vehicle is not None and vehicle.tail:
@@ -826,6 +968,7 @@ def read_run(path: str | Path) -> Run:
     for role, coll in collectors.items():
         if coll.failures:
             run.problems.append(f"{coll.failures} message(s) of '{role}' skipped: {coll.first_error}")
+    run.problems += checks.others
     if vehicle is None and state_coll.t == [] and "state" in present:
         run.problems.append("no decodable state message")
     return run
@@ -840,30 +983,290 @@ def _lost_messages(recovery: dict[str, Any]) -> bool:
     return any(not isinstance(span, dict) or span.get("lost", True) is not False for span in skipped)
 
 
-def _shortfall(run: Run) -> str | None:
+def _shortfall(run: Run, dt: float) -> str | None:
     """``recorded X s of the Y s the run was meant to last``, or ``None`` (see the module docstring).
 
     1.5 steps of tolerance: a run of duration D has round(D / dt) steps, up to half a step off D,
     and a run of whole seconds ends in a chunk of its own holding only its last step (the writer
     closes a chunk every second of sim time): one missing step changes no figure noticeably.
+    Without any state there is nothing to fall short with ("no state samples" says it).
     """
-    duration = _positive_number(run.metadata.get("duration"))
-    if duration is None:
-        return None  # not recorded, or null: flown until stopped
-    sim = run.metadata.get("sim_config")
-    dt = _positive_number(sim.get("dt") if isinstance(sim, dict) else None) or SimConfig().dt
+    duration, _ = _duration_of(run.metadata)
     t = run.state.t
-    span = float(t[-1] - t[0]) if len(t) else 0.0
+    if duration is None or len(t) == 0:
+        return None  # not recorded, or open: flown until stopped
+    span = float(t[-1] - t[0])
     if duration - span <= SHORTFALL_STEPS * dt or _ended_out_of_the_box(run):
         return None
     return f"recorded {span:.2f} s of the {duration:g} s the run was meant to last"
 
 
-def _positive_number(value: Any) -> float | None:
-    """``value`` as a float if it is a finite number > 0 (a JSON value: anything may be there)."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0:
-        return float(value)
+# --- the run record's fields ------------------------------------------------------------------
+# Each field eval reads is checked where it is read: the accessor returns a usable value or None
+# (the caller's default), and _metadata_problems says, per field, what was wrong and what is used.
+_VEHICLE_INSTEAD = "the vehicle is inferred from the state's joint names, with default parameters"
+
+
+def _finite(value: Any) -> TypeGuard[int | float]:
+    """A finite JSON number (``True`` is no number, although Python calls it one)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _json_text(value: Any) -> str:
+    """A metadata value as JSON text, shortened for a problem line."""
+    try:
+        text = json.dumps(value, allow_nan=True)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _not_json(record: dict[str, str]) -> set[str]:
+    """Keys of a metadata record whose value is not JSON (:func:`decode_metadata` keeps those as text)."""
+    out = set()
+    for key, value in record.items():
+        try:
+            json.loads(value)
+        except ValueError:
+            out.add(key)
+    return out
+
+
+def _shown(metadata: dict[str, Any], key: str, not_json: set[str]) -> str:
+    text = _json_text(metadata[key])
+    return f"{key} is not JSON ({text})" if key in not_json else f"{key} is {text}"
+
+
+def _goal_of(metadata: dict[str, Any]) -> tuple[float, float] | None:
+    g = metadata.get("goal")
+    if isinstance(g, list) and len(g) == 2 and all(_finite(v) for v in g):
+        return float(g[0]), float(g[1])
     return None
+
+
+def _controller_of(metadata: dict[str, Any], key: str = "controller") -> str | None:
+    c = metadata.get(key)
+    if isinstance(c, dict) and isinstance(c.get("type"), str) and c["type"]:
+        return str(c["type"])
+    return None
+
+
+def _duration_of(metadata: dict[str, Any], not_json: set[str] | None = None) -> tuple[float | None, str | None]:
+    """The duration the run was meant to last (s), ``None`` if it is open or not given; and a problem
+    line if the value is not one.
+
+    Open, flown until stopped: ``null`` (what ``birotor fly`` and the launch graph write for a
+    run without end; :func:`runlog.writer.encode_metadata` cannot write a non-finite number),
+    ``"forever"``, ``Infinity``, or more than a run's sim time can count
+    (:data:`MAX_DURATION_S`): no run lasts that long, so it has no end it could fall short of.
+    """
+    if "duration" not in metadata:
+        return None, None
+    value = metadata["duration"]
+    if value is None or value == "forever":
+        return None, None
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0:  # (NaN is not > 0)
+        return (float(value) if value <= MAX_DURATION_S else None), None
+    return None, (f"run metadata: {_shown(metadata, 'duration', not_json or set())}, not a positive number of "
+                  "seconds (nor null: flown until stopped): the intended duration is taken as unknown, and no "
+                  "check that the run lasted it is made")
+
+
+def _metadata_dt(metadata: dict[str, Any], not_json: set[str]) -> tuple[float | None, str | None]:
+    """``sim_config.dt`` (s) if the run record gives a usable one, and a problem line if it gives a bad one."""
+    if "sim_config" not in metadata:
+        return None, None
+    sim = metadata["sim_config"]
+    if not isinstance(sim, dict):
+        return None, f"run metadata: {_shown(metadata, 'sim_config', not_json)}, not an object of simulator settings"
+    dt = sim.get("dt")
+    if "dt" not in sim:
+        return None, "run metadata: sim_config has no dt"
+    if not (_finite(dt) and dt > 0):
+        return None, f"run metadata: sim_config.dt is {_json_text(dt)}, not a positive number of seconds"
+    return float(dt), None
+
+
+def _control_step(run: Run) -> tuple[float, str | None]:
+    """The control step (s) the checks of the states use, and a problem line if the run record's is bad.
+
+    ``sim_config.dt`` of the run record; without a usable one the median step of the state stamps
+    (every state is one step), and without two states the simulator's default."""
+    dt, problem = _metadata_dt(run.metadata, run.metadata_not_json)
+    if dt is not None:
+        return dt, None
+    steps = np.diff(run.state.t_ns)
+    steps = steps[steps > 0]
+    if steps.size:
+        dt, source = float(np.median(steps)) / NS_PER_S, "the median step of the state stamps"
+    else:
+        dt, source = SimConfig().dt, "the simulator's default"
+    return dt, None if problem is None else f"{problem}: the control step is taken as {source}, {dt:g} s"
+
+
+def _vehicle_of(metadata: dict[str, Any], not_json: set[str]) -> tuple[VehicleParams | None, list[str]]:
+    """The vehicle of the run record (``None``: inferred from the states, see read_run) and its problems."""
+    if not metadata:
+        return None, []  # an empty run record: read_run says there is none, once
+    if "vehicle" not in metadata:
+        return None, [f"run metadata has no vehicle: {_VEHICLE_INSTEAD}"]
+    values = metadata["vehicle"]
+    if not isinstance(values, dict):
+        return None, [f"run metadata: {_shown(metadata, 'vehicle', not_json)}, not an object of vehicle parameters: "
+                      f"{_VEHICLE_INSTEAD}"]
+    try:
+        vehicle = vehicle_from_metadata(metadata)
+    except (ValueError, TypeError) as exc:
+        return None, [f"run metadata: vehicle: {exc}: {_VEHICLE_INSTEAD}"]
+    missing = [name for name in VehicleParams.__dataclass_fields__ if name not in values]
+    if not missing:
+        return vehicle, []
+    used = ", ".join(f"{name} = {getattr(vehicle, name)!r}" for name in missing)
+    kind = "tailed" if vehicle.tail else "no-tail"
+    return vehicle, [f"run metadata: vehicle lacks {', '.join(missing)}: the {kind} vehicle's default is used "
+                     f"({used})"]
+
+
+def _metadata_problems(run: Run, not_json: set[str]) -> list[str]:
+    """What is wrong with the run record's fields that eval reads, each with what is used instead
+    (the vehicle's are :func:`_vehicle_of`'s, ``sim_config``'s :func:`_control_step`'s)."""
+    md = run.metadata
+    if not md:
+        return []  # no run record at all: read_run says so once
+    out: list[str] = []
+    if "goal" not in md:
+        out.append("run metadata has no goal: it is taken as (0, 0)")
+    elif _goal_of(md) is None:
+        out.append(f"run metadata: {_shown(md, 'goal', not_json)}, not [g_x, g_y] (two finite numbers): the goal is "
+                   "taken as (0, 0)")
+    if "start" in md:
+        start, dim = md["start"], run.vehicle.state_dim if run.vehicle is not None else None
+        if not (isinstance(start, list) and start and all(_finite(v) for v in start)
+                and (dim is None or len(start) == dim)):
+            want = f"{dim} finite numbers" if dim is not None else "finite numbers"
+            out.append(f"run metadata: {_shown(md, 'start', not_json)}, not a state vector ({want}): not used, the "
+                       "start shown is the first state's")
+    if "controller" in md and _controller_of(md) is None:
+        out.append(f"run metadata: {_shown(md, 'controller', not_json)}, not a controller description (an object "
+                   "with a 'type' name): the controller is shown as unknown")
+    swap = md.get("swap")
+    if isinstance(swap, dict):
+        at = swap.get("at")
+        if not (_finite(at) and at >= 0):
+            out.append(f"run metadata: swap.at is {_json_text(at)}, not a time in seconds: the swap time is not shown")
+        if _controller_of(swap) is None:
+            out.append(f"run metadata: swap.controller is {_json_text(swap.get('controller'))}, not a controller "
+                       "description: the controller swapped to is shown as unknown")
+    elif swap is not None:
+        out.append(f"run metadata: {_shown(md, 'swap', not_json)}, not a controller swap (an object with 'at' and "
+                   "'controller'): ignored")
+    _, problem = _duration_of(md, not_json)
+    if problem:
+        out.append(problem)
+    ns = md.get("namespace")
+    if "namespace" in md and not isinstance(ns, str):
+        out.append(f"run metadata: {_shown(md, 'namespace', not_json)}, not a ROS namespace: /birotor is used")
+    return out
+
+
+# --- the state series ---------------------------------------------------------------------------
+@dataclass
+class _StateChecks:
+    """What :func:`_check_states` found: ``missing`` (states missing: the run is partial) and the rest."""
+
+    missing: str | None = None
+    others: list[str] = field(default_factory=list)
+
+
+def _time_jumps(other: dict[str, dict[str, str]]) -> list[tuple[int, int]]:
+    """``(from_ns, to_ns)`` of the recorder's ``time_jump`` / ``time_jump.<n>`` records (runlog.recorder_node)."""
+    out = []
+    for name, record in other.items():
+        if name == "time_jump" or name.startswith("time_jump."):
+            try:
+                out.append((int(record["from_ns"]), int(record["to_ns"])))
+            except (KeyError, TypeError, ValueError):
+                continue  # a mark that does not say where: it explains nothing
+    return out
+
+
+def _times(values: list[int] | list[tuple[int, int]], limit: int = 3) -> str:
+    """A few times (or pairs of times) in seconds for a problem line, ``...`` for the rest."""
+    def one(v: int | tuple[int, int]) -> str:
+        return f"{v[0] / NS_PER_S:.2f}-{v[1] / NS_PER_S:.2f} s" if isinstance(v, tuple) else f"{v / NS_PER_S:.2f} s"
+
+    return ", ".join(one(v) for v in values[:limit]) + (", ..." if len(values) > limit else "")
+
+
+def _explained_by_recovery(recoveries: list[dict[str, Any]], a: int, b: int) -> bool:
+    """Whether a recovery's skipped span that lost messages covers the hole between states ``a`` and ``b``
+    (ns): the copy already says so (``recovered from a damaged file``) and is partial."""
+    for recovery in recoveries:
+        skipped = recovery.get("skipped")
+        if not isinstance(skipped, list):
+            if skipped:
+                return True  # an old record without spans: any hole may be its
+            continue
+        for span in skipped:
+            if not isinstance(span, dict) or span.get("lost", True) is False:
+                continue
+            lo, hi = span.get("lost_from_ns"), span.get("lost_to_ns")
+            if not (isinstance(lo, int) and isinstance(hi, int)) or (lo <= b and hi >= a):
+                return True
+    return False
+
+
+def _check_states(run: Run, arrival: list[int], dt: float) -> _StateChecks:
+    """Duplicates, holes and backward stamps in the state series (``arrival``: stamps in file order).
+
+    A stamp earlier than the one before it is a sim-time jump when the recorder marked it
+    (``time_jump`` records, with ``from_ns`` and ``to_ns``): the states then form one segment per
+    run of the simulator, and duplicates and holes are looked for within each. Any other backward
+    stamp is reported. A hole is a step between neighbouring stamps of more than 1.5 control steps
+    (``dt``), unless a recovery's skipped span accounts for it. The series itself is left as it
+    is (sorted by stamp, see :class:`_Collector`): what is evaluated does not change.
+    """
+    out = _StateChecks()
+    if len(arrival) < 2:
+        return out
+    t = np.asarray(arrival, dtype=np.int64)
+    step = max(1, round(dt * NS_PER_S))
+    marks = _time_jumps(run.other_metadata)
+    cuts: list[int] = []
+    backward: list[tuple[int, int]] = []
+    for i in (np.flatnonzero(t[1:] < t[:-1]) + 1).tolist():
+        # The recorder's mark goes from about the last stamp before the jump to about the first after it.
+        match = next((k for k, (from_ns, to_ns) in enumerate(marks)
+                      if to_ns <= t[i] + step and from_ns + step >= t[i - 1]), None)
+        if match is None:
+            backward.append((int(t[i - 1]), int(t[i])))
+        else:
+            marks.pop(match)
+            cuts.append(i)
+    duplicates: list[int] = []
+    holes: list[tuple[int, int]] = []
+    lost = 0
+    for lo, hi in pairwise([0, *cuts, len(t)]):
+        seg = np.sort(t[lo:hi])
+        d = np.diff(seg)
+        duplicates += seg[1:][d == 0].tolist()
+        for k in np.flatnonzero(d > GAP_STEPS * step).tolist():
+            a, b = int(seg[k]), int(seg[k + 1])
+            if not _explained_by_recovery(run.recoveries, a, b):
+                holes.append((a, b))
+                lost += max(1, round((b - a) / step) - 1)
+    if holes:
+        out.missing = (f"states missing: {len(holes)} hole(s) of more than {GAP_STEPS:g} control steps ({dt:g} s) "
+                       f"between state stamps, about {lost} state(s) missing: {_times(holes)}")
+    if duplicates:
+        out.others.append(f"{len(duplicates)} state stamp(s) recorded more than once: {_times(duplicates)}")
+    if backward:
+        pairs = ", ".join(f"{b / NS_PER_S:.2f} s after {a / NS_PER_S:.2f} s" for a, b in backward[:3])
+        out.others.append(
+            f"{len(backward)} state(s) stamped earlier than the state before them in the file, with no time_jump "
+            f"record to explain it: {pairs}{', ...' if len(backward) > 3 else ''}; the states are evaluated in "
+            "stamp order")
+    return out
 
 
 def _ended_out_of_the_box(run: Run) -> bool:

@@ -206,8 +206,10 @@ def test_shortfall_is_flagged_beyond_one_and_a_half_steps_only(tmp_path: Path) -
     assert problems(200, "forever") == ([], False)
     # dt from the metadata: with 0.2 s steps, 0.21 s short is about one step
     assert problems(380, 4.0, sim_config={"dt": 0.2}) == ([], False)
-    assert problems(380, 4.0, sim_config={"dt": "bad"}) == (  # not a step: the default 0.01 s
-        ["recorded 3.79 s of the 4 s the run was meant to last" + STOPPED], False)
+    assert problems(380, 4.0, sim_config={"dt": "bad"}) == (  # not a step: the states' median step, said so
+        ["recorded 3.79 s of the 4 s the run was meant to last" + STOPPED,
+         'run metadata: sim_config.dt is "bad", not a positive number of seconds: the control step is taken as the '
+         "median step of the state stamps, 0.01 s"], False)
 
 
 def test_a_run_that_left_the_box_is_not_short(tmp_path: Path) -> None:

@@ -3,8 +3,14 @@
 Without ``--json``: one table, one column per run. With ``--json``: one JSON object per run
 per line (INTERFACES.md keys plus ``file``, ``controller``, ``vehicle``, ``partial``,
 ``problems``, ...). A partial (truncated) run is evaluated as far as it goes and marked. A
-file that cannot be read at all is reported on stderr and the others are still evaluated;
-the exit status is then 1.
+file that cannot be read at all, a run with nothing to evaluate (no usable state: a header-only
+or foreign file, one cut before its first chunk), and a run whose figures could not be written
+are reported on stderr and the others are still evaluated; the exit status is then 1. A run
+with nothing to evaluate is still listed (its problems say why).
+
+``--plots DIR`` is checked (created if need be, and written to) once, before any run is read:
+a bad one is one error naming ``--plots``. Figures are named after the run
+(:func:`plot_stems`), never two runs' alike.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import argparse
 import json
 import math
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +64,35 @@ def distinct_names(paths: list[Path]) -> list[str]:
     return out
 
 
+def plot_stems(paths: list[Path]) -> list[str]:
+    """The figure-name stem of each run: its :func:`distinct_names` name without the extension, ``/`` as
+    ``_``. Names that still come out alike (``d1/a/run.mcap`` beside ``d2/run.mcap`` and ``d3/a_run.mcap``
+    give ``a_run`` twice; the same file given twice) get ``_2``, ``_3``, ... after the first, one that
+    no other run has as its own: no run's figures overwrite another's."""
+    base = [name.rsplit(".", 1)[0].replace("/", "_") for name in distinct_names(paths)]
+    out: list[str] = []
+    for stem in base:
+        name, n = stem, 1
+        while name in out or (n > 1 and name in base):
+            n += 1
+            name = f"{stem}_{n}"
+        out.append(name)
+    return out
+
+
+def check_plots_dir(path: Path) -> None:
+    """Create ``--plots DIR`` if need be and check that a file can be written there: ``ValueError``
+    naming the option, before any run is read (not once per run, blamed on the run)."""
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"--plots {path}: exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):  # what the figures need; root passes any permission test
+            pass
+    except OSError as exc:
+        raise ValueError(f"--plots {path}: figures cannot be written there ({exc.strerror or exc})") from exc
+
+
 def table(results: list[dict[str, Any]]) -> str:
     """A readable table: one row per metric, one column per run."""
     labels = distinct_names([Path(r["file"]) for r in results])
@@ -96,29 +132,48 @@ def table(results: list[dict[str, Any]]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runlog.metrics import evaluate
+    from runlog.metrics import evaluate, evaluated
     from runlog.reader import read_run
     from training.export import json_safe
 
+    if args.plots is not None:
+        check_plots_dir(args.plots)
     results: list[dict[str, Any]] = []
     failed = 0
-    stems = [name.rsplit(".", 1)[0].replace("/", "_") for name in distinct_names(args.runs)]
-    for path, stem in zip(args.runs, stems, strict=True):
+    for path, stem in zip(args.runs, plot_stems(args.runs), strict=True):
         try:
             run_data = read_run(path)
             result = evaluate(run_data)
-            if args.plots is not None:
-                from runlog.plots import plot_run
-
-                result["plots"] = [str(p) for p in plot_run(run_data, args.plots, stem=stem)]
         except (ValueError, OSError) as exc:
-            print(f"birotor eval: error: {path}: {exc}" if str(path) not in str(exc) else f"birotor eval: error: {exc}",
-                  file=sys.stderr)
+            _error(path, exc)
             failed += 1
             continue
+        except Exception as exc:  # a defect of eval itself: this run is reported, the others still evaluated
+            _error(path, f"could not be evaluated ({type(exc).__name__}: {exc}); this is a bug in birotor eval")
+            failed += 1
+            continue
+        if not evaluated(result):
+            _error(path, "nothing to evaluate (no usable state); its problems say why")
+            failed += 1
+        if args.plots is not None:
+            from runlog.plots import plot_run
+
+            try:
+                result["plots"] = [str(p) for p in plot_run(run_data, args.plots, stem=stem)]
+            except Exception as exc:  # matplotlib or the disk: the run's metrics stand, its figures failed
+                result["plots"] = []
+                _error(path, f"its figures could not be written to --plots {args.plots} ({type(exc).__name__}: "
+                             f"{exc}); its metrics are still given")
+                failed += 1
         results.append(result)
         if args.json:
             print(json.dumps(json_safe(result)), flush=True)
     if results and not args.json:
         print(table(results))
     return 1 if failed else 0
+
+
+def _error(path: Path, error: object) -> None:
+    text = str(error)
+    print(f"birotor eval: error: {path}: {text}" if str(path) not in text else f"birotor eval: error: {text}",
+          file=sys.stderr)
