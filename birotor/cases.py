@@ -350,10 +350,11 @@ class Produced:
 
 
 def produce_in_process(episode: Episode) -> Produced:
-    """Fly one episode in this process and write its run file (atomically, via ``.part``)."""
+    """Fly one episode in this process and write its run file (atomically: under a temporary name, renamed)."""
     from controller_nodes.runner import run as run_loop
     from runlog.metadata import run_metadata
     from runlog.rollout import write_trajectory
+    from runlog.writer import StagedFile
 
     started = time.process_time()  # CPU of this process: the machine may be shared
     config = SimConfig()
@@ -366,13 +367,12 @@ def produce_in_process(episode: Episode) -> Produced:
         duration=episode.duration, extra={"case": {"number": episode.case, "episode": episode.index,
                                                    "label": episode.choice.label}},
     )
-    episode.path.parent.mkdir(parents=True, exist_ok=True)
-    part = episode.path.with_name(episode.path.name + ".part")
-    try:
-        stats = write_trajectory(part, traj, metadata, dt=config.dt)
-        part.replace(episode.path)
-    finally:
-        part.unlink(missing_ok=True)
+    # Under a name of its own beside the file (runlog.writer.StagedFile), renamed once complete: no
+    # other file (a RUN.mcap.part a cut-short flight left) is touched, and the rosbag2 record names
+    # the file by its final name.
+    with StagedFile(episode.path, what="run file") as staged:
+        stats = write_trajectory(staged.path, traj, metadata, dt=config.dt)
+        staged.commit()
     return Produced(episode.path, stats.messages, stats.bytes, time.process_time() - started)
 
 
@@ -576,17 +576,13 @@ def produce_via_fly(episodes: Sequence[Episode]) -> list[Produced]:
         choice = ep.choice
         spec = ControllerSpec(choice.kind, choice.kind, "",
                               "" if choice.policy_path is None else str(Path(choice.policy_path).resolve()))
-        ep.path.parent.mkdir(parents=True, exist_ok=True)
-        part = ep.path.with_name(ep.path.name + ".part")
-        fly_plan = FlyPlan(vehicle=choice.vehicle, start=ep.start, controllers=(spec,), out=part, goal=GOAL,
+        # fly itself records into RUN.mcap.part (claimed exclusively: never one a cut-short flight
+        # left) and renames it once complete; its rosbag2 record names RUN.mcap.
+        fly_plan = FlyPlan(vehicle=choice.vehicle, start=ep.start, controllers=(spec,), out=ep.path, goal=GOAL,
                            duration=ep.duration, mode="lockstep", seed=ep.seed)
         started = time.perf_counter()
-        try:
-            with tempfile.TemporaryDirectory(prefix="birotor-cases-") as tmp:
-                fly(fly_plan, Path(tmp))
-            part.replace(ep.path)
-        finally:
-            part.unlink(missing_ok=True)
+        with tempfile.TemporaryDirectory(prefix="birotor-cases-") as tmp:
+            fly(fly_plan, Path(tmp))
         from runlog.reader import read_run
 
         messages = read_run(ep.path).messages_read

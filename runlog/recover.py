@@ -6,7 +6,9 @@ record, also those after damage (:class:`runlog.reader.RecordScanner` with ``res
 a damaged chunk is skipped and reading goes on at the next intact one), and writes them to a
 new file with the same header profile and library, the same schemas (name, encoding, text)
 and channels (topic, encoding, metadata), the same metadata records, and every message with
-its original log time, publish time and payload. The source is never modified.
+its original log time, publish time and payload. The source is never modified: the output is
+written under a temporary name that can be no existing file (:class:`runlog.writer.StagedFile`)
+and renamed onto the output once complete.
 
 Schemas and channels: the writer puts a channel's record in the chunk open when it was
 registered (and in the summary), so with that chunk damaged the later messages of the channel
@@ -41,7 +43,15 @@ from pathlib import Path
 from mcap.records import Channel, Header, Message, Metadata, Schema
 
 from runlog.reader import RECOVERY_RECORD, RecordScanner, SkippedSpan, summary_records
-from runlog.writer import ROSBAG2_RECORD, RUN_RECORD, RunWriter, decode_metadata, encode_metadata
+from runlog.writer import (
+    ROSBAG2_RECORD,
+    RUN_RECORD,
+    RunWriter,
+    StagedFile,
+    decode_metadata,
+    encode_metadata,
+    same_file,
+)
 
 
 @dataclass(frozen=True)
@@ -58,33 +68,54 @@ class RecoveryReport:
 
 
 def recover(src: str | Path, dst: str | Path, overwrite: bool = False) -> RecoveryReport:
-    """Copy every intact message of ``src`` into a complete MCAP file ``dst``."""
+    """Copy every intact message of ``src`` into a complete MCAP file ``dst``.
+
+    ``dst`` is written under a temporary name (:class:`runlog.writer.StagedFile`: a fresh
+    directory beside it) and renamed onto it once complete, so the source (often a cut-short
+    ``RUN.mcap.part``, whose ``RUN.mcap`` is the natural output) is never opened for writing or
+    replaced, whatever the two are called. ValueError (nothing written) when ``src`` is not a
+    regular file or not MCAP, when ``dst`` is ``src`` or a directory, or exists without ``overwrite``.
+    """
     src, dst = Path(src), Path(dst)
-    if src.resolve() == dst.resolve():
-        raise ValueError(f"refusing to write the recovered file over its source {src}")
+    check_paths(src, dst)
     if dst.exists() and not overwrite:
         raise ValueError(f"{dst} exists; choose another output or allow overwriting")
     first = RecordScanner(src, resync=True)  # raises ValueError if src is not MCAP, before anything is written
     summary = summary_records(src) or []
     schemas = {r.id: r for r in summary if isinstance(r, Schema)}
     channels = {r.id: r for r in summary if isinstance(r, Channel)}
-    tmp = dst.with_name(dst.name + ".part")
-    try:
-        copy = _copy(first, tmp, dst.name, schemas, channels)
+    with StagedFile(dst, what="output", make_parents=False) as staged:
+        if same_file(staged.path, src):  # cannot be (a fresh directory); the source must never be written
+            raise ValueError(f"refusing to write the recovered file over its source {src}")
+        copy = _copy(first, staged.path, dst.name, schemas, channels)
         passes = 1
         if copy.late_channels:
-            copy = _copy(RecordScanner(src, resync=True), tmp, dst.name, copy.schemas, copy.channels)
+            copy = _copy(RecordScanner(src, resync=True), staged.path, dst.name, copy.schemas, copy.channels)
             passes = 2
-        tmp.replace(dst)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        staged.commit()
     scanner = copy.scanner
     return RecoveryReport(
         source=src, destination=dst, messages=copy.messages, chunks=scanner.chunks,
         complete_source=scanner.complete, damage=scanner.damage, last_log_time_ns=copy.last,
         skipped=tuple(scanner.skipped), passes=passes,
     )
+
+
+def check_paths(src: Path, dst: Path) -> None:
+    """ValueError unless ``src`` is a regular file and ``dst`` neither it nor a directory (whether
+    ``dst`` exists is the caller's question: ``birotor recover`` answers it with ``--force``)."""
+    if not src.exists():
+        raise ValueError(f"{src}: no such file")
+    if not src.is_file():
+        # A pipe (`cat x | birotor recover /dev/stdin`), a device or a directory: the reader
+        # maps the file and reads its end first, which a pipe cannot give.
+        raise ValueError(f"{src} is not a regular file: the input must be a run file on disk "
+                         "(save a piped one to a file first)")
+    if same_file(src, dst):
+        raise ValueError(f"{dst} is the source file: refusing to write the recovered file over its source; "
+                         "choose another output")
+    if dst.is_dir():
+        raise ValueError(f"{dst} is a directory: choose an output file")
 
 
 @dataclass

@@ -15,6 +15,13 @@ Layout (INTERFACES.md "Run files"), as rosbag2's MCAP storage plugin (Jazzy) wri
 Messages are CDR bytes already serialized; ``log_time`` and ``publish_time`` are sim time in
 integer nanoseconds.
 
+Writing in place of a file (:class:`StagedFile`): ``birotor rollout``, ``birotor cases`` and
+``birotor recover`` write into a directory of their own made beside the destination and rename
+the finished file onto it, so that a failure never leaves half a file or eats an old one, and the
+temporary name can be no other file (a ``RUN.mcap.part`` that ``birotor recover`` is reading, or
+one a killed ``birotor fly`` left). :func:`prepare_output` and :func:`refuse_inputs` are the checks
+those commands and ``birotor fly`` make before any work.
+
 Crash safety: the Python mcap writer keeps the open chunk in memory until it reaches its
 size (1 MiB by default: many seconds of a run). We close the current chunk and flush the file
 before a message that would make the chunk span ``flush_interval_ns`` of log time or more, so
@@ -26,7 +33,9 @@ index entry (about 0.6 kB, i.e. ~2 MB per hour of sim time) is kept for the summ
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -335,6 +344,106 @@ class RunWriter:
     def _check_open(self) -> None:
         if self._closed:
             raise ValueError(f"run file {self.path} is already closed")
+
+
+# --- writing in place of a file ---------------------------------------------------------------
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether ``a`` and ``b`` name one file: the same inode when both exist (hard links and
+    symlinks too), else the same resolved path."""
+    a, b = Path(a), Path(b)
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (or cannot be looked at)
+        return a.resolve() == b.resolve()
+
+
+def refuse_inputs(out: str | Path, inputs: Iterable[tuple[str, str | Path]], what: str = "--out") -> None:
+    """ValueError if ``out`` is one of ``inputs`` (pairs of a description and a path, e.g.
+    ``("--gains", path)``): writing the run would replace a file the run was made from."""
+    for name, path in inputs:
+        if same_file(out, path):
+            raise ValueError(f"{what} {out} is the {name} file {path}: writing the run there would "
+                             f"replace it; choose another {what}")
+
+
+def cannot_write(out: str | Path, exc: OSError, what: str = "--out") -> str:
+    """The one-line reason ``out`` cannot be written (``exc`` from creating something beside it),
+    naming ``out`` itself rather than whatever temporary name was tried."""
+    parent = Path(out).parent
+    # Asked of the directory, not read off the error: mkdtemp in /proc fails with ENOENT too.
+    if not os.path.lexists(parent):
+        return f"cannot write {what} {out}: its directory {parent} does not exist"
+    if not parent.is_dir():
+        return f"cannot write {what} {out}: its directory {parent} is not a directory"
+    return f"cannot write {what} {out}: cannot create a file in {parent} ({exc.strerror or exc})"
+
+
+def prepare_output(out: str | Path, what: str = "--out", make_parents: bool = True) -> Path:
+    """Check, before any work, that a run file can go to ``out``: not a directory, and its directory
+    there (created with ``make_parents``, as ``birotor rollout`` and ``birotor fly`` always have);
+    ValueError naming ``out`` otherwise. Returns ``out`` as a Path."""
+    out = Path(out)
+    if out.is_dir():
+        raise ValueError(f"{what} {out} is a directory")
+    parent = out.parent
+    try:
+        if make_parents:
+            parent.mkdir(parents=True, exist_ok=True)
+        elif not parent.is_dir():
+            os.stat(parent)  # the OSError that says why (no such directory, or not one)
+            raise NotADirectoryError(20, os.strerror(20), str(parent))
+    except OSError as exc:
+        raise ValueError(cannot_write(out, exc, what)) from None
+    # Whether the directory is writable is not asked (access() misjudges some file systems): the
+    # caller creates its file there next, before any work (StagedFile, birotor fly's claim), and
+    # that says so for certain, with cannot_write's message.
+    return out
+
+
+class StagedFile:
+    """A file written under a temporary name and renamed onto ``destination`` once complete.
+
+    The temporary name is ``destination``'s own name inside a fresh directory made beside it
+    (``tempfile.mkdtemp``): it can be no existing file, so nothing that is there (an input, the
+    ``RUN.mcap.part`` of a cut-short flight) is ever opened for writing or deleted, and a file
+    written there keeps its name, which :class:`RunWriter` lists in the ``rosbag2`` record. The
+    directory is on the destination's file system, so the rename is atomic; it is made when the
+    object is (use it before the work, as the check that the output can be written), and is
+    removed with whatever is left in it by :meth:`close` (or leaving the ``with`` block) unless
+    :meth:`commit` moved the file onto ``destination``. The file gets the usual permissions
+    (``umask``); the directory's are only its own.
+    """
+
+    def __init__(self, destination: str | Path, what: str = "--out", make_parents: bool = True) -> None:
+        self.destination = prepare_output(destination, what, make_parents)
+        try:
+            # A short prefix of the name: a long one must not push the directory's name past NAME_MAX.
+            self._dir = Path(tempfile.mkdtemp(prefix=f".{self.destination.name[:64]}.", suffix=".tmp",
+                                              dir=self.destination.parent))
+        except OSError as exc:
+            raise ValueError(cannot_write(self.destination, exc, what)) from None
+        self.path = self._dir / self.destination.name
+        self.committed = False
+
+    def commit(self) -> None:
+        """Move the written file onto the destination (atomically replacing a file there)."""
+        os.replace(self.path, self.destination)
+        self.committed = True
+        self.close()
+
+    def close(self) -> None:
+        """Remove the temporary directory and what is still in it (the file, unless committed)."""
+        self.path.unlink(missing_ok=True)
+        try:
+            self._dir.rmdir()
+        except FileNotFoundError:
+            pass
+
+    def __enter__(self) -> StagedFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def _time_ns(value: object, what: str) -> int:

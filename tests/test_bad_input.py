@@ -367,6 +367,27 @@ def test_out_of_range_fly_options_are_errors(overrides: dict, message: str) -> N
         fly_cmd.plan_from_args(fly_args(**overrides))
 
 
+def test_fly_takes_its_start_as_rollout_does() -> None:
+    """The same options fly the same run: (2, 0) by default, --start as given, and a --seed without --start draws
+    the start state as birotor rollout does (before, fly recorded the seed and flew from (2, 0))."""
+    import argparse
+
+    from birotor.commands import rollout as rollout_cmd
+    from sim_node.params import VehicleParams
+
+    def rollout_start(**overrides: object) -> tuple[float, ...]:
+        parser = argparse.ArgumentParser()
+        rollout_cmd.configure(parser)
+        args = parser.parse_args(["--controller", "pd"])
+        vars(args).update(overrides)
+        return tuple(float(v) for v in rollout_cmd.start_state(args, VehicleParams.no_tail()))
+
+    for overrides in ({}, {"start": (1.0, -0.5)}, {"seed": 5}, {"seed": 5, "start": (1.0, -0.5)}):
+        assert fly_cmd.plan_from_args(fly_args(**overrides)).start == rollout_start(**overrides), overrides
+    assert fly_cmd.plan_from_args(fly_args()).start[:2] == (2.0, 0.0)
+    assert fly_cmd.plan_from_args(fly_args(seed=5)).start[:2] != (2.0, 0.0)
+
+
 def _cli(*argv: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "birotor.cli", *argv], capture_output=True, text=True,
                           timeout=timeout, env=graph_env(free_domain_id()))

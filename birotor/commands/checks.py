@@ -9,9 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import numpy as np
-
-from sim_node.task import BOX_HALF_WIDTH, out_of_box
+from sim_node.lockstep import check_start_in_box
 
 # An in-process rollout holds its whole trajectory in memory (about 120 bytes a step) and writes
 # it at the end; an hour of sim time is 360,000 steps, some 45 MB, and a few minutes of CPU.
@@ -24,10 +22,10 @@ def check_duration(duration: float, dt: float, maximum: float, streams: bool = F
     (``rollout``) the whole trajectory is held in memory."""
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"--duration must be a positive number of seconds, got {duration}")
-    if duration > maximum:
+    if duration > maximum:  # named with 15 digits: 3600.001 is not "3600 s, more than 3600 s" (as :g printed it)
         if streams:
-            raise ValueError(f"--duration {duration:g} s is more than a run's sim time can count ({maximum:g} s)")
-        raise ValueError(f"--duration {duration:g} s is more than a rollout holds ({maximum:g} s, kept in memory); "
+            raise ValueError(f"--duration {duration:.15g} s is more than a run's sim time can count ({maximum:g} s)")
+        raise ValueError(f"--duration {duration:.15g} s is more than a rollout holds ({maximum:g} s, kept in memory); "
                          "fly longer runs with `birotor fly`, whose recorder streams to the file")
     if duration < dt / 2:  # rounds to no step at all (compared, not divided: 1e308 / dt overflows round())
         raise ValueError(f"--duration {duration} s is shorter than one step ({dt} s)")
@@ -41,11 +39,10 @@ def check_positions(start: Sequence[float] | None, goal: Sequence[float]) -> Non
 
 
 def check_in_box(start: Sequence[float], goal: Sequence[float]) -> None:
-    """The simulator's own termination test (thesis Eq. 4.20, :func:`sim_node.task.out_of_box`)."""
-    if out_of_box(np.subtract(start[:2], goal[:2])):
-        raise ValueError(
-            f"the start ({start[0]:g}, {start[1]:g}) is outside the box of +-{BOX_HALF_WIDTH:g} m in x and in y "
-            f"around the goal ({goal[0]:g}, {goal[1]:g}), where a run ends at once (thesis Eq. 4.20)")
+    """The simulator's own termination test (thesis Eq. 4.20): the sim node's check and message
+    (:func:`sim_node.lockstep.check_start_in_box`, which :class:`~sim_node.lockstep.SimNodeConfig`
+    and so the launch files make too), here before any work or process starts."""
+    check_start_in_box(start, goal)
 
 
 def check_seed(seed: int | None) -> None:

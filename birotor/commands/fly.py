@@ -31,15 +31,13 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from sim_node.lockstep import MAX_DURATION_S, SimCounters
 from sim_node.params import SimConfig, VehicleParams
 
 from .checks import check_duration, check_in_box, check_positions, check_seed
+from .rollout import policy_inputs, start_state
 
 HELP = "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"
-DEFAULT_START = (2.0, 0.0)
 STARTUP_TIMEOUT = 90.0  # s of wall time for the processes to start and match (a loaded 2-core machine)
 
 
@@ -126,8 +124,8 @@ class FlyPlan:
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--controller", choices=("pd", "policy"), default="pd", help="the controller that takes off")
     parser.add_argument("--tail", action="store_true", help="the vehicle with the torque-actuated tail")
-    parser.add_argument("--start", nargs=2, type=float, metavar=("PX", "PY"), default=DEFAULT_START,
-                        help="start position, m (default 2 0)")
+    parser.add_argument("--start", nargs=2, type=float, metavar=("PX", "PY"),
+                        help="start position, m (default 2 0, or with --seed a random start, as birotor rollout)")
     parser.add_argument("--goal", nargs=2, type=float, metavar=("GX", "GY"), default=(0.0, 0.0),
                         help="goal position, m (default 0 0)")
     parser.add_argument("--duration", type=float, default=4.0, help="seconds of sim time (default %(default)s)")
@@ -144,7 +142,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domain-id", type=int, metavar="N", help="ROS_DOMAIN_ID (default: a free random one)")
     parser.add_argument("--network", action="store_true",
                         help="open discovery to the subnet (default: this host only)")
-    parser.add_argument("--seed", type=int, help="recorded in the run")
+    parser.add_argument("--seed", type=int,
+                        help="recorded in the run; without --start it draws the start state (as birotor rollout)")
     parser.add_argument("--json", action="store_true", help="print the evaluation as one JSON object")
     parser.add_argument("--logs", type=Path, metavar="DIR", help="keep the nodes' parameter files and logs here")
 
@@ -166,10 +165,14 @@ def _policy_path(value: str | None) -> str:
 
 def plan_from_args(args: argparse.Namespace) -> FlyPlan:
     """Validate the command line into a :class:`FlyPlan` (ValueError names what is wrong)."""
+    from runlog.writer import refuse_inputs
+
     check_duration(args.duration, SimConfig().dt, MAX_DURATION_S, streams=True)
     check_positions(args.start, args.goal)
-    check_in_box(args.start, args.goal)
     check_seed(args.seed)
+    vehicle = VehicleParams.for_tail(args.tail)
+    start = start_state(args, vehicle)  # as birotor rollout's: the same options fly the same run
+    check_in_box((float(start[0]), float(start[1])), args.goal)
     if args.controller == "policy" and not args.policy:
         raise ValueError("--controller policy needs --policy FILE")
     if args.controller == "pd" and args.policy:
@@ -190,7 +193,6 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
         raise ValueError("--swap-gains applies to --swap-to pd")
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         raise ValueError(f"--domain-id must be in 0..232, got {args.domain_id}")
-    vehicle = VehicleParams.for_tail(args.tail)
     first = ControllerSpec(args.controller, args.controller, _check_file(args.gains, "--gains"),
                            _policy_path(args.policy))
     controllers = [first]
@@ -203,8 +205,11 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
     out = args.out or Path("runs") / f"fly_{args.controller}_{'tail' if args.tail else 'no_tail'}.mcap"
     if out.is_dir():
         raise ValueError(f"{out} is a directory")
-    start = np.zeros(vehicle.state_dim)
-    start[:2] = args.start
+    # An --out naming an input would replace it with the recording (renamed onto --out at the end).
+    inputs = policy_inputs("--policy", args.policy) + policy_inputs("--swap-policy", args.swap_policy)
+    inputs += [(name, path) for name, path in (("--gains", args.gains), ("--swap-gains", args.swap_gains))
+               if path is not None]
+    refuse_inputs(out, inputs)
     return FlyPlan(
         vehicle=vehicle, start=tuple(float(v) for v in start), controllers=tuple(controllers), out=out,
         goal=(float(args.goal[0]), float(args.goal[1])), duration=float(args.duration), mode=args.mode,
@@ -239,6 +244,7 @@ class FlyResult:
 def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = None) -> FlyResult:
     """Run one flight (see the module doc); ``monitor(graph)`` is called every 0.1 s while it flies."""
     from runlog.metadata import run_metadata
+    from runlog.writer import prepare_output
 
     descriptions = [describe_controller(c, plan.vehicle, plan.config) for c in plan.controllers]
     extra: dict[str, Any] = {
@@ -255,7 +261,7 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
     # Recorded next to the target and renamed once complete: a failed flight never eats an old
     # run; its partial recording stays as RUN.mcap.part (``birotor recover`` reads it).
     part = out.with_name(out.name + ".part")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    prepare_output(plan.out)  # its directory made (or a one-line error naming --out), as rollout's
     claim_recording(part)
     try:
         return _fly(plan, workdir, monitor, descriptions, metadata, out, part)

@@ -3,8 +3,10 @@
 Every intact message is kept: all complete chunks, also those after a damaged one (a recorder
 closes a chunk every second of sim time, so a killed recorder loses at most about the last
 second, and a damaged chunk about one second). The source file is never modified; the output
-defaults to ``<name>.recovered.mcap`` beside it (``RUN.mcap.part`` gives ``RUN.recovered.mcap``)
-and is not overwritten without ``--force``.
+defaults to ``<name>.recovered.mcap`` beside it (``RUN.mcap.part`` gives ``RUN.recovered.mcap``),
+``-o DIR`` puts that name in ``DIR``, and an existing output is not overwritten without ``--force``.
+Any output name is safe, ``RUN.mcap`` for ``RUN.mcap.part`` too: the file is written under a
+temporary name that can be no existing file and renamed once complete (:func:`runlog.recover.recover`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ HELP = "recover a run file whose recorder was killed"
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("broken", type=Path, metavar="BROKEN.mcap", help="the damaged run file")
     parser.add_argument("-o", "--output", type=Path, metavar="FIXED.mcap",
-                        help="where to write (default <name>.recovered.mcap beside the input)")
+                        help="where to write: a file, or a directory for <name>.recovered.mcap in it "
+                             "(default <name>.recovered.mcap beside the input)")
     parser.add_argument("--force", action="store_true", help="overwrite the output if it exists")
 
 
@@ -38,10 +41,21 @@ def default_output(path: Path) -> Path:
     return path.with_name(f"{path.stem}.recovered{path.suffix or '.mcap'}")
 
 
-def run(args: argparse.Namespace) -> int:
-    from runlog.recover import recover
+def output_for(broken: Path, output: Path | None) -> Path:
+    """Where ``-o`` sends the recovered file: the default name beside the input, a file as given,
+    or into a directory given (as ``cp`` and ``mv`` do) under the default name."""
+    if output is None:
+        return default_output(broken)
+    if output.is_dir():
+        return output / default_output(broken).name
+    return output
 
-    out = args.output or default_output(args.broken)
+
+def run(args: argparse.Namespace) -> int:
+    from runlog.recover import check_paths, recover
+
+    out = output_for(args.broken, args.output)
+    check_paths(args.broken, out)  # before "exists; pass --force", which must not invite overwriting the source
     if out.exists() and not args.force:
         raise ValueError(f"{out} exists; pass --force to overwrite it, or -o another file")
     report = recover(args.broken, out, overwrite=args.force)

@@ -3,7 +3,10 @@
 Same physics (:class:`sim_node.world.World`), controllers and message layouts as the ROS
 graph; the file is evaluated by ``birotor eval`` exactly like a recorded one.
 
-An existing run file of the same name is replaced (atomically, once the new one is complete).
+An existing run file of the same name is replaced (atomically, once the new one is complete); no
+other file is written or removed (the new one is made under a temporary name of its own), and an
+``--out`` that is one of the run's inputs (``--gains``, the policy's ``.npz`` or ``.json``) or
+cannot be written is refused before the simulation starts.
 
 Start state: ``--start PX PY`` (the rest of the state zero); without it, a ``--seed`` draws
 the start from the vanilla initial-state distribution (4.18/4.19, p_max = 3), and with
@@ -62,7 +65,9 @@ def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimCon
     return policy_module.load_policy_controller(policy_module.resolve_policy(args.policy), vehicle, config)
 
 
-def _start(args: argparse.Namespace, vehicle: VehicleParams) -> np.ndarray:
+def start_state(args: argparse.Namespace, vehicle: VehicleParams) -> np.ndarray:
+    """The start state of ``--start`` (the rest zero), else one ``--seed`` draws (Case 2's distribution,
+    p_max 3), else (2, 0); ``birotor fly`` takes it so too."""
     start = np.zeros(vehicle.state_dim)
     if args.start is not None:
         start[:2] = args.start
@@ -73,49 +78,75 @@ def _start(args: argparse.Namespace, vehicle: VehicleParams) -> np.ndarray:
     return start
 
 
+def policy_inputs(option: str, text: str | None) -> list[tuple[str, Path]]:
+    """The files a policy argument reads: its ``.npz`` and its ``.json`` (none for a name that
+    resolves to nothing: loading it says so)."""
+    if not text:
+        return []
+    from controller_nodes.policy import resolve_policy
+
+    try:
+        path = resolve_policy(text)
+    except ValueError:
+        return []
+    if path.suffix not in (".npz", ".json"):
+        return [(option, path)]
+    return [(option, path.with_suffix(".npz")), (f"{option} description", path.with_suffix(".json"))]
+
+
+def settling_text(t_settle: float | None, start_x: float, goal_x: float) -> str:
+    """The settling time as ``birotor eval`` reports it: with p_x starting at the goal the 2 % band
+    is of 0 m and the figure undefined (runlog.metrics.evaluate's problem), not "never"."""
+    if start_x == goal_x:
+        return "undefined (p_x starts at the goal)"
+    return "never" if t_settle is None else f"{t_settle:.3f} s"
+
+
 def run(args: argparse.Namespace) -> int:
     from controller_nodes.runner import run as run_loop
     from runlog.metadata import run_metadata
     from runlog.metrics import settling_time_x
     from runlog.rollout import write_trajectory
+    from runlog.writer import StagedFile, refuse_inputs
 
     config = SimConfig()
     check_duration(args.duration, config.dt, MAX_ROLLOUT_S)
     check_positions(args.start, args.goal)
     check_seed(args.seed)
     vehicle = VehicleParams.for_tail(args.tail)
-    start = _start(args, vehicle)
+    start = start_state(args, vehicle)
     goal = (float(args.goal[0]), float(args.goal[1]))
     check_in_box((float(start[0]), float(start[1])), goal)
     out = args.out or Path("runs") / f"{args.controller}_{'tail' if vehicle.tail else 'no_tail'}.mcap"
     if out.is_dir():
         raise ValueError(f"{out} is a directory")
     controller = _controller(args, vehicle, config)  # bad gains / policy file: error before any work
-    out.parent.mkdir(parents=True, exist_ok=True)
+    inputs = policy_inputs("--policy", args.policy)
+    if args.gains is not None:
+        inputs.append(("--gains", args.gains))
+    refuse_inputs(out, inputs)  # an --out naming an input would replace it with the run
+    # Written under a name of its own beside the target (a fresh directory, made now: an --out that
+    # cannot be written is refused before the simulation) and renamed: a failure never leaves a half
+    # file or eats an old run, and no other file (a RUN.mcap.part a cut-short flight left) is touched.
+    with StagedFile(out) as staged:
+        steps = round(args.duration / config.dt)
+        if steps >= PROGRESS_BAR_STEPS:
+            from tqdm import tqdm
 
-    steps = round(args.duration / config.dt)
-    if steps >= PROGRESS_BAR_STEPS:
-        from tqdm import tqdm
-
-        with tqdm(total=steps, unit="step", desc="rollout", disable=None) as bar:  # None: off when not a tty
-            traj = run_loop(controller, start, duration=args.duration, goal=goal, config=config,
-                            progress=lambda k: bar.update(k - bar.n))
-            bar.update(len(traj.times) - 1 - bar.n)
-    else:
-        traj = run_loop(controller, start, duration=args.duration, goal=goal, config=config)
-    metadata = run_metadata(
-        vehicle, controller.describe(), start, goal, seed=args.seed, mode="rollout", config=config,
-        duration=args.duration,
-    )
-    # Written next to the target and renamed: a failure never leaves a half file or eats an old run.
-    part = out.with_name(out.name + ".part")
-    try:
-        stats = write_trajectory(part, traj, metadata, dt=config.dt)
-        part.replace(out)
-    finally:
-        part.unlink(missing_ok=True)
+            with tqdm(total=steps, unit="step", desc="rollout", disable=None) as bar:  # None: off when not a tty
+                traj = run_loop(controller, start, duration=args.duration, goal=goal, config=config,
+                                progress=lambda k: bar.update(k - bar.n))
+                bar.update(len(traj.times) - 1 - bar.n)
+        else:
+            traj = run_loop(controller, start, duration=args.duration, goal=goal, config=config)
+        metadata = run_metadata(
+            vehicle, controller.describe(), start, goal, seed=args.seed, mode="rollout", config=config,
+            duration=args.duration,
+        )
+        stats = write_trajectory(staged.path, traj, metadata, dt=config.dt)  # the rosbag2 record names out
+        staged.commit()
     t_settle = settling_time_x(traj.times, traj.states[:, 0], goal[0])
-    settle = "never" if t_settle is None else f"{t_settle:.3f} s"
+    settle = settling_text(t_settle, float(traj.states[0, 0]), goal[0])
     print(
         f"rollout {args.controller} {'tail' if vehicle.tail else 'no_tail'} from ({start[0]:g}, {start[1]:g}) "
         f"to ({goal[0]:g}, {goal[1]:g}): {traj.times[-1]:.2f} s, {len(traj.times) - 1} steps"
