@@ -5,6 +5,11 @@ The nodes (:mod:`sim_node.node`, :mod:`controller_nodes.node`, :mod:`controller_
 :mod:`runlog.recorder_node`) are thin adapters over rclpy-free cores; everything they share
 with rclpy lives here. (The names stay importable from :mod:`sim_node.node`, their first home.)
 
+Start-up (:func:`node_main`): whatever refuses a node before it runs (a bad parameter, a typo in a
+parameter's name, a ``--ros-args`` rule or params file rcl cannot parse, a name rclpy refuses) is one
+line on stderr and exit code 2, with nothing created; ``NAME --help`` before any ``--ros-args`` prints
+the node's parameters (:func:`node_usage`) without starting ROS.
+
 Profiling: with ``BIROTOR_PROFILE=DIR`` in the environment (the graph's processes inherit it)
 :func:`node_main` runs ``node.run()`` under cProfile and writes ``DIR/<node name>.prof``.
 """
@@ -13,25 +18,32 @@ from __future__ import annotations
 
 import faulthandler
 import gc
+import importlib
 import os
 import re
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import ClockType
+from rclpy.exceptions import InvalidTopicNameException, NameValidationException, ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.expand_topic_name import expand_topic_name
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
+from rclpy.validate_full_topic_name import validate_full_topic_name
+from rclpy.validate_topic_name import validate_topic_name
 
 from birotor import stacks_on_sigusr1
 from sim_node import ros_messages as rm
@@ -343,6 +355,37 @@ def as_floats(value: Any, name: str) -> tuple[float, ...]:
     return tuple(as_float(v, name) for v in list(value))
 
 
+def as_str(value: Any, name: str) -> str:
+    """A string parameter's value. A value YAML reads as another type (``output:=true``,
+    ``select`` set to 5) is refused, not turned into its text (``True``)."""
+    if isinstance(value, str):
+        return value
+    hint = ""
+    if isinstance(value, (bool, int, float)):  # -p output:=true: YAML's reading of the text
+        text = str(value).lower() if isinstance(value, bool) else str(value)
+        kind = {bool: "a boolean", int: "an integer", float: "a number"}[type(value)]
+        hint = f" (YAML reads {text} as {kind}; quote it for the text: -p \"{name}:='{text}'\")"
+    raise ValueError(f"parameter {name} must be a string, got {value!r}{hint}")
+
+
+def check_topic(node: Node, name: str, topic: str, suffix: str = "", relative: bool = False) -> None:
+    """Refuse (ValueError naming parameter ``name``) a topic that a parameter gives and that rclpy
+    would refuse (a traceback) when the node creates it: ``topic`` itself, or with ``suffix`` the
+    topic ``topic/suffix`` (``topic`` a prefix, as the controller's and the mux's ``output``).
+    ``relative``: an absolute one too (the vehicle's command topics follow the node's namespace,
+    so that a second vehicle under ``-r __ns:=/other`` gets its own)."""
+    kind = "topic prefix" if suffix else "topic name"
+    if relative and topic.startswith("/"):
+        raise ValueError(f"{name} must be a relative {kind} such as 'cmd', got {topic!r}")
+    full = f"{topic}/{suffix}" if suffix else topic
+    try:
+        validate_topic_name(full)
+        validate_full_topic_name(expand_topic_name(full, node.get_name(), node.get_namespace()))
+    except (InvalidTopicNameException, ValueError, _rclpy.RCLError) as exc:
+        reason = str(exc).splitlines()[0].removeprefix("Invalid topic name: ").rstrip(":")
+        raise ValueError(f"parameter {name}: {topic!r} is not a valid {kind} ({reason}: {full!r})") from None
+
+
 # --- process main ---------------------------------------------------------------------------
 class Stop:
     """SIGINT/SIGTERM set a flag the nodes' loops poll (their waits are bounded to 0.1 s)."""
@@ -374,22 +417,148 @@ def _run(node: Any) -> int:
         profile.dump_stats(str(Path(prof_dir) / f"{node.get_name()}.prof"))
 
 
+# What refuses a node at start-up, each a one-line error and exit 2 (node_main): the nodes' own
+# checks (ValueError, OSError: a file), and rcl's and rclpy's: --ros-args rules and params files rcl
+# cannot parse, parameter overrides of the wrong type (use_sim_time:=1), names it refuses (RCLError,
+# ParameterException and NameValidationException with their subclasses). Anything else is a bug:
+# its traceback stays.
+STARTUP_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError, OSError, _rclpy.RCLError, ParameterException, NameValidationException)
+# rcl's source locations in its messages (", at /project/src/rcl/arguments.c:352"): nothing for a user.
+_RCL_LOCATION = re.compile(r"\s*,\s*at \S+\.(?:c|cc|cpp|h|hpp):\d+")
+
+
+def one_line(exc: BaseException) -> str:
+    """``exc``'s message on one line: rclpy's name errors lose the line with the caret under the
+    bad character, rcl's lose their source locations."""
+    lines = [line for line in str(exc).splitlines() if line.strip() and set(line.strip()) != {"^"}]
+    return " ".join(_RCL_LOCATION.sub("", " ".join(lines)).split()) or type(exc).__name__
+
+
+def wants_help(argv: list[str]) -> bool:
+    """``-h`` / ``--help`` among the arguments before ``--ros-args`` (``argv[0]`` is the program)."""
+    for arg in argv[1:]:
+        if arg == "--ros-args":
+            return False
+        if arg in ("-h", "--help"):
+            return True
+    return False
+
+
+class DeclaredParameters:
+    """Stands in for the node in a node module's ``config_from_parameters`` (:func:`node_usage`):
+    records every parameter declared, in order, and answers its default. No ROS is started (also
+    what tests/test_node_startup.py compares birotor_bringup's config/birotor.yaml with)."""
+
+    def __init__(self) -> None:
+        self.declared: dict[str, Any] = {"use_sim_time": False}  # rclpy's own, declared by every node
+
+    def declare_parameter(self, name: str, value: Any = None, descriptor: Any = None,
+                          ignore_override: bool = False) -> Any:
+        self.declared.setdefault(name, value)
+        return SimpleNamespace(value=self.declared[name])
+
+    def get_parameter(self, name: str) -> Any:
+        return SimpleNamespace(value=self.declared[name])
+
+    def has_parameter(self, name: str) -> bool:
+        return name in self.declared
+
+    def get_name(self) -> str:
+        return "node"
+
+    def get_namespace(self) -> str:
+        return DEFAULT_NAMESPACE
+
+
+def _yaml_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, str):
+        return value if value else '""'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml_text(v) for v in value) + "]"
+    return str(value)
+
+
+def node_usage(module_name: str, prog: str) -> str:
+    """``--help`` of a node: a usage line, the first paragraph of its module's documentation and its
+    parameters with their defaults, as its ``config_from_parameters`` declares them (run on
+    :class:`DeclaredParameters`: nothing of ROS is started)."""
+    module = importlib.import_module(module_name)
+    doc = (module.__doc__ or "").strip().split("\n\n")[0]
+    doc = re.sub(r":\w+:`~?([^`]+)`", r"\1", doc).replace("``", "")
+    lines = [f"usage: {prog} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE.yaml] "
+             "[-r __ns:=/NAMESPACE] [-r __node:=NAME] ...]", "", doc, ""]
+    mapping = getattr(module, "config_from_parameters", None)
+    if mapping is not None:
+        recorder = DeclaredParameters()
+        required = ""
+        try:
+            mapping(recorder)
+        except ValueError as exc:  # a parameter that must be given (the recorder's out): declared all the same
+            required = str(exc)
+        lines.append("parameters (-p NAME:=VALUE or a params file, ros__parameters layout), with their defaults:")
+        width = max(len(n) for n in recorder.declared)
+        lines += [f"  {name:<{width}} {_yaml_text(value)}" for name, value in recorder.declared.items()]
+        if required:
+            lines.append(f"({required})")
+        lines.append("")
+    lines.append(f"The whole description: python -m pydoc {module_name}")
+    return "\n".join(lines) + "\n"
+
+
+def _init_rclpy(args: list[str] | None) -> None:
+    """``rclpy.init``; when rcl refuses the arguments its own log line ("Failed to parse global
+    arguments") is dropped: the caller's one-line error says it, with rcl's reason. Anything rcl
+    printed on a successful start is passed on."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    failed = False
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        except BaseException:
+            failed = True
+            raise
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if not failed:
+                captured.seek(0)
+                text = captured.read()
+                if text:
+                    os.write(2, text)
+
+
 def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> int:
-    """Common ``main``: rclpy.init, build the node (a bad parameter is a one-line error, exit 2),
-    ``node.run()`` until done or SIGINT/SIGTERM, then a clean shutdown."""
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    """Common ``main``: rclpy.init, build the node, then ``node.run()`` until done or SIGINT/SIGTERM,
+    and a clean shutdown. A start refused (:data:`STARTUP_ERRORS`: a bad parameter or argument) is a
+    one-line error and exit 2, and the node never built is not closed (the recorder's file is not
+    touched). ``-h``/``--help`` before any ``--ros-args``: :func:`node_usage`, exit 0, no ROS."""
+    argv = list(sys.argv if args is None else args)
+    if wants_help(argv):
+        module = getattr(build, "__module__", "__main__")
+        prog = Path(argv[0]).name if argv else what
+        sys.stdout.write(node_usage(module, prog))
+        sys.stdout.flush()
+        return 0
     Stop.install()
     stacks_on_sigusr1()  # also for ros_pkgs' installed executables, which do not start in birotor.cli
     node = None
+    started = False
     code = 0
     try:
         try:
+            _init_rclpy(args)
             node = build()
             check_parameters(node)
-        except (ValueError, OSError) as exc:
-            print(f"{what}: error: {exc}", file=sys.stderr, flush=True)
+        except STARTUP_ERRORS as exc:
+            print(f"{what}: error: {one_line(exc)}", file=sys.stderr, flush=True)
             code = 2
             return code
+        started = True
         # Everything imported and built so far lives for the whole process: keep it out of the
         # cyclic collector, whose full passes would otherwise stall the loop for milliseconds.
         gc.freeze()
@@ -398,7 +567,7 @@ def node_main(build: Callable[[], Any], args: list[str] | None, what: str) -> in
         pass
     finally:
         try:
-            if node is not None:
+            if node is not None and started:
                 node.close()  # the node's own ending (the recorder finishes its file here)
         finally:
             _arm_teardown_watchdog(lambda: code, what)  # what is left is the middleware's teardown

@@ -3,12 +3,14 @@
 Every source (a controller) publishes on its own topics, ``<topic>/thrust`` and, with tail,
 ``<topic>/tail_torque`` (default ``<topic>`` = ``controllers/<name>/cmd``); the mux forwards the
 *active* source to ``<output>/thrust`` / ``<output>/tail_torque`` (default ``cmd/...``, the
-simulator's input). As in twist_mux each source has a ``priority`` and a ``timeout``: a source
-is alive while its last message is younger than its timeout, and the active source is the
-selected one if alive, else the alive source of highest priority (ties: order of ``sources``),
-so a controller that dies falls back to the next. Unlike twist_mux the timeout is wall time
-(steady clock): in lockstep sim time stops while the simulator waits for a dead controller, so
-only wall time can tell that it is dead.
+simulator's input; ``output`` is a relative prefix, as the controller node's: the vehicle's topics
+follow the node's namespace; a source's ``topic`` may be absolute). Every topic a parameter names is
+checked at start-up: one rclpy would refuse is a one-line error. As in twist_mux each source has a
+``priority`` and a ``timeout``: a source is alive while its last message is younger than its
+timeout, and the active source is the selected one if alive, else the alive source of highest
+priority (ties: order of ``sources``), so a controller that dies falls back to the next. Unlike
+twist_mux the timeout is wall time (steady clock): in lockstep sim time stops while the simulator
+waits for a dead controller, so only wall time can tell that it is dead.
 
 Sources: ``sources`` + ``<name>.topic|priority|timeout``, or twist_mux's ``topics.<name>.*`` layout.
 Selection, live: the topic ``mux/select`` (std_msgs/String, a source name; "" = by priority),
@@ -84,6 +86,8 @@ from birotor.ros_util import (
     as_bool,
     as_float,
     as_int,
+    as_str,
+    check_topic,
     node_main,
     param,
     parameter_overrides,
@@ -118,30 +122,40 @@ def config_from_parameters(node: Node) -> MuxConfig:
         raise ValueError("give the sources either as sources + <name>.* or as twist_mux's topics.<name>.*, not both")
     prefix = "topics." if twist_mux else ""
     names = param(node, "sources", twist_mux or ["pd"])
+    if names is None:  # sources:=[] (an empty list has no parameter type: rclpy gives no value)
+        raise ValueError("parameter sources must name at least one source, e.g. sources:=[pd, policy]")
     if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) for n in names):
         raise ValueError(f"parameter sources must be a list of names, got {names!r}")
     if len(set(names)) != len(names):  # before the per-source parameters are declared (twice)
         raise ValueError(f"source names must be unique, got {list(names)}")
     sources = []
     for i, name in enumerate(names):
-        sources.append(MuxSource(
+        topic_param = f"{prefix}{name}.topic"
+        source = MuxSource(
             name=name,
-            topic=str(param(node, f"{prefix}{name}.topic", f"controllers/{name}/cmd")),
+            topic=as_str(param(node, f"{prefix}{name}.topic", f"controllers/{name}/cmd"), topic_param),
             priority=as_int(param(node, f"{prefix}{name}.priority", len(names) - i), f"{prefix}{name}.priority"),
             timeout=as_float(param(node, f"{prefix}{name}.timeout", 0.5), f"{prefix}{name}.timeout"),
-        ))
-    return MuxConfig(
+        )
+        # Any topic the source's controller may publish on (absolute ones too, as twist_mux takes).
+        check_topic(node, topic_param, source.topic, suffix="thrust")
+        sources.append(source)
+    cfg = MuxConfig(
         sources=tuple(sources),
         tail=as_bool(param(node, "tail", False), "tail"),
-        select=str(param(node, "select", "", read_only=False)),  # live (MuxNode._on_parameters)
+        select=as_str(param(node, "select", "", read_only=False), "select"),  # live (MuxNode._on_parameters)
         swap_at=as_float(param(node, "swap_at", -1.0), "swap_at"),
-        swap_to=str(param(node, "swap_to", "")),
-        output=str(param(node, "output", "cmd")),
+        swap_to=as_str(param(node, "swap_to", ""), "swap_to"),
+        output=as_str(param(node, "output", "cmd"), "output"),
         wait_for_sources=as_bool(param(node, "wait_for_sources", True), "wait_for_sources"),
         wait_for_subscribers=as_int(param(node, "wait_for_subscribers", 0), "wait_for_subscribers"),
         wait_for_recorder=as_bool(param(node, "wait_for_recorder", False), "wait_for_recorder"),
         realtime_priority=as_int(param(node, "realtime_priority", 0), "realtime_priority"),
     )
+    # The outputs are created only once the sources are heard (MuxNode.run): checked here, at start-up.
+    # Relative, as the controller's output (ControllerNodeConfig): the vehicle's topics follow the namespace.
+    check_topic(node, "output", cfg.output, suffix="thrust", relative=True)
+    return cfg
 
 
 class MuxNode(Node):
@@ -244,7 +258,11 @@ class MuxNode(Node):
     def _on_parameters(self, params: list[Any]) -> SetParametersResult:
         for p in params:
             if p.name == "select":
-                value = p.value if isinstance(p.value, str) else ""
+                value = p.value
+                if not isinstance(value, str):  # dynamically typed (birotor.ros_util.param): refused here
+                    return SetParametersResult(successful=False, reason=(
+                        f"select must be a string (a source name, \"\" = by priority), got {p.type_.name} "
+                        f"{value!r}"))
                 problem = self.core.select(value)  # the switch is the loop's, as for mux/select
                 if problem:
                     return SetParametersResult(successful=False, reason=problem)

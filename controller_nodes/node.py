@@ -9,7 +9,10 @@ command mux each controller gets its own, e.g. ``controllers/pd/cmd``.
 Parameters (one mapping, :func:`config_from_parameters`): ``controller`` (``pd`` | ``policy``),
 ``gains_file`` (PD gains YAML, "" = the shipped gains), ``policy_file`` (``.npz``/``.json`` or a
 shipped policy's name), ``tail``, ``vehicle_json``, ``dt``, ``goal`` ([g_x, g_y]: the controller
-sees the error state, thesis ch. 3.1), ``output``, ``wait_for_subscribers`` (default 1: the
+sees the error state, thesis ch. 3.1), ``output`` (a relative topic prefix, refused at start-up
+if rclpy would refuse ``<output>/thrust``), ``realtime_priority`` (0: normal scheduling; 1..99:
+SCHED_FIFO for every thread, :func:`birotor.ros_util.realtime_scheduling`),
+``wait_for_subscribers`` (default 1: the
 state is subscribed only once each command topic has that many readers, matched from this
 writer's side, so that the sim, which waits for its state subscribers, never starts before the
 answers can reach a reader; 0 = at once). It runs on sim time (``use_sim_time``); its
@@ -41,6 +44,8 @@ from birotor.ros_util import (
     as_float,
     as_floats,
     as_int,
+    as_str,
+    check_topic,
     node_main,
     param,
     realtime_scheduling,
@@ -90,18 +95,20 @@ class ControllerNodeConfig:
 def config_from_parameters(node: Node) -> ControllerNodeConfig:
     """The one mapping of the controller node's ROS parameters onto :class:`ControllerNodeConfig`."""
     d = ControllerNodeConfig()
-    return ControllerNodeConfig(
+    cfg = ControllerNodeConfig(
         vehicle=vehicle_from_parameters(node),
-        controller=str(param(node, "controller", d.controller)),
-        gains_file=str(param(node, "gains_file", d.gains_file)),
-        policy_file=str(param(node, "policy_file", d.policy_file)),
+        controller=as_str(param(node, "controller", d.controller), "controller"),
+        gains_file=as_str(param(node, "gains_file", d.gains_file), "gains_file"),
+        policy_file=as_str(param(node, "policy_file", d.policy_file), "policy_file"),
         goal=as_floats(param(node, "goal", list(d.goal)), "goal"),  # type: ignore[arg-type]
-        output=str(param(node, "output", d.output)),
+        output=as_str(param(node, "output", d.output), "output"),
         sim=SimConfig(dt=as_float(param(node, "dt", d.sim.dt), "dt")),
         realtime_priority=as_int(param(node, "realtime_priority", d.realtime_priority), "realtime_priority"),
         wait_for_subscribers=as_int(param(node, "wait_for_subscribers", d.wait_for_subscribers),
                                     "wait_for_subscribers"),
     )
+    check_topic(node, "output", cfg.output, suffix="thrust")  # (and tail_torque: the same prefix)
+    return cfg
 
 
 def build_controller(cfg: ControllerNodeConfig) -> Controller:

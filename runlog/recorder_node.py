@@ -39,10 +39,16 @@ of the simulator would be the alternative; one file keeps ``birotor fly --out RU
 file it names, and a reader that wants the segments splits at the marks (states are written in
 arrival order, ``log_time_order=False``). Each topic is compared with itself: ``/clock`` (another
 writer) may arrive a step behind the state without any restart.
+Every parameter is checked before the file is created: a refused start (a bad value, a misspelled
+parameter name) touches nothing.
 SIGINT or SIGTERM: serve what is already queued (until the graph has been quiet for 0.5 s,
 at most 2 s), then close the file properly. Parameters (:func:`config_from_parameters`):
-``out`` (the run file), ``metadata_file`` (a JSON file holding the run description,
-:func:`runlog.metadata.run_metadata`) or ``metadata_json`` (the same as a string), ``tail``,
+``out`` (the run file, required; as ``ros2 bag record`` refuses an existing output, a file there
+with anything in it is refused: ``birotor fly`` hands the recorder the empty ``RUN.mcap.part`` it
+created for it, :func:`birotor.commands.fly.claim_recording`, the launch files a name that is
+checked before any node starts; a name that does not exist is created exclusively),
+``metadata_file`` (a JSON file holding the run description, :func:`runlog.metadata.run_metadata`)
+or ``metadata_json`` (the same as a string), ``tail``,
 ``wait_for_publishers`` (subscribe ``state`` only once every other topic has a publisher, so
 that the simulator, which waits for its state subscribers, starts when the recorder hears
 the whole graph), ``nice`` (below).
@@ -88,6 +94,8 @@ from birotor.ros_util import (
     Stop,
     as_bool,
     as_int,
+    as_str,
+    check_parameters,
     node_main,
     param,
     process_threads,
@@ -122,14 +130,39 @@ class RecorderConfig:
             raise ValueError(f"out {self.out} is a directory")
         if not self.out.parent.is_dir():
             raise ValueError(f"out {self.out}: directory {self.out.parent} does not exist")
+        if self.out.is_file() and self.out.stat().st_size > 0:
+            raise ValueError(existing_out(self.out))
+
+
+def existing_out(out: Path) -> str:
+    return (f"out {out} exists ({out.stat().st_size} bytes): the recorder never replaces a file (as ros2 bag "
+            "record refuses an existing output); remove it or choose another out")
+
+
+def create_out(out: Path) -> bool:
+    """Create ``out`` exclusively (False: it was there, empty: a file ``birotor fly`` created for
+    the recorder, or not a regular file, e.g. /dev/null); one that has gained content since
+    :class:`RecorderConfig` looked is refused all the same."""
+    try:
+        os.close(os.open(out, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+        return True
+    except FileExistsError:
+        if out.is_file() and out.stat().st_size > 0:
+            raise ValueError(existing_out(out)) from None
+        return False
 
 
 def config_from_parameters(node: Node) -> RecorderConfig:
-    """The one mapping of the recorder's ROS parameters onto :class:`RecorderConfig`."""
-    out = str(param(node, "out", ""))
-    meta_file = str(param(node, "metadata_file", ""))
-    meta_json = str(param(node, "metadata_json", ""))
+    """The one mapping of the recorder's ROS parameters onto :class:`RecorderConfig` (every
+    parameter is declared before any is judged: :func:`birotor.ros_util.node_usage` lists them)."""
+    out = as_str(param(node, "out", ""), "out")
+    meta_file = as_str(param(node, "metadata_file", ""), "metadata_file")
+    meta_json = as_str(param(node, "metadata_json", ""), "metadata_json")
     tail = as_bool(param(node, "tail", False), "tail")
+    wait_for_publishers = as_bool(param(node, "wait_for_publishers", True), "wait_for_publishers")
+    nice = as_int(param(node, "nice", DEFAULT_NICE), "nice")
+    if not out:  # (Path("") is ".": RecorderConfig could not tell it from the current directory)
+        raise ValueError("parameter out (the run file) is required")
     if meta_file and meta_json:
         raise ValueError("give metadata_file or metadata_json, not both")
     metadata: dict[str, Any] = {}
@@ -149,11 +182,8 @@ def config_from_parameters(node: Node) -> RecorderConfig:
         vehicle = VehicleParams.from_dict(metadata["vehicle"])
         if vehicle.tail != tail:
             raise ValueError(f"parameter tail={tail} contradicts the run metadata's vehicle (tail={vehicle.tail})")
-    return RecorderConfig(
-        out=Path(out), metadata=metadata, vehicle=vehicle,
-        wait_for_publishers=as_bool(param(node, "wait_for_publishers", True), "wait_for_publishers"),
-        nice=as_int(param(node, "nice", DEFAULT_NICE), "nice"),
-    )
+    return RecorderConfig(out=Path(out), metadata=metadata, vehicle=vehicle,
+                          wait_for_publishers=wait_for_publishers, nice=nice)
 
 
 def lower_priority(nice: int) -> int:
@@ -177,11 +207,10 @@ class RecorderNode(Node):
     def __init__(self) -> None:
         super().__init__("recorder", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
+        # Every parameter judged (a misspelled one too: node_main checks again, later) before the file
+        # is created: a refused start must not touch out (module doc). The file is created last.
+        check_parameters(self)
         lower_priority(self.cfg.nice)
-        # A recording into RUN.mcap.part (``birotor fly`` renames it once complete) names RUN.mcap in
-        # its rosbag2 record: the name the finished file has.
-        out = Path(self.cfg.out)
-        self.writer = RunWriter(out, self.cfg.metadata, file_name=out.name.removesuffix(".part") or None)
         self.last_state_ns = 0
         self.last_step_ns = 0  # the latest state or /clock stamp
         self.tails = TailPairing()
@@ -209,6 +238,20 @@ class RecorderNode(Node):
         self.state_sub: Any = None
         self.pub_progress = self.create_publisher(rm.Clock, "recorder/progress", RELIABLE)
         self._states = 0
+        self.writer = self._open_writer()  # last: whatever failed above left no file behind
+
+    def _open_writer(self) -> RunWriter:
+        """The run file, created exclusively (:func:`create_out`). A recording into RUN.mcap.part
+        (``birotor fly`` renames it once complete) names RUN.mcap in its rosbag2 record: the name
+        the finished file has."""
+        out = Path(self.cfg.out)
+        created = create_out(out)
+        try:
+            return RunWriter(out, self.cfg.metadata, file_name=out.name.removesuffix(".part") or None)
+        except BaseException:
+            if created:
+                out.unlink(missing_ok=True)
+            raise
 
     def _subscribe(self, name: str, msg_type: Any, type_name: str, handler: Any) -> Any:
         holder: dict[str, str] = {}

@@ -40,7 +40,7 @@ import numpy as np
 from controller_nodes.base import error_state
 from sim_node import cdr, frames
 from sim_node.params import SimConfig, VehicleParams
-from sim_node.task import out_of_box
+from sim_node.task import BOX_HALF_WIDTH, out_of_box
 from sim_node.world import World
 
 # --- the lockstep tag -----------------------------------------------------------------------
@@ -97,6 +97,17 @@ def check_realtime_priority(priority: int) -> None:
     scheduling) or a SCHED_FIFO priority 1..99 (birotor.ros_util.realtime_scheduling)."""
     if not 0 <= priority <= 99:
         raise ValueError(f"realtime_priority must be in 0..99, got {priority}")
+
+
+def check_start_in_box(start: Any, goal: Any) -> None:
+    """A start the run does not end at once: within the box around the goal where the simulator's
+    own termination test (thesis Eq. 4.20, :func:`sim_node.task.out_of_box`; ``stop_on_exit``)
+    keeps flying. ``start``: [p_x, p_y, ...], ``goal``: [g_x, g_y]. The one check and message of
+    the sim node (:class:`SimNodeConfig`), the launch files and ``birotor fly``/``rollout``."""
+    if out_of_box(np.subtract(start[:2], goal[:2])):
+        raise ValueError(
+            f"the start ({start[0]:g}, {start[1]:g}) is outside the box of +-{BOX_HALF_WIDTH:g} m in x and in y "
+            f"around the goal ({goal[0]:g}, {goal[1]:g}), where a run ends at once (thesis Eq. 4.20)")
 
 
 def check_subscriber_count(count: int) -> None:
@@ -178,8 +189,10 @@ class SimNodeConfig:
     CAP_SYS_NICE; without it a warning and normal scheduling) for a steadier realtime period
     (:func:`birotor.ros_util.realtime_scheduling`; the controller and the mux take it too).
     ``stop_on_exit``: end the run when it leaves the 10 m box (4.20), as
-    :func:`controller_nodes.runner.run` does. ``recorder_max_lag`` (sim s, 0 = off): in lockstep,
-    how far the sim may run ahead of the recorder's ``recorder/progress`` (:class:`RecorderPacer`).
+    :func:`controller_nodes.runner.run` does; with it a start outside the box is refused
+    (:func:`check_start_in_box`: the run would end at its first step). ``recorder_max_lag`` (sim s,
+    0 = off): in lockstep, how far the sim may run ahead of the recorder's ``recorder/progress``
+    (:class:`RecorderPacer`).
     """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams.no_tail)
@@ -212,6 +225,8 @@ class SimNodeConfig:
             )
         if len(self.goal) != 2 or not all(math.isfinite(v) for v in self.goal):
             raise ValueError(f"goal must be 2 finite values [g_x, g_y], got {list(self.goal)}")
+        if self.stop_on_exit:
+            check_start_in_box(self.start, self.goal)
         for name in ("duration", "lockstep_timeout", "command_timeout", "diagnostics_period"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0 or (v == 0 and name != "duration"):

@@ -70,6 +70,7 @@ from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
     as_float,
     as_floats,
     as_int,
+    as_str,
     node_main,
     param,
     realtime_scheduling,
@@ -104,9 +105,7 @@ END_SLACK_STEPS = 20  # lockstep: the recorder may be this many steps behind at 
 def vehicle_from_parameters(node: Node) -> VehicleParams:
     """``tail`` (bool) and ``vehicle_json`` (a JSON object of VehicleParams fields; "" = Table 4.2)."""
     tail = as_bool(param(node, "tail", False), "tail")
-    text = param(node, "vehicle_json", "")
-    if not isinstance(text, str):
-        raise ValueError(f"parameter vehicle_json must be a JSON string, got {text!r}")
+    text = as_str(param(node, "vehicle_json", ""), "vehicle_json")
     if not text.strip():
         return VehicleParams.for_tail(tail)
     try:
@@ -135,7 +134,7 @@ def config_from_parameters(node: Node) -> SimNodeConfig:
         sim=sim,
         start=as_floats(param(node, "start", list(d.start)), "start"),
         goal=as_floats(param(node, "goal", list(d.goal)), "goal"),  # type: ignore[arg-type]
-        mode=str(param(node, "mode", d.mode)),
+        mode=as_str(param(node, "mode", d.mode), "mode"),
         duration=as_float(param(node, "duration", d.duration), "duration"),
         lockstep_timeout=as_float(param(node, "lockstep_timeout", d.lockstep_timeout), "lockstep_timeout"),
         command_timeout=as_float(param(node, "command_timeout", d.command_timeout), "command_timeout"),
@@ -269,14 +268,23 @@ class SimNode(Node):
             self.publish_diagnostics()
 
     def _graph_ready(self) -> bool:
+        return not self._graph_missing()
+
+    def _graph_missing(self) -> list[str]:
+        """What the start waits for and is still missing, in words (for the start-up log too; off the loop's path)."""
         cfg = self.cfg
-        if self.pub_state.get_subscription_count() < cfg.wait_for_subscribers:
-            return False
-        subs = [self.sub_thrust] + ([self.sub_tail] if self.sub_tail is not None else [])
-        if any(s.get_publisher_count() < 1 for s in subs):
-            return False
-        recorded = (self.pub_thrust, self.pub_odom, self.pub_clock, self.pub_diag) if cfg.wait_for_recorder else ()
-        return all(p.get_subscription_count() >= 1 for p in recorded)
+        missing = []
+        have = self.pub_state.get_subscription_count()
+        if have < cfg.wait_for_subscribers:
+            missing.append(f"{have}/{cfg.wait_for_subscribers} state subscribers")
+        for sub, what in ((self.sub_thrust, "thrust"), (self.sub_tail, "tail torque")):
+            if sub is not None and sub.get_publisher_count() < 1:
+                missing.append(f"a {what} command publisher on {sub.topic_name}")
+        if cfg.wait_for_recorder:
+            for pub in (self.pub_thrust, self.pub_odom, self.pub_clock, self.pub_diag):
+                if pub.get_subscription_count() < 1:
+                    missing.append(f"a subscriber of {pub.topic_name} (wait_for_recorder)")
+        return missing
 
     def _wait_for_graph(self) -> bool:
         if self.cfg.wait_for_subscribers == 0 and not self.cfg.wait_for_recorder:
@@ -290,10 +298,9 @@ class SimNode(Node):
             self.executor_.spin_once(0.02)
             if time.monotonic() - last_log > 5.0:
                 last_log = time.monotonic()
-                self.get_logger().info(
-                    f"waiting for the graph: {self.pub_state.get_subscription_count()}/"
-                    f"{self.cfg.wait_for_subscribers} state subscribers, "
-                    f"{self.sub_thrust.get_publisher_count()} thrust command publishers")
+                missing = self._graph_missing()
+                self.get_logger().info("waiting for the graph: " + (
+                    "; ".join(missing) if missing else f"all matched, settling for {self.cfg.settle_time} s"))
         return False
 
     def _lockstep_wait(self) -> None:

@@ -4,13 +4,16 @@ The same entry points as the ament packages' executables (``sim_node.node:main``
 ``controller_nodes.node:main``, ``controller_nodes.mux:main``, ``runlog.recorder_node:main``);
 everything after the node's name goes to rclpy (``--ros-args -p mode:=realtime``,
 ``--params-file FILE.yaml``, ``-r __ns:=/other``). ``ping`` and ``pong`` are the two ends of
-``birotor bench loop``'s DDS round-trip measurement.
+``birotor bench loop``'s DDS round-trip measurement. ``birotor node NAME --help`` (or ``-h``,
+before any ``--ros-args``) prints the node's usage and parameters with their defaults
+(:func:`birotor.ros_util.node_usage`) without starting ROS.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import sys
 
 HELP = "run one ROS node (sim, controller, mux, recorder) in this process"
 
@@ -23,14 +26,35 @@ NODES: dict[str, tuple[str, str]] = {
     "pong": ("birotor.bench_loop", "pong_main"),
 }
 
+# ping and pong have no module of their own (birotor.bench_loop): their usage is this.
+PINGPONG_USAGE = """usage: birotor node {which} [-h] [--ros-args [-p count:=N] ...]
+
+One end of `birotor bench loop`'s DDS round-trip measurement (node bench_{which}, namespace /birotor):
+ping publishes bench/ping and waits for each answer on bench/pong, which pong echoes; ping prints
+the round trips as one JSON object.
+
+parameters (-p NAME:=VALUE), with their defaults:
+  count 5000    (ping: the round trips measured, after 200 of warm-up)
+"""
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("which", choices=list(NODES), help="the node to run")
     parser.add_argument("ros_args", nargs=argparse.REMAINDER,
-                        help="arguments for rclpy, starting with --ros-args")
+                        help="arguments for rclpy, starting with --ros-args; -h/--help before them: the "
+                             "node's parameters")
 
 
 def run(args: argparse.Namespace) -> int:
+    from birotor.ros_util import node_usage, wants_help
+
     module_name, function = NODES[args.which]
+    argv = [f"birotor-node-{args.which}", *args.ros_args]
+    if wants_help(argv):  # before rclpy sees the arguments: no node is started
+        if args.which in ("ping", "pong"):
+            sys.stdout.write(PINGPONG_USAGE.format(which=args.which))
+        else:
+            sys.stdout.write(node_usage(module_name, f"birotor node {args.which}"))
+        return 0
     main = getattr(importlib.import_module(module_name), function)
-    return int(main([f"birotor-node-{args.which}", *args.ros_args]) or 0)
+    return int(main(argv) or 0)

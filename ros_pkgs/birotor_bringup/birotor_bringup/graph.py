@@ -13,6 +13,11 @@ The nodes' parameters come from ``birotor fly``'s own mapping (:func:`fly_plan`)
 cannot drift apart. Parameter defaults for every node are in ``config/birotor.yaml`` (for
 ``ros2 run`` too); the values here override them (later parameter files win, as in rcl).
 
+Launch arguments: each launch file declares only the arguments its graph uses
+(:data:`GRAPH_ARGUMENTS`); one given on the ``ros2 launch`` command line that the file does not
+declare (``contollers:=policy``) fails the launch naming it (:func:`unknown_launch_arguments`),
+where ``launch`` itself would set it as a configuration nobody reads.
+
 PD gains: ``gains_file`` "" means the gains shipped with the project,
 ``controller_nodes/config/pd_gains_no_tail.yaml`` / ``pd_gains_tail.yaml`` (what
 ``birotor tune-pd`` writes), read by the controller node itself; they are referenced, not copied,
@@ -21,9 +26,12 @@ so a new tuning is picked up without rebuilding this package.
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
+import sys
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -120,9 +128,7 @@ class LaunchOptions:
     def from_strings(cls, values: dict[str, str]) -> LaunchOptions:
         """Parse launch arguments (all strings); an unknown or malformed one is a ValueError naming it."""
         known = {f.name for f in fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown launch argument(s) {sorted(unknown)}; known: {sorted(known)}")
+        check_known(values, known)
         parsed: dict[str, Any] = {}
         for name, text in values.items():
             if name in ("tail", "record", "robot_state_publisher"):
@@ -159,6 +165,17 @@ class LaunchOptions:
         return out
 
 
+def check_known(given: Iterable[str], known: Iterable[str]) -> None:
+    """ValueError naming the arguments of ``given`` not in ``known`` (with the nearest known name)."""
+    known = sorted(known)
+    unknown = sorted(set(given) - set(known))
+    if unknown:
+        near = [f"{name} (did you mean {close[0]}?)" for name in unknown
+                if (close := difflib.get_close_matches(name, known, n=1))]
+        raise ValueError(f"unknown launch argument(s) {unknown}; known: {known}"
+                         + (f"; {', '.join(near)}" if near else ""))
+
+
 DESCRIPTIONS = {
     "namespace": "namespace of the graph (INTERFACES.md: every topic relative to it)",
     "tail": "true: the vehicle with the torque-actuated tail",
@@ -175,6 +192,59 @@ DESCRIPTIONS = {
     "robot_state_publisher": "true: also robot_state_publisher on the vehicle's URDF (sim_node.urdf), remapped "
                              "joint_states:=state, for /tf (world -> base_link -> tail_link) in RViz or Foxglove",
 }
+
+
+# The launch arguments each launch file declares: those its graph reads (LaunchOptions' fields; the
+# rest keep their defaults), so that one it would ignore is refused as unknown. The controller alone
+# reads no start, duration, recording or seed (and no robot_state_publisher); mode sets its real-time
+# priority as birotor fly does (FlyPlan.realtime_priority).
+GRAPH_ARGUMENTS: dict[str, tuple[str, ...]] = {
+    "full": tuple(f.name for f in fields(LaunchOptions)),
+    "sim": tuple(f.name for f in fields(LaunchOptions)),
+    "controller": ("namespace", "tail", "controllers", "gains_file", "policy_file", "goal", "mode"),
+}
+# Declared by every launch file beside its LaunchOptions (launch_description).
+PARAMS_FILE_ARGUMENT = "params_file"
+# Configurations `ros2 launch` sets from its own options (--launch-prefix, --launch-prefix-filter).
+CLI_CONFIGURATIONS = ("launch-prefix", "launch-prefix-filter")
+GRAPH_DESCRIPTIONS = {"controller": {
+    "mode": "the simulator's mode: realtime gives the controller SCHED_FIFO priority 10, as birotor fly does "
+            "(lockstep: normal scheduling)"}}
+
+
+def named_on_command_line(launch_file: str, argv: Sequence[str]) -> bool:
+    """Whether ``launch_file`` is the file a ``ros2 launch`` command line (``argv``, as sys.argv)
+    names: ``ros2 launch PACKAGE FILE`` or ``ros2 launch PATH``, not a parent that includes it."""
+    here = Path(launch_file)
+    words = [a for a in argv[1:] if ":=" not in a and not a.startswith("-")]
+    for i, word in enumerate(words):
+        if Path(word).name != here.name:
+            continue
+        if os.sep in word:
+            if Path(word).expanduser().resolve() == here.resolve():
+                return True
+        elif i > 0 and words[i - 1] in here.parts:
+            return True
+    return False
+
+
+def unknown_launch_arguments(argv: Sequence[str], launch_file: str, declared: Iterable[str],
+                             process_argv: Sequence[str] | None = None) -> list[str]:
+    """The ``name:=value`` arguments of a ``ros2 launch`` command line (``argv``: the launch
+    context's ``argv``, which ``ros2 launch`` sets to them) that ``declared`` lacks.
+
+    ``launch`` sets every argument given as a launch configuration, declared or not, and keeps no
+    record of who gave it: a configuration is also set by a parent launch file (its own arguments,
+    what it passes an included file), and an included file's context ``argv`` is the parent's
+    command line. So the names are checked only when this launch file is the one the command line
+    names (``process_argv``, default sys.argv: :func:`named_on_command_line`); an included launch
+    is not refused for its parent's arguments (nor checked: the parent's file is where a misspelled
+    argument it passes is)."""
+    if not named_on_command_line(launch_file, sys.argv if process_argv is None else process_argv):
+        return []
+    given = [arg.split(":=", 1)[0] for arg in argv if ":=" in arg]
+    known = set(declared) | set(CLI_CONFIGURATIONS)
+    return sorted({name for name in given if name not in known})
 
 
 @dataclass(frozen=True)
@@ -213,11 +283,12 @@ def _file(path: str, what: str) -> str:
     return str(resolved)
 
 
-def fly_plan(opts: LaunchOptions, record: bool | None = None) -> Any:
+def fly_plan(opts: LaunchOptions, record: bool | None = None, sim: bool = True) -> Any:
     """The flight as ``birotor fly`` plans it (:class:`birotor.commands.fly.FlyPlan`).
 
     Its ``sim_params`` / ``mux_params`` / ``ControllerSpec.params`` are the one mapping of a flight
-    onto the nodes' parameters: a launched graph is the graph ``birotor fly`` starts.
+    onto the nodes' parameters: a launched graph is the graph ``birotor fly`` starts. ``sim``
+    false: a graph without the simulator (controller.launch.py), whose start is not its to check.
     """
     from birotor.commands.fly import ControllerSpec, FlyPlan
     from sim_node.node import SimNodeConfig
@@ -225,8 +296,12 @@ def fly_plan(opts: LaunchOptions, record: bool | None = None) -> Any:
 
     vehicle = VehicleParams.for_tail(opts.tail)
     goal = (opts.goal[0], opts.goal[1])
-    # Checks start/goal/duration/mode for this vehicle before any process starts.
-    sim = SimNodeConfig(vehicle=vehicle, start=opts.start, goal=goal, mode=opts.mode, duration=opts.duration)
+    if sim:
+        # Checks start (in the box around the goal)/goal/duration/mode for this vehicle before any process starts.
+        start = SimNodeConfig(vehicle=vehicle, start=opts.start, goal=goal, mode=opts.mode,
+                              duration=opts.duration).start_state
+    else:
+        start = SimNodeConfig(vehicle=vehicle, start=goal, goal=goal, mode=opts.mode).start_state
     policy = opts.policy_file
     if policy and Path(policy).expanduser().exists():
         policy = str(Path(policy).expanduser().resolve())  # else the name of a shipped policy
@@ -236,9 +311,14 @@ def fly_plan(opts: LaunchOptions, record: bool | None = None) -> Any:
         for kind in opts.controllers
     )
     out = Path(opts.out).expanduser().resolve()
-    if (opts.record if record is None else record) and out.is_dir():
-        raise ValueError(f"out {opts.out} is a directory")
-    return FlyPlan(vehicle=vehicle, start=tuple(float(v) for v in sim.start_state), controllers=controllers, out=out,
+    if opts.record if record is None else record:
+        if out.is_dir():
+            raise ValueError(f"out {opts.out} is a directory")
+        # The recorder refuses it too (runlog.recorder_node): here, before any node starts.
+        if out.is_file() and out.stat().st_size > 0:
+            raise ValueError(f"out {opts.out} exists: the recorder never replaces a file (as ros2 bag record "
+                             "refuses an existing output); remove it or choose another out:=")
+    return FlyPlan(vehicle=vehicle, start=tuple(float(v) for v in start), controllers=controllers, out=out,
                    goal=goal, duration=opts.duration, mode=opts.mode, seed=opts.seed)
 
 
@@ -319,7 +399,7 @@ def controller_graph(opts: LaunchOptions) -> list[NodeSpec]:
     """One controller publishing straight on ``cmd/*`` (no mux): ``controller.launch.py``."""
     if len(opts.controllers) != 1:
         raise ValueError(f"controller.launch.py runs one controller, got controllers={','.join(opts.controllers)}")
-    plan = fly_plan(opts, record=False)
+    plan = fly_plan(opts, record=False, sim=False)
     (c,) = plan.controllers
     params = plan.controller_params(c)
     params["output"] = "cmd"
@@ -345,17 +425,23 @@ def launch_description(graph: str) -> Any:
     from birotor.graph import dds_env
 
     build = GRAPHS[graph]
+    names = GRAPH_ARGUMENTS[graph]
+    declared = (*names, PARAMS_FILE_ARGUMENT)
     defaults = LaunchOptions.defaults_as_strings()
-    arguments = [DeclareLaunchArgument(name, default_value=value, description=DESCRIPTIONS[name])
-                 for name, value in defaults.items()]
+    descriptions = {**DESCRIPTIONS, **GRAPH_DESCRIPTIONS.get(graph, {})}
+    arguments = [DeclareLaunchArgument(name, default_value=defaults[name], description=descriptions[name])
+                 for name in names]
     default_params = os.path.join(get_package_share_directory("birotor_bringup"), "config", "birotor.yaml")
     arguments.append(DeclareLaunchArgument(
-        "params_file", default_value=default_params,
+        PARAMS_FILE_ARGUMENT, default_value=default_params,
         description="parameter defaults of every node (ros__parameters layout); the arguments above override them"))
 
     def nodes(context: Any) -> list[Any]:
-        opts = LaunchOptions.from_strings({name: LaunchConfiguration(name).perform(context) for name in defaults})
-        params_file = LaunchConfiguration("params_file").perform(context)
+        # An argument this file does not declare would be set and then ignored (launch refuses none).
+        launch_file = str(context.get_locals_as_dict().get("current_launch_file_path", ""))
+        check_known(unknown_launch_arguments(context.argv, launch_file, declared), declared)
+        opts = LaunchOptions.from_strings({name: LaunchConfiguration(name).perform(context) for name in names})
+        params_file = LaunchConfiguration(PARAMS_FILE_ARGUMENT).perform(context)
         return [
             Node(package=spec.package, executable=spec.executable, name=spec.name, namespace=spec.namespace,
                  parameters=[params_file, spec.parameters], remappings=list(spec.remappings), output="screen",

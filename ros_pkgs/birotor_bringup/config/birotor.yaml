@@ -25,6 +25,7 @@
     stop_on_exit: true         # end the run when the vehicle leaves the 10 m box (Eq. 4.20)
     diagnostics_period: 1.0    # sim seconds between /diagnostics reports
     recorder_max_lag: 2.0      # lockstep: sim seconds the sim may run ahead of recorder/progress (0 = never wait)
+    realtime_priority: 0       # 1..99: SCHED_FIFO for every thread (needs CAP_SYS_NICE; birotor fly: 10 in realtime)
 
 # One controller node per mux source, named after its controller (pd, policy).
 /**/pd:
@@ -38,8 +39,10 @@
     gains_file: ""
     policy_file: ""
     goal: [0.0, 0.0]
-    output: controllers/pd/cmd  # topic prefix: <output>/thrust, <output>/tail_torque
+    dt: 0.01                   # s, the control step (the policy's rotor-speed estimate; PD ignores it)
+    output: controllers/pd/cmd  # relative topic prefix: <output>/thrust, <output>/tail_torque
     wait_for_subscribers: 1    # readers (the mux) each command topic must match before the state is subscribed
+    realtime_priority: 0       # 1..99: SCHED_FIFO for every thread (birotor fly: 10 in realtime)
 
 /**/policy:
   ros__parameters:
@@ -53,6 +56,7 @@
     dt: 0.01
     output: controllers/policy/cmd
     wait_for_subscribers: 1
+    realtime_priority: 0
 
 /**/mux:
   ros__parameters:
@@ -62,10 +66,11 @@
     select: ""                 # "" = by priority; live: topic mux/select (std_msgs/String) or this parameter
     swap_at: -1.0              # sim seconds of a scheduled swap to swap_to; < 0 = none
     swap_to: ""
-    output: cmd                # forwards to cmd/thrust, cmd/tail_torque (the simulator's input)
+    output: cmd                # relative prefix: forwards to cmd/thrust, cmd/tail_torque (the simulator's input)
     wait_for_sources: true
     wait_for_subscribers: 0    # readers each output must match before the first forward (launch: sim + recorder)
     wait_for_recorder: false   # also a /diagnostics reader besides its own (the recorder's) before the first forward
+    realtime_priority: 0       # 1..99: SCHED_FIFO for every thread (birotor fly: 10 in realtime)
     pd:
       topic: controllers/pd/cmd
       priority: 2              # the higher, the earlier it is chosen when the selected source is dead
@@ -78,7 +83,7 @@
 /**/recorder:
   ros__parameters:
     use_sim_time: true
-    out: birotor_run.mcap      # the run file (MCAP, rosbag2-compatible)
+    out: birotor_run.mcap      # the run file (MCAP, rosbag2-compatible); refused if it exists with content
     tail: false
     metadata_file: ""          # JSON run description (runlog.metadata.run_metadata); the launch files pass metadata_json
     metadata_json: ""
