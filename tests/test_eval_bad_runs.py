@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import struct
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.writer import Writer
+from mcap_helpers import top_level_records
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -110,17 +110,6 @@ def _eval_json(capsys: pytest.CaptureFixture[str], *paths: Path) -> tuple[int, l
     return rc, [json.loads(line) for line in captured.out.splitlines()], captured.err
 
 
-def _records(path: Path) -> list[tuple[int, int, int]]:
-    """(offset, opcode, length field) of every top-level record of an intact file."""
-    data = path.read_bytes()
-    out, pos = [], 8
-    while pos + 9 <= len(data) - 8:
-        opcode, length = struct.unpack_from("<BQ", data, pos)
-        out.append((pos, opcode, length))
-        pos += 9 + length
-    return out
-
-
 def _patched(src: Path, dst: Path, offset: int, patch: bytes = b"\xde\xad\xbe\xef" * 2) -> Path:
     data = bytearray(src.read_bytes())
     data[offset:offset + len(patch)] = patch
@@ -178,7 +167,7 @@ def test_a_damaged_end_of_file_is_reported_and_recover_repairs_it(
         _patched(good, bad, _footer(good) + 1, (25).to_bytes(8, "little"))
         expected = f"damaged footer at byte {_footer(good)}: its length is 25 bytes, not 20"
     else:
-        stats = next(r for r in _records(good) if r[1] == Opcode.STATISTICS)
+        stats = next(r for r in top_level_records(good) if r[1] == Opcode.STATISTICS)
         _patched(good, bad, stats[0] + 9 + 8)  # its counts: it still parses, only the summary CRC tells
         expected = "damaged summary section"
     with open(bad, "rb") as f:  # what the mcap library makes of it
@@ -219,8 +208,8 @@ def test_an_intact_file_is_complete(good: Path) -> None:
 def test_a_length_running_past_the_end_of_a_file_that_goes_on_is_damage_not_truncation(
         good: Path, tmp_path: Path) -> None:
     """Was: "the file ends inside a record at byte X" of a file that goes on to its footer."""
-    chunks = [r for r in _records(good) if r[1] == Opcode.CHUNK]
-    index = next(r for r in _records(good) if r[0] > chunks[-1][0] and r[1] == Opcode.MESSAGE_INDEX)
+    chunks = [r for r in top_level_records(good) if r[1] == Opcode.CHUNK]
+    index = next(r for r in top_level_records(good) if r[0] > chunks[-1][0] and r[1] == Opcode.MESSAGE_INDEX)
     bad = _patched(good, tmp_path / "bad.mcap", index[0] + 3)  # its length field
     run = read_run(bad)
     assert run.problems[0].startswith(f"partial file: damaged record at byte {index[0]}: its length (")
@@ -347,7 +336,7 @@ def test_marked_time_jumps_evaluate_as_before_and_unmarked_ones_are_reported(
 def test_a_hole_a_recovery_already_reports_is_not_reported_again(good: Path, tmp_path: Path) -> None:
     traj = run_loop(PDController(NO_TAIL), np.array([*START, 0, 0, 0, 0]), duration=3.0)
     long = _write(tmp_path / "long.mcap", traj, raw={"duration": "3.0"})
-    chunks = [r for r in _records(long) if r[1] == Opcode.CHUNK]
+    chunks = [r for r in top_level_records(long) if r[1] == Opcode.CHUNK]
     bad = _patched(long, tmp_path / "bad.mcap", chunks[1][0] + chunks[1][2] // 2)
     fixed = tmp_path / "fixed.mcap"
     report = recover(bad, fixed)
@@ -376,7 +365,7 @@ def test_a_run_with_nothing_to_evaluate_fails_and_the_others_are_still_evaluated
     with RunWriter(header_only, run_metadata(NO_TAIL, {"type": "pd"}, np.zeros(6), duration=1.0)):
         pass
     before_chunk = tmp_path / "before_chunk.mcap"
-    first_chunk = next(r for r in _records(good) if r[1] == Opcode.CHUNK)
+    first_chunk = next(r for r in top_level_records(good) if r[1] == Opcode.CHUNK)
     before_chunk.write_bytes(good.read_bytes()[: first_chunk[0] + 30])
 
     def nan_state(rel: str, k: int, msg: Any) -> Any:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import random
 import re
-import struct
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import numpy as np
 import pytest
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
+from mcap_helpers import top_level_records
 from mcap_ros2.decoder import DecoderFactory
 
 from birotor.cli import main
@@ -372,7 +372,7 @@ def test_random_damage_never_yields_garbage(run4: Path, tmp_path: Path) -> None:
     original = _states_by_time(run4)
     size = run4.stat().st_size
     chunks = _chunks(run4)
-    records = _records(run4)
+    records = top_level_records(run4)
     rng = random.Random(20240611)
 
     def draw(n: int) -> int:
@@ -431,17 +431,6 @@ def test_random_damage_never_yields_garbage(run4: Path, tmp_path: Path) -> None:
 
 
 # --- 4. length fields, index records, and what a skip lost --------------------------------------
-def _records(path: Path) -> list[tuple[int, int, int]]:
-    """(offset, opcode, length field) of every top-level record of an intact file, in order."""
-    data = path.read_bytes()
-    out, pos = [], 8
-    while pos + 9 <= len(data) - 8:
-        opcode, length = struct.unpack_from("<BQ", data, pos)
-        out.append((pos, opcode, length))
-        pos += 9 + length
-    return out
-
-
 def _with_length(src: Path, dst: Path, offset: int, length: int) -> Path:
     """``src`` with the length field of the record at ``offset`` set to ``length``."""
     return _damaged(src, dst, offset + 1, length.to_bytes(8, "little"))
@@ -449,7 +438,7 @@ def _with_length(src: Path, dst: Path, offset: int, length: int) -> Path:
 
 def _index_after(path: Path, chunk) -> tuple[int, int, int]:
     """The first message index record after ``chunk``."""
-    return next(r for r in _records(path) if r[0] >= chunk.chunk_start_offset + chunk.chunk_length
+    return next(r for r in top_level_records(path) if r[0] >= chunk.chunk_start_offset + chunk.chunk_length
                 and r[1] == Opcode.MESSAGE_INDEX)
 
 
@@ -563,7 +552,7 @@ def test_channels_met_only_after_their_messages_get_a_second_pass(run4: Path, tm
     """First chunk (with the channel records) damaged and the summary's CRC failing: the one pass
     meets the channels only in the summary, after the messages; the copy is made again with them."""
     first = _chunks(run4)[0]
-    statistics = next(r for r in _records(run4) if r[1] == Opcode.STATISTICS)
+    statistics = next(r for r in top_level_records(run4) if r[1] == Opcode.STATISTICS)
     broken = _damaged(run4, tmp_path / "broken.mcap", first.chunk_start_offset + first.chunk_length // 2)
     broken = _damaged(broken, broken, statistics[0] + 9, (123).to_bytes(8, "little"))  # its message count
     assert reader_mod.summary_records(broken) is None and reader_mod.summary_records(run4) is not None
