@@ -368,15 +368,12 @@ def as_str(value: Any, name: str) -> str:
     raise ValueError(f"parameter {name} must be a string, got {value!r}{hint}")
 
 
-def check_topic(node: Node, name: str, topic: str, suffix: str = "", relative: bool = False) -> None:
+def check_topic(node: Node, name: str, topic: str, suffix: str = "") -> None:
     """Refuse (ValueError naming parameter ``name``) a topic that a parameter gives and that rclpy
     would refuse (a traceback) when the node creates it: ``topic`` itself, or with ``suffix`` the
-    topic ``topic/suffix`` (``topic`` a prefix, as the controller's and the mux's ``output``).
-    ``relative``: an absolute one too (the vehicle's command topics follow the node's namespace,
-    so that a second vehicle under ``-r __ns:=/other`` gets its own)."""
+    topic ``topic/suffix`` (``topic`` a prefix, as the controller's and the mux's ``output``, which
+    must also be relative: :func:`sim_node.lockstep.check_output_prefix`, in their configurations)."""
     kind = "topic prefix" if suffix else "topic name"
-    if relative and topic.startswith("/"):
-        raise ValueError(f"{name} must be a relative {kind} such as 'cmd', got {topic!r}")
     full = f"{topic}/{suffix}" if suffix else topic
     try:
         validate_topic_name(full)

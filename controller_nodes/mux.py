@@ -153,8 +153,7 @@ def config_from_parameters(node: Node) -> MuxConfig:
         realtime_priority=as_int(param(node, "realtime_priority", 0), "realtime_priority"),
     )
     # The outputs are created only once the sources are heard (MuxNode.run): checked here, at start-up.
-    # Relative, as the controller's output (ControllerNodeConfig): the vehicle's topics follow the namespace.
-    check_topic(node, "output", cfg.output, suffix="thrust", relative=True)
+    check_topic(node, "output", cfg.output, suffix="thrust")  # (relative: MuxConfig, as the controller's)
     return cfg
 
 

@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from sim_node.lockstep import check_realtime_priority, check_subscriber_count, thrust_tag_raw
+from sim_node.lockstep import check_output_prefix, check_realtime_priority, check_subscriber_count, thrust_tag_raw
 
 REPORT_PERIOD_NS = 1_000_000_000  # the mux's periodic /diagnostics report, sim time
 
@@ -58,6 +58,7 @@ class MuxConfig:
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
         check_subscriber_count(self.wait_for_subscribers)
+        check_output_prefix(self.output)
         names = [s.name for s in self.sources]
         if not names:
             raise ValueError("the mux needs at least one source (parameter sources)")

@@ -54,7 +54,7 @@ from birotor.ros_util import (
 )
 from controller_nodes.answering import Answerer, BadState, UnusableCommand
 from controller_nodes.base import Controller
-from sim_node.lockstep import check_realtime_priority, check_subscriber_count
+from sim_node.lockstep import check_output_prefix, check_realtime_priority, check_subscriber_count
 from sim_node.node import vehicle_from_parameters
 from sim_node.params import SimConfig, VehicleParams
 
@@ -88,8 +88,7 @@ class ControllerNodeConfig:
             raise ValueError("gains_file applies to controller 'pd'")
         if len(self.goal) != 2 or not all(math.isfinite(v) for v in self.goal):
             raise ValueError(f"goal must be 2 finite values [g_x, g_y], got {list(self.goal)}")
-        if not self.output or self.output.startswith("/") or self.output.endswith("/"):
-            raise ValueError(f"output must be a relative topic prefix such as 'cmd', got {self.output!r}")
+        check_output_prefix(self.output)
 
 
 def config_from_parameters(node: Node) -> ControllerNodeConfig:

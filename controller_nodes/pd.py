@@ -177,8 +177,9 @@ class PDGains:
             moved = [k for k in TAIL_GAINS if params.get(k, 0.0) != 0.0]
             if moved:
                 raise ValueError(f"{path}: tail gain(s) {moved} set, but the vehicle flies without tail")
-        if base is None:
-            base = cls.default(vehicle_tail) if vehicle_tail is not None else cls()
+        if base is None:  # (the shipped file is read only for a file that lacks some gain)
+            complete = {f.name for f in fields(cls)} <= set(params)
+            base = cls.default(vehicle_tail) if vehicle_tail is not None and not complete else cls()
         try:
             return replace(base, **params)  # (replace validates, as construction does)
         except (TypeError, ValueError) as exc:

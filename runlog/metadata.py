@@ -94,3 +94,11 @@ def sim_config_from_metadata(metadata: Mapping[str, Any]) -> SimConfig:
     if not isinstance(values, dict):
         return SimConfig()
     return SimConfig(**values)
+
+
+def controller_type(desc: Any) -> str | None:
+    """The ``type`` of a run record's controller description (``controller``, ``swap.controller``):
+    ``pd``, ``policy``, ...; ``None`` where it is no description (``runlog.reader`` reports the value)."""
+    if isinstance(desc, dict) and isinstance(desc.get("type"), str) and desc["type"]:
+        return desc["type"]
+    return None

@@ -22,14 +22,14 @@ Definitions (SPEC.md section 5):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from pathlib import PurePath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sim_node.params import VehicleParams
+from runlog.metadata import controller_type
+from sim_node.params import VehicleParams, is_number
 from sim_node.task import normalized_action, out_of_box, reward
 
 if TYPE_CHECKING:
@@ -152,10 +152,9 @@ def step_rewards(vehicle: VehicleParams, errors: np.ndarray, commands: np.ndarra
 
 
 def _describe_one(desc: Any) -> str:
-    # What is no controller description is "unknown" (runlog.reader reports the bad value).
-    if not isinstance(desc, dict) or not isinstance(desc.get("type"), str) or not desc["type"]:
+    kind = controller_type(desc)
+    if kind is None:  # no controller description: runlog.reader reports the bad value
         return "unknown"
-    kind = desc["type"]
     if kind == "policy" and desc.get("file"):
         stem = str(desc["file"]).rsplit(".", 1)[0]
         folder = PurePath(str(desc.get("path") or "")).parent.name
@@ -179,8 +178,7 @@ def controller_label(metadata: dict[str, Any]) -> str:
     swap = metadata.get("swap")
     if isinstance(swap, dict):
         at = swap.get("at")
-        timed = isinstance(at, (int, float)) and not isinstance(at, bool) and math.isfinite(at) and at >= 0
-        when = f" from {at:g} s" if timed else ""
+        when = f" from {at:g} s" if is_number(at) and at >= 0 else ""
         label += f", then {_describe_one(swap.get('controller'))}{when}"
     return label
 
@@ -190,7 +188,7 @@ def _swap_summary(swap: Any) -> dict[str, Any] | None:
         return None
     desc = swap.get("controller")
     return {"at": swap.get("at"), "to": swap.get("to"),
-            "controller": desc.get("type") if isinstance(desc, dict) else None, "policy": _policy_of(desc)}
+            "controller": controller_type(desc), "policy": _policy_of(desc)}
 
 
 def evaluated(result: dict[str, Any]) -> bool:

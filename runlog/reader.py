@@ -71,7 +71,6 @@ simulator step that ends at the first state time after ``t``.
 from __future__ import annotations
 
 import json
-import math
 import mmap
 import stat
 import struct
@@ -80,7 +79,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from itertools import pairwise
 from pathlib import Path
-from typing import Any, Literal, TypeGuard
+from typing import Any, Literal
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -107,16 +106,13 @@ from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
-from runlog.metadata import vehicle_from_metadata
+from runlog.metadata import controller_type, vehicle_from_metadata
 from runlog.writer import ROSBAG2_RECORD, RUN_RECORD, decode_metadata
 from sim_node import ros_messages as rm
-from sim_node.params import SimConfig, VehicleParams
+from sim_node.params import MAX_DURATION_S, SimConfig, VehicleParams, is_number
 from sim_node.task import out_of_box
 
 NS_PER_S = 1_000_000_000
-# What a run's sim time can count (sim_node.lockstep.MAX_DURATION_S, not imported: it would bring the
-# physics in): a longer intended duration is one no run reaches, an open one.
-MAX_DURATION_S = 1e9
 SHORTFALL_STEPS = 1.5  # control steps a run's states may fall short of its duration unflagged
 GAP_STEPS = 1.5  # message steps the times either side of a skipped span may be apart with nothing lost
 
@@ -1007,11 +1003,6 @@ def _shortfall(run: Run, dt: float) -> str | None:
 _VEHICLE_INSTEAD = "the vehicle is inferred from the state's joint names, with default parameters"
 
 
-def _finite(value: Any) -> TypeGuard[int | float]:
-    """A finite JSON number (``True`` is no number, although Python calls it one)."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def _json_text(value: Any) -> str:
     """A metadata value as JSON text, shortened for a problem line."""
     try:
@@ -1039,16 +1030,13 @@ def _shown(metadata: dict[str, Any], key: str, not_json: set[str]) -> str:
 
 def _goal_of(metadata: dict[str, Any]) -> tuple[float, float] | None:
     g = metadata.get("goal")
-    if isinstance(g, list) and len(g) == 2 and all(_finite(v) for v in g):
+    if isinstance(g, list) and len(g) == 2 and all(is_number(v) for v in g):
         return float(g[0]), float(g[1])
     return None
 
 
 def _controller_of(metadata: dict[str, Any], key: str = "controller") -> str | None:
-    c = metadata.get(key)
-    if isinstance(c, dict) and isinstance(c.get("type"), str) and c["type"]:
-        return str(c["type"])
-    return None
+    return controller_type(metadata.get(key))
 
 
 def _duration_of(metadata: dict[str, Any], not_json: set[str] | None = None) -> tuple[float | None, str | None]:
@@ -1082,7 +1070,7 @@ def _metadata_dt(metadata: dict[str, Any], not_json: set[str]) -> tuple[float | 
     dt = sim.get("dt")
     if "dt" not in sim:
         return None, "run metadata: sim_config has no dt"
-    if not (_finite(dt) and dt > 0):
+    if not (is_number(dt) and dt > 0):
         return None, f"run metadata: sim_config.dt is {_json_text(dt)}, not a positive number of seconds"
     return float(dt), None
 
@@ -1141,7 +1129,7 @@ def _metadata_problems(run: Run, not_json: set[str]) -> list[str]:
                    "taken as (0, 0)")
     if "start" in md:
         start, dim = md["start"], run.vehicle.state_dim if run.vehicle is not None else None
-        if not (isinstance(start, list) and start and all(_finite(v) for v in start)
+        if not (isinstance(start, list) and start and all(is_number(v) for v in start)
                 and (dim is None or len(start) == dim)):
             want = f"{dim} finite numbers" if dim is not None else "finite numbers"
             out.append(f"run metadata: {_shown(md, 'start', not_json)}, not a state vector ({want}): not used, the "
@@ -1152,7 +1140,7 @@ def _metadata_problems(run: Run, not_json: set[str]) -> list[str]:
     swap = md.get("swap")
     if isinstance(swap, dict):
         at = swap.get("at")
-        if not (_finite(at) and at >= 0):
+        if not (is_number(at) and at >= 0):
             out.append(f"run metadata: swap.at is {_json_text(at)}, not a time in seconds: the swap time is not shown")
         if _controller_of(swap) is None:
             out.append(f"run metadata: swap.controller is {_json_text(swap.get('controller'))}, not a controller "

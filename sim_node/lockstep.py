@@ -39,7 +39,7 @@ import numpy as np
 
 from controller_nodes.base import error_state
 from sim_node import cdr, frames
-from sim_node.params import SimConfig, VehicleParams
+from sim_node.params import MAX_DURATION_S, SimConfig, VehicleParams
 from sim_node.task import BOX_HALF_WIDTH, out_of_box
 from sim_node.world import World
 
@@ -117,6 +117,14 @@ def check_subscriber_count(count: int) -> None:
         raise ValueError(f"wait_for_subscribers must be an integer >= 0, got {count!r}")
 
 
+def check_output_prefix(output: str) -> None:
+    """``output`` of the mux and of the controller: a relative topic prefix (``cmd``), so that the vehicle's
+    command topics follow the node's namespace (``-r __ns:=/other``). An empty one would give the absolute
+    ``/thrust``, a trailing ``/`` an empty name token. (rclpy's own name rules: ``ros_util.check_topic``.)"""
+    if not output or output.startswith("/") or output.endswith("/"):
+        raise ValueError(f"output must be a relative topic prefix such as 'cmd', got {output!r}")
+
+
 class SampleRing:
     """The last ``capacity`` float samples in one preallocated float64 array (8 B a sample, all
     of it written once at construction, so resident: the memory the sim's statistics take is flat
@@ -171,7 +179,6 @@ def rss_mb(pid: int | None = None) -> float:
 # --- configuration --------------------------------------------------------------------------
 MODES = ("lockstep", "realtime")
 _PROBLEM_NAMES = ("rejected commands", "late steps", "motor-cut steps", "missed steps", "clamped commands")
-MAX_DURATION_S = 1e9  # s: a run's sim time in nanoseconds stays well inside int64 (9.2e9 s)
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,12 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import asdict, dataclass, replace
-from typing import Any
+from typing import Any, TypeGuard
 
 # Names of the state vector's entries, in SPEC section 1 order (thesis 3.5 / 4.1).
+# The longest run, in s of sim time: its stamps in nanoseconds stay well inside int64 (9.2e9 s). The simulator
+# refuses a longer duration (sim_node.lockstep.SimNodeConfig); a run file's reader takes a longer one as open.
+MAX_DURATION_S = 1e9
 STATE_NAMES_NO_TAIL: tuple[str, ...] = ("p_x", "p_y", "theta", "v_x", "v_y", "omega")
 STATE_NAMES_TAIL: tuple[str, ...] = (*STATE_NAMES_NO_TAIL, "phi", "phi_dot")
 
@@ -22,8 +25,8 @@ def _require(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
-def _is_number(value: object) -> bool:
-    """A real, finite number (YAML may give ints); bools and strings are not numbers here."""
+def is_number(value: object) -> TypeGuard[float]:
+    """A real, finite number (YAML and JSON may give ints); bools and strings are not numbers here."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
@@ -53,15 +56,15 @@ class VehicleParams:
         _require(isinstance(self.tail, bool), f"tail must be true or false, got {self.tail!r}")
         for name in ("g", "body_mass", "half_span", "thrust_to_weight", "motor_settling_time"):
             value = getattr(self, name)
-            _require(_is_number(value) and value > 0, f"{name} must be a positive finite number, got {value!r}")
+            _require(is_number(value) and value > 0, f"{name} must be a positive finite number, got {value!r}")
         _require(
-            _is_number(self.tail_mass) and self.tail_mass >= 0,
+            is_number(self.tail_mass) and self.tail_mass >= 0,
             f"tail_mass must be a finite number >= 0, got {self.tail_mass!r}",
         )
         for name in ("tail_com", "tail_torque_max"):
             value = getattr(self, name)
             # Checked even without tail: they are recorded in run metadata and reused by with-tail variants.
-            _require(_is_number(value) and value > 0, f"{name} must be a positive finite number, got {value!r}")
+            _require(is_number(value) and value > 0, f"{name} must be a positive finite number, got {value!r}")
         if self.tail:
             _require(self.tail_mass > 0, f"a tailed vehicle needs tail_mass > 0, got {self.tail_mass!r}")
         else:
@@ -171,7 +174,7 @@ class SimConfig:
     iterations: int = 10
 
     def __post_init__(self) -> None:
-        _require(_is_number(self.dt) and self.dt > 0, f"dt must be a positive finite number, got {self.dt!r}")
+        _require(is_number(self.dt) and self.dt > 0, f"dt must be a positive finite number, got {self.dt!r}")
         _require(_is_count(self.substeps), f"substeps must be an integer >= 1, got {self.substeps!r}")
         _require(_is_count(self.iterations), f"iterations must be an integer >= 1, got {self.iterations!r}")
         # numpy integers are accepted but stored as int, so that to_dict() serializes anywhere.

@@ -480,3 +480,4 @@ def test_an_unexpected_error_in_one_run_is_reported_and_the_others_evaluated(
     rc, results, err = _eval_json(capsys, good, good)
     assert rc == 1 and len(results) == 1
     assert "could not be evaluated (IndexError: index 199 is out of bounds); this is a bug in birotor eval" in err
+    assert "Traceback (most recent call last)" in err and "in flaky" in err  # where the bug is, for its report

@@ -72,6 +72,8 @@ def _refused(proc: subprocess.CompletedProcess[str], which: str, message: str) -
     ("mux", ["-p", "pd.topic:=9bad"], "parameter pd.topic: '9bad' is not a valid topic prefix"),
     ("mux", ["-p", "output:=2cmd"], "parameter output: '2cmd' is not a valid topic prefix"),
     ("mux", ["-p", "output:=/cmd"], "output must be a relative topic prefix such as 'cmd', got '/cmd'"),
+    ("mux", ["-p", "output:=''"], "output must be a relative topic prefix such as 'cmd', got ''"),  # else "/thrust"
+    ("controller", ["-p", "output:=''"], "output must be a relative topic prefix such as 'cmd', got ''"),
     ("mux", ["-p", "sources:=[]"], "parameter sources must name at least one source"),
     ("mux", ["-p", "select:=5"], "parameter select must be a string, got 5"),
     ("mux", ["-p", "pd.topic:=true"], "parameter pd.topic must be a string, got True"),

@@ -20,6 +20,7 @@ import json
 import math
 import sys
 import tempfile
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -149,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
             failed += 1
             continue
         except Exception as exc:  # a defect of eval itself: this run is reported, the others still evaluated
+            traceback.print_exc(file=sys.stderr)  # the bug's whereabouts, for its report
             _error(path, f"could not be evaluated ({type(exc).__name__}: {exc}); this is a bug in birotor eval")
             failed += 1
             continue
@@ -161,6 +163,8 @@ def run(args: argparse.Namespace) -> int:
             try:
                 result["plots"] = [str(p) for p in plot_run(run_data, args.plots, stem=stem)]
             except Exception as exc:  # matplotlib or the disk: the run's metrics stand, its figures failed
+                if not isinstance(exc, OSError):  # not the disk: matplotlib's or our bug, whose traceback helps
+                    traceback.print_exc(file=sys.stderr)
                 result["plots"] = []
                 _error(path, f"its figures could not be written to --plots {args.plots} ({type(exc).__name__}: "
                              f"{exc}); its metrics are still given")

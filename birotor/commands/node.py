@@ -46,15 +46,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from birotor.ros_util import node_usage, wants_help
+    from birotor.ros_util import wants_help
 
     module_name, function = NODES[args.which]
-    argv = [f"birotor-node-{args.which}", *args.ros_args]
-    if wants_help(argv):  # before rclpy sees the arguments: no node is started
-        if args.which in ("ping", "pong"):
-            sys.stdout.write(PINGPONG_USAGE.format(which=args.which))
-        else:
-            sys.stdout.write(node_usage(module_name, f"birotor node {args.which}"))
+    # argv[0] is the program's name for rclpy, and for node_main's --help the usage line's.
+    argv = [f"birotor node {args.which}", *args.ros_args]
+    if args.which in ("ping", "pong") and wants_help(argv):  # no node module of their own (node_main does the rest)
+        sys.stdout.write(PINGPONG_USAGE.format(which=args.which))
         return 0
     main = getattr(importlib.import_module(module_name), function)
     return int(main(argv) or 0)
