@@ -100,7 +100,7 @@ from birotor.ros_util import (
     param,
     process_threads,
 )
-from runlog.writer import GRAPH_WRITER_QOS, RunWriter, offered_qos
+from runlog.writer import GRAPH_WRITER_QOS, RunWriter, create_exclusive, existing_run, offered_qos
 from sim_node import cdr
 from sim_node import ros_messages as rm
 from sim_node.lockstep import TailPairing, thrust_tag_raw
@@ -130,7 +130,7 @@ class RecorderConfig:
             raise ValueError(f"out {self.out} is a directory")
         if not self.out.parent.is_dir():
             raise ValueError(f"out {self.out}: directory {self.out.parent} does not exist")
-        if self.out.is_file() and self.out.stat().st_size > 0:
+        if existing_run(self.out):
             raise ValueError(existing_out(self.out))
 
 
@@ -143,13 +143,11 @@ def create_out(out: Path) -> bool:
     """Create ``out`` exclusively (False: it was there, empty: a file ``birotor fly`` created for
     the recorder, or not a regular file, e.g. /dev/null); one that has gained content since
     :class:`RecorderConfig` looked is refused all the same."""
-    try:
-        os.close(os.open(out, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+    if create_exclusive(out):
         return True
-    except FileExistsError:
-        if out.is_file() and out.stat().st_size > 0:
-            raise ValueError(existing_out(out)) from None
-        return False
+    if existing_run(out):
+        raise ValueError(existing_out(out))
+    return False
 
 
 def config_from_parameters(node: Node) -> RecorderConfig:

@@ -67,26 +67,31 @@ class RecoveryReport:
     passes: int = 1  # 2: the copy was made again with channels met only after their messages
 
 
-def recover(src: str | Path, dst: str | Path, overwrite: bool = False) -> RecoveryReport:
+def recover(src: str | Path, dst: str | Path, overwrite: bool = False,
+            exists_hint: str = "choose another output or allow overwriting") -> RecoveryReport:
     """Copy every intact message of ``src`` into a complete MCAP file ``dst``.
 
     ``dst`` is written under a temporary name (:class:`runlog.writer.StagedFile`: a fresh
     directory beside it) and renamed onto it once complete, so the source (often a cut-short
     ``RUN.mcap.part``, whose ``RUN.mcap`` is the natural output) is never opened for writing or
-    replaced, whatever the two are called. ValueError (nothing written) when ``src`` is not a
-    regular file or not MCAP, when ``dst`` is ``src`` or a directory, or exists without ``overwrite``.
+    replaced, whatever the two are called. ValueError (nothing written) when ``src`` is missing,
+    not a regular file or not MCAP (the reader's checks and words, :class:`RecordScanner`, as in
+    ``birotor eval``), when ``dst`` is ``src`` or a directory (:func:`check_paths`), or exists
+    without ``overwrite`` (``"{dst} exists; {exists_hint}"``: ``birotor recover`` names its ``--force``).
     """
     src, dst = Path(src), Path(dst)
-    check_paths(src, dst)
+    try:
+        # The source's checks (a regular file, MCAP), before anything is written.
+        first = RecordScanner(src, resync=True)
+    except (FileNotFoundError, NotADirectoryError):  # (ValueError, as every refusal of recover's)
+        raise ValueError(f"{src}: no such file") from None
+    check_paths(src, dst)  # before "exists", which must not invite overwriting the source
     if dst.exists() and not overwrite:
-        raise ValueError(f"{dst} exists; choose another output or allow overwriting")
-    first = RecordScanner(src, resync=True)  # raises ValueError if src is not MCAP, before anything is written
+        raise ValueError(f"{dst} exists; {exists_hint}")
     summary = summary_records(src) or []
     schemas = {r.id: r for r in summary if isinstance(r, Schema)}
     channels = {r.id: r for r in summary if isinstance(r, Channel)}
     with StagedFile(dst, what="output", make_parents=False) as staged:
-        if same_file(staged.path, src):  # cannot be (a fresh directory); the source must never be written
-            raise ValueError(f"refusing to write the recovered file over its source {src}")
         copy = _copy(first, staged.path, dst.name, schemas, channels)
         passes = 1
         if copy.late_channels:
@@ -102,15 +107,9 @@ def recover(src: str | Path, dst: str | Path, overwrite: bool = False) -> Recove
 
 
 def check_paths(src: Path, dst: Path) -> None:
-    """ValueError unless ``src`` is a regular file and ``dst`` neither it nor a directory (whether
-    ``dst`` exists is the caller's question: ``birotor recover`` answers it with ``--force``)."""
-    if not src.exists():
-        raise ValueError(f"{src}: no such file")
-    if not src.is_file():
-        # A pipe (`cat x | birotor recover /dev/stdin`), a device or a directory: the reader
-        # maps the file and reads its end first, which a pipe cannot give.
-        raise ValueError(f"{src} is not a regular file: the input must be a run file on disk "
-                         "(save a piped one to a file first)")
+    """ValueError if ``dst`` is ``src`` (hard links and symlinks too) or a directory. (The source's
+    own checks are the reader's, :class:`runlog.reader.RecordScanner`; whether ``dst`` exists is
+    :func:`recover`'s question, asked after this one.)"""
     if same_file(src, dst):
         raise ValueError(f"{dst} is the source file: refusing to write the recovered file over its source; "
                          "choose another output")

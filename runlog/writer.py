@@ -20,7 +20,9 @@ Writing in place of a file (:class:`StagedFile`): ``birotor rollout``, ``birotor
 the finished file onto it, so that a failure never leaves half a file or eats an old one, and the
 temporary name can be no other file (a ``RUN.mcap.part`` that ``birotor recover`` is reading, or
 one a killed ``birotor fly`` left). :func:`prepare_output` and :func:`refuse_inputs` are the checks
-those commands and ``birotor fly`` make before any work.
+those commands and ``birotor fly`` make before any work. A file written where it is named, not
+renamed onto it (the recorder's, ``birotor fly``'s ``RUN.mcap.part``), is created exclusively
+(:func:`create_exclusive`), and one that already holds a run is never replaced (:func:`existing_run`).
 
 Crash safety: the Python mcap writer keeps the open chunk in memory until it reaches its
 size (1 MiB by default: many seconds of a run). We close the current chunk and flush the file
@@ -366,16 +368,18 @@ def refuse_inputs(out: str | Path, inputs: Iterable[tuple[str, str | Path]], wha
                              f"replace it; choose another {what}")
 
 
-def cannot_write(out: str | Path, exc: OSError, what: str = "--out") -> str:
-    """The one-line reason ``out`` cannot be written (``exc`` from creating something beside it),
-    naming ``out`` itself rather than whatever temporary name was tried."""
+def cannot_write(out: str | Path, exc: OSError | None = None, what: str = "--out") -> str:
+    """The one-line reason ``out`` cannot be written (``exc`` from creating something beside it;
+    None: its directory is missing or no directory), naming ``out`` itself rather than whatever
+    temporary name was tried."""
     parent = Path(out).parent
     # Asked of the directory, not read off the error: mkdtemp in /proc fails with ENOENT too.
     if not os.path.lexists(parent):
         return f"cannot write {what} {out}: its directory {parent} does not exist"
     if not parent.is_dir():
         return f"cannot write {what} {out}: its directory {parent} is not a directory"
-    return f"cannot write {what} {out}: cannot create a file in {parent} ({exc.strerror or exc})"
+    reason = f" ({exc.strerror or exc})" if exc is not None else ""
+    return f"cannot write {what} {out}: cannot create a file in {parent}{reason}"
 
 
 def prepare_output(out: str | Path, what: str = "--out", make_parents: bool = True) -> Path:
@@ -385,19 +389,36 @@ def prepare_output(out: str | Path, what: str = "--out", make_parents: bool = Tr
     out = Path(out)
     if out.is_dir():
         raise ValueError(f"{what} {out} is a directory")
-    parent = out.parent
-    try:
-        if make_parents:
-            parent.mkdir(parents=True, exist_ok=True)
-        elif not parent.is_dir():
-            os.stat(parent)  # the OSError that says why (no such directory, or not one)
-            raise NotADirectoryError(20, os.strerror(20), str(parent))
-    except OSError as exc:
-        raise ValueError(cannot_write(out, exc, what)) from None
+    if make_parents:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(cannot_write(out, exc, what)) from None
+    elif not out.parent.is_dir():
+        raise ValueError(cannot_write(out, what=what))  # (no such directory, or not one)
     # Whether the directory is writable is not asked (access() misjudges some file systems): the
     # caller creates its file there next, before any work (StagedFile, birotor fly's claim), and
     # that says so for certain, with cannot_write's message.
     return out
+
+
+def existing_run(path: str | Path) -> bool:
+    """Whether ``path`` holds a run that writing there would replace: a regular file with anything
+    in it. (Not an empty file, such as the ``RUN.mcap.part`` ``birotor fly`` creates for its
+    recorder, nor something that is no regular file, e.g. /dev/null.)"""
+    path = Path(path)
+    return path.is_file() and path.stat().st_size > 0
+
+
+def create_exclusive(path: str | Path, mode: int = 0o666) -> bool:
+    """Create ``path`` empty, exclusively (``O_CREAT | O_EXCL``; ``mode`` before the umask): True if
+    this call created it, False if something was there already (nothing of it is touched); any
+    other OSError (no such directory, no permission) is raised."""
+    try:
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, mode))
+    except FileExistsError:
+        return False
+    return True
 
 
 class StagedFile:
@@ -423,12 +444,10 @@ class StagedFile:
         except OSError as exc:
             raise ValueError(cannot_write(self.destination, exc, what)) from None
         self.path = self._dir / self.destination.name
-        self.committed = False
 
     def commit(self) -> None:
         """Move the written file onto the destination (atomically replacing a file there)."""
         os.replace(self.path, self.destination)
-        self.committed = True
         self.close()
 
     def close(self) -> None:

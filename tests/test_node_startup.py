@@ -301,14 +301,13 @@ def test_mux_source_topics_may_be_absolute_its_output_may_not(context: Any) -> N
 
 # --- the start's box: one check, every path -----------------------------------------------------------------
 def test_the_start_box_is_the_sim_configs_check_with_one_message() -> None:
-    from birotor.commands.checks import check_in_box
-    from sim_node.lockstep import SimNodeConfig
+    from sim_node.lockstep import SimNodeConfig, check_start_in_box
     from sim_node.params import VehicleParams
 
     with pytest.raises(ValueError) as from_sim:
         SimNodeConfig(start=(100.0, 0.0))
     with pytest.raises(ValueError) as from_fly:
-        check_in_box((100.0, 0.0), (0.0, 0.0))
+        check_start_in_box((100.0, 0.0), (0.0, 0.0))  # what birotor fly and rollout call
     assert str(from_sim.value) == str(from_fly.value)
     assert "the start (100, 0) is outside the box of +-5 m in x and in y around the goal (0, 0)" in str(from_sim.value)
     # around the goal, whatever the state vector's length; the box's edge is inside (Eq. 4.20: > 5 m ends)

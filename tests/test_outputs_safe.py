@@ -310,8 +310,8 @@ def test_recover_says_the_input_must_be_a_regular_file(tmp_path: Path, capsys: p
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)  # what `cat x | birotor recover /dev/stdin` reads
     _refused(["recover", str(fifo), "-o", str(tmp_path / "x.mcap")], capsys,
-             f"{fifo} is not a regular file: the input must be a run file on disk")
-    _refused(["recover", str(tmp_path)], capsys, f"{tmp_path} is not a regular file")
+             f"{fifo}: not a regular file (a pipe or a device?): a run file is read by seeking")
+    _refused(["recover", str(tmp_path)], capsys, f"{tmp_path}: is a directory, not a run file")  # as eval says
     _refused(["recover", str(tmp_path / "nope.mcap")], capsys, f"{tmp_path / 'nope.mcap'}: no such file")
     assert _leftovers(tmp_path, "pipe") == []
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from sim_node.lockstep import check_start_in_box
-
 # An in-process rollout holds its whole trajectory in memory (about 120 bytes a step) and writes
 # it at the end; an hour of sim time is 360,000 steps, some 45 MB, and a few minutes of CPU.
 # Longer runs are `birotor fly`'s job: its recorder streams to the file.
@@ -32,17 +30,11 @@ def check_duration(duration: float, dt: float, maximum: float, streams: bool = F
 
 
 def check_positions(start: Sequence[float] | None, goal: Sequence[float]) -> None:
-    """Finite ``--start`` (if given) and ``--goal``; where the start lies is :func:`check_in_box`'s."""
+    """Finite ``--start`` (if given) and ``--goal``; where the start lies is
+    :func:`sim_node.lockstep.check_start_in_box`'s (the sim node's own check and message)."""
     for name, pair in (("--start", start), ("--goal", goal)):
         if pair is not None and not all(math.isfinite(v) for v in pair):
             raise ValueError(f"{name} must be finite numbers, got {list(pair)}")
-
-
-def check_in_box(start: Sequence[float], goal: Sequence[float]) -> None:
-    """The simulator's own termination test (thesis Eq. 4.20): the sim node's check and message
-    (:func:`sim_node.lockstep.check_start_in_box`, which :class:`~sim_node.lockstep.SimNodeConfig`
-    and so the launch files make too), here before any work or process starts."""
-    check_start_in_box(start, goal)
 
 
 def check_seed(seed: int | None) -> None:

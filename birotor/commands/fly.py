@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import signal
 import sys
 import tempfile
@@ -31,10 +30,10 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from sim_node.lockstep import MAX_DURATION_S, SimCounters
+from sim_node.lockstep import MAX_DURATION_S, SimCounters, check_start_in_box
 from sim_node.params import SimConfig, VehicleParams
 
-from .checks import check_duration, check_in_box, check_positions, check_seed
+from .checks import check_duration, check_positions, check_seed
 from .rollout import policy_inputs, start_state
 
 HELP = "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"
@@ -172,7 +171,7 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
     check_seed(args.seed)
     vehicle = VehicleParams.for_tail(args.tail)
     start = start_state(args, vehicle)  # as birotor rollout's: the same options fly the same run
-    check_in_box((float(start[0]), float(start[1])), args.goal)
+    check_start_in_box((float(start[0]), float(start[1])), args.goal)
     if args.controller == "policy" and not args.policy:
         raise ValueError("--controller policy needs --policy FILE")
     if args.controller == "pd" and args.policy:
@@ -202,9 +201,8 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
         controllers.append(ControllerSpec(name, args.swap_to, _check_file(args.swap_gains, "--swap-gains"),
                                           _policy_path(args.swap_policy)))
         swap_to = name
+    # A directory --out, or one whose directory cannot be made, fly() refuses first (prepare_output).
     out = args.out or Path("runs") / f"fly_{args.controller}_{'tail' if args.tail else 'no_tail'}.mcap"
-    if out.is_dir():
-        raise ValueError(f"{out} is a directory")
     # An --out naming an input would replace it with the recording (renamed onto --out at the end).
     inputs = policy_inputs("--policy", args.policy) + policy_inputs("--swap-policy", args.swap_policy)
     inputs += [(name, path) for name, path in (("--gains", args.gains), ("--swap-gains", args.swap_gains))
@@ -247,6 +245,9 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
     from runlog.writer import prepare_output
 
     descriptions = [describe_controller(c, plan.vehicle, plan.config) for c in plan.controllers]
+    # Before any process starts: not a directory, its directory made (or a one-line error), as rollout's, after
+    # the controllers loaded (a refused one leaves no new directory behind).
+    prepare_output(plan.out)
     extra: dict[str, Any] = {
         "sim_mode": plan.mode,
         "graph": {"controllers": [asdict(c) for c in plan.controllers], "mux_select": plan.controllers[0].name},
@@ -261,7 +262,6 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
     # Recorded next to the target and renamed once complete: a failed flight never eats an old
     # run; its partial recording stays as RUN.mcap.part (``birotor recover`` reads it).
     part = out.with_name(out.name + ".part")
-    prepare_output(plan.out)  # its directory made (or a one-line error naming --out), as rollout's
     claim_recording(part)
     try:
         return _fly(plan, workdir, monitor, descriptions, metadata, out, part)
@@ -276,14 +276,16 @@ def claim_recording(part: Path) -> None:
     """Create the recording's ``RUN.mcap.part`` exclusively (the recorder then writes into it): a
     second flight into the same ``--out`` while one flies, or one that would truncate the
     ``.part`` a cut-short flight left (what ``birotor recover`` reads), is refused."""
+    from runlog.writer import create_exclusive
+
     try:
-        os.close(os.open(part, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
-    except FileExistsError:
-        raise ValueError(
-            f"{part} exists: another flight is recording into it, or one was cut short (`birotor recover "
-            f"{part}` reads what it holds); remove it or choose another --out") from None
+        created = create_exclusive(part, 0o644)
     except OSError as exc:
         raise ValueError(f"cannot create the recording {part}: {exc.strerror or exc}") from None
+    if not created:
+        raise ValueError(
+            f"{part} exists: another flight is recording into it, or one was cut short (`birotor recover "
+            f"{part}` reads what it holds); remove it or choose another --out")
 
 
 def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, descriptions: list[dict[str, Any]],

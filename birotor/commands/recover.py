@@ -52,13 +52,13 @@ def output_for(broken: Path, output: Path | None) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runlog.recover import check_paths, recover
+    from runlog.recover import recover
 
     out = output_for(args.broken, args.output)
-    check_paths(args.broken, out)  # before "exists; pass --force", which must not invite overwriting the source
-    if out.exists() and not args.force:
-        raise ValueError(f"{out} exists; pass --force to overwrite it, or -o another file")
-    report = recover(args.broken, out, overwrite=args.force)
+    # recover() checks the input, then that out is not it, before "exists; pass --force" (which must not
+    # invite overwriting the source): nothing is written unless all hold.
+    report = recover(args.broken, out, overwrite=args.force,
+                     exists_hint="pass --force to overwrite it, or -o another file")
     last = "-" if report.last_log_time_ns is None else f"{report.last_log_time_ns / 1e9:.2f} s"
     state = "the source was complete" if report.complete_source else f"the source is damaged: {report.damage}"
     print(f"recovered {report.messages} messages from {report.chunks} intact chunk(s), up to t = {last} "

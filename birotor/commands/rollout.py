@@ -21,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from sim_node.lockstep import check_start_in_box
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import InitialStateDistribution
 
-from .checks import MAX_ROLLOUT_S, check_duration, check_in_box, check_positions, check_seed
+from .checks import MAX_ROLLOUT_S, check_duration, check_positions, check_seed
 
 HELP = "a run in one process, no ROS graph; writes a run file"
 DEFAULT_START = (2.0, 0.0)
@@ -107,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     from runlog.metadata import run_metadata
     from runlog.metrics import settling_time_x
     from runlog.rollout import write_trajectory
-    from runlog.writer import StagedFile, refuse_inputs
+    from runlog.writer import StagedFile, prepare_output, refuse_inputs
 
     config = SimConfig()
     check_duration(args.duration, config.dt, MAX_ROLLOUT_S)
@@ -116,11 +117,11 @@ def run(args: argparse.Namespace) -> int:
     vehicle = VehicleParams.for_tail(args.tail)
     start = start_state(args, vehicle)
     goal = (float(args.goal[0]), float(args.goal[1]))
-    check_in_box((float(start[0]), float(start[1])), goal)
-    out = args.out or Path("runs") / f"{args.controller}_{'tail' if vehicle.tail else 'no_tail'}.mcap"
-    if out.is_dir():
-        raise ValueError(f"{out} is a directory")
+    check_start_in_box((float(start[0]), float(start[1])), goal)
     controller = _controller(args, vehicle, config)  # bad gains / policy file: error before any work
+    # Not a directory, its directory made (or a one-line error naming --out); after the controller loaded, so that
+    # a refused controller leaves no new directory behind.
+    out = prepare_output(args.out or Path("runs") / f"{args.controller}_{'tail' if vehicle.tail else 'no_tail'}.mcap")
     inputs = policy_inputs("--policy", args.policy)
     if args.gains is not None:
         inputs.append(("--gains", args.gains))

@@ -167,8 +167,13 @@ class LaunchOptions:
 
 def check_known(given: Iterable[str], known: Iterable[str]) -> None:
     """ValueError naming the arguments of ``given`` not in ``known`` (with the nearest known name)."""
+    names = set(known)
+    refuse_unknown(sorted(set(given) - names), names)
+
+
+def refuse_unknown(unknown: Sequence[str], known: Iterable[str]) -> None:
+    """ValueError naming the ``unknown`` arguments (sorted; none: no error) with the nearest of ``known``."""
     known = sorted(known)
-    unknown = sorted(set(given) - set(known))
     if unknown:
         near = [f"{name} (did you mean {close[0]}?)" for name in unknown
                 if (close := difflib.get_close_matches(name, known, n=1))]
@@ -301,7 +306,8 @@ def fly_plan(opts: LaunchOptions, record: bool | None = None, sim: bool = True) 
         start = SimNodeConfig(vehicle=vehicle, start=opts.start, goal=goal, mode=opts.mode,
                               duration=opts.duration).start_state
     else:
-        start = SimNodeConfig(vehicle=vehicle, start=goal, goal=goal, mode=opts.mode).start_state
+        # Goal and mode only: no simulator flies from a start here (the plan's, the default, is unused).
+        start = SimNodeConfig(vehicle=vehicle, goal=goal, mode=opts.mode, stop_on_exit=False).start_state
     policy = opts.policy_file
     if policy and Path(policy).expanduser().exists():
         policy = str(Path(policy).expanduser().resolve())  # else the name of a shipped policy
@@ -312,10 +318,12 @@ def fly_plan(opts: LaunchOptions, record: bool | None = None, sim: bool = True) 
     )
     out = Path(opts.out).expanduser().resolve()
     if opts.record if record is None else record:
+        from runlog.writer import existing_run
+
         if out.is_dir():
             raise ValueError(f"out {opts.out} is a directory")
         # The recorder refuses it too (runlog.recorder_node): here, before any node starts.
-        if out.is_file() and out.stat().st_size > 0:
+        if existing_run(out):
             raise ValueError(f"out {opts.out} exists: the recorder never replaces a file (as ros2 bag record "
                              "refuses an existing output); remove it or choose another out:=")
     return FlyPlan(vehicle=vehicle, start=tuple(float(v) for v in start), controllers=controllers, out=out,
@@ -439,7 +447,7 @@ def launch_description(graph: str) -> Any:
     def nodes(context: Any) -> list[Any]:
         # An argument this file does not declare would be set and then ignored (launch refuses none).
         launch_file = str(context.get_locals_as_dict().get("current_launch_file_path", ""))
-        check_known(unknown_launch_arguments(context.argv, launch_file, declared), declared)
+        refuse_unknown(unknown_launch_arguments(context.argv, launch_file, declared), declared)
         opts = LaunchOptions.from_strings({name: LaunchConfiguration(name).perform(context) for name in names})
         params_file = LaunchConfiguration(PARAMS_FILE_ARGUMENT).perform(context)
         return [
