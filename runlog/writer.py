@@ -15,8 +15,9 @@ Layout (INTERFACES.md "Run files"), as rosbag2's MCAP storage plugin (Jazzy) wri
 Messages are CDR bytes already serialized; ``log_time`` and ``publish_time`` are sim time in
 integer nanoseconds.
 
-Writing in place of a file (:class:`StagedFile`): ``birotor rollout``, ``birotor cases`` and
-``birotor recover`` write into a directory of their own made beside the destination and rename
+Writing in place of a file (:class:`StagedFile`): ``birotor rollout``, ``birotor cases`` (in process;
+``--via fly`` records as ``birotor fly`` does) and ``birotor recover`` write into a directory of
+their own made beside the destination and rename
 the finished file onto it, so that a failure never leaves half a file or eats an old one, and the
 temporary name can be no other file (a ``RUN.mcap.part`` that ``birotor recover`` is reading, or
 one a killed ``birotor fly`` left). :func:`prepare_output` and :func:`refuse_inputs` are the checks
