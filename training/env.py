@@ -19,7 +19,8 @@ and the task definitions of :mod:`sim_node.task`:
 * **initial state** drawn from an :class:`sim_node.task.InitialStateDistribution`
   (vanilla p_max, a curriculum stage via :meth:`BirotorEnv.set_p_max`, point-to-point)
   with ``self.np_random`` seeded by ``reset(seed=)``; ``reset(options={"state": x})``
-  starts from a given state instead.
+  starts from a given state instead (refused, env unchanged, unless it is a finite state inside the
+  box around the goal: :func:`check_reset_state`).
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from gymnasium.wrappers import TimeLimit
 
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import EPISODE_STEPS, InitialStateDistribution, RewardWeights, hover_action, out_of_box, reward
-from sim_node.world import World
-from training.observation import action_to_command, build_observation, check_obs_mode, observation_dim
+from sim_node.world import World, check_state
+from training.observation import action_to_command, build_observation, check_action, check_obs_mode, observation_dim
 
 ENV_ID = "Birotor-v0"
 
@@ -57,6 +58,31 @@ def distribution_for(strategy: str, p_max: float = 3.0, p2p_distance: float = 2.
     if strategy == "curriculum":
         return InitialStateDistribution.vanilla(0.0)
     raise ValueError(f"unknown strategy {strategy!r}; choose vanilla, curriculum or p2p")
+
+
+GOAL = (0.0, 0.0)  # the env's goal: the state is the error, so the origin
+
+
+def check_reset_state(vehicle: VehicleParams, state: Any) -> np.ndarray:
+    """A ``reset(options={"state": x})`` start as the vehicle's state vector, or a ValueError: ``x`` must be
+    ``state_dim`` finite values (:func:`sim_node.world.check_state`, what ``World.reset`` checks) inside the
+    box around the goal (:func:`sim_node.lockstep.check_start_in_box`, thesis Eq. 4.20: outside it an episode
+    would end at its first step)."""
+    x = check_state(vehicle, state)
+    if out_of_box(x):  # the box test itself; the sim node's message (lockstep is imported on this path only)
+        from sim_node.lockstep import check_start_in_box
+
+        check_start_in_box(x, GOAL)
+    return x
+
+
+def check_max_episode_steps(max_episode_steps: Any) -> int:
+    """The time limit in steps: an integer >= 1 (0 or less would truncate before or at once)."""
+    if isinstance(max_episode_steps, bool | np.bool_) or not isinstance(max_episode_steps, int | np.integer):
+        raise ValueError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
+    if max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
+    return int(max_episode_steps)
 
 
 class InitialStates:
@@ -107,9 +133,10 @@ class BirotorEnv(InitialStates, gym.Env):
         return o.astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        if options and "state" in options:
-            start = np.asarray(options["state"], dtype=float)
+        given = check_reset_state(self.vehicle, options["state"]) if options and "state" in options else None
+        super().reset(seed=seed)  # after the check: a refused reset leaves the env (and its rng) as it was
+        if given is not None:
+            start = given
         else:
             start = self.distribution.sample(self.np_random, self.vehicle)
         self._state = self.world.reset(start)
@@ -117,8 +144,9 @@ class BirotorEnv(InitialStates, gym.Env):
         return self._observation(), {"state": self._state.copy()}
 
     def step(self, action):
-        a, command = action_to_command(action, self.vehicle)
-        self._state = self.world.step(command)  # raises CommandError on NaN, world untouched
+        # CommandError, world untouched: a wrong shape (check_action) or NaN (World.step)
+        a, command = action_to_command(check_action(action, self.vehicle), self.vehicle)
+        self._state = self.world.step(command)
         self.prev_action = a
         r = float(reward(self._state, a, self.vehicle, self.weights))
         terminated = bool(out_of_box(self._state))
@@ -133,7 +161,8 @@ def make_env(
     max_episode_steps: int = EPISODE_STEPS,
 ) -> gym.Env:
     """:class:`BirotorEnv` inside gymnasium's ``TimeLimit`` (4 s = 400 steps)."""
-    return TimeLimit(BirotorEnv(vehicle, distribution, obs, config), max_episode_steps=max_episode_steps)
+    steps = check_max_episode_steps(max_episode_steps)
+    return TimeLimit(BirotorEnv(vehicle, distribution, obs, config), max_episode_steps=steps)
 
 
 if ENV_ID not in gym.registry:

@@ -22,6 +22,8 @@ node imports it.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from sim_node.params import VehicleParams
@@ -82,15 +84,41 @@ def build_observation(
     raise ValueError(f"unknown observation mode {obs!r}; choose one of {list(OBS_MODES)}")
 
 
+def _action_shape_error(vehicle: VehicleParams, expected: str, got: str) -> ValueError:
+    # sim_node.world's CommandError (a ValueError), imported on the error path only: this module stays numpy-only
+    # at import time (the controller node imports it).
+    from sim_node.world import CommandError
+
+    return CommandError(f"action must have shape {expected} = [{', '.join(action_names(vehicle))}], got {got}")
+
+
+def check_action(action: Any, vehicle: VehicleParams, batch: int | None = None) -> np.ndarray:
+    """``action`` as a float array of shape ``(act_dim,)`` (``batch=None``) or ``(batch, act_dim)``, or a
+    :class:`sim_node.world.CommandError` naming the expected shape (nothing has been stepped)."""
+    n = vehicle.command_dim
+    expected = (n,) if batch is None else (batch, n)
+    try:
+        a = np.asarray(action, dtype=float)
+    except (TypeError, ValueError):
+        raise _action_shape_error(vehicle, str(expected), f"a non-numeric action {action!r}") from None
+    if a.shape != expected:
+        raise _action_shape_error(vehicle, str(expected), f"shape {a.shape}")
+    return a
+
+
 def action_to_command(action: np.ndarray, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
     """Normalized action(s) (..., act_dim) -> (clipped action, SI command [f_l, f_r] N (+ tau_tail N m)).
 
     Rotors: f = f_max (a + 1) / 2 (``sim_node.motor.action_to_thrust``); tail: tau = a tau_max.
-    Actions are clipped to [-1, 1] first (a Gaussian policy samples outside it).
+    Actions are clipped to [-1, 1] first (a Gaussian policy samples outside it). A last axis other than
+    act_dim (or a scalar) raises :class:`sim_node.world.CommandError`.
     """
     from sim_node.motor import action_to_thrust
 
-    a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+    a = np.asarray(action, dtype=float)
+    if a.ndim == 0 or a.shape[-1] != vehicle.command_dim:  # before the tail index below fails obscurely
+        raise _action_shape_error(vehicle, f"(..., {vehicle.command_dim})", f"shape {a.shape}")
+    a = np.clip(a, -1.0, 1.0)
     cmd = np.array(a, copy=True)
     cmd[..., :2] = action_to_thrust(a[..., :2], vehicle.f_max)
     if vehicle.tail:

@@ -12,6 +12,10 @@ same reset options: ``set_options({"state": x})`` (or one dict per world) before
 those worlds from ``x`` as ``make_env().reset(options={"state": x})`` does; like ``DummyVecEnv``,
 the options apply to that one ``reset()``, not to the automatic resets of finished episodes.
 
+Bad input is refused before any world moves (the env stays consistent): an action not of shape
+``(num_envs, act_dim)`` or with a NaN in any world raises :class:`sim_node.world.CommandError`; a reset
+start that is not a finite state inside the box around the goal, and ``max_episode_steps < 1``, a ValueError.
+
 Each finished episode's info also carries ``episode = {"r": return, "l": length,
 "t": wall seconds}`` (what SB3's ``Monitor`` adds), with the *unscaled* thesis return,
 so that SB3's ``ep_info_buffer`` and the best-model selection see the thesis's numbers.
@@ -33,9 +37,15 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import EPISODE_STEPS, InitialStateDistribution, RewardWeights, hover_action, out_of_box, reward
-from sim_node.world import World, check_state
-from training.env import InitialStates, action_space, observation_space
-from training.observation import action_to_command, build_observation, check_obs_mode
+from sim_node.world import CommandError, World
+from training.env import (
+    InitialStates,
+    action_space,
+    check_max_episode_steps,
+    check_reset_state,
+    observation_space,
+)
+from training.observation import action_to_command, build_observation, check_action, check_obs_mode
 
 
 class BirotorVecEnv(InitialStates, VecEnv):
@@ -61,7 +71,7 @@ class BirotorVecEnv(InitialStates, VecEnv):
         self.obs_mode = check_obs_mode(obs)
         self.weights = weights or RewardWeights.for_vehicle(self.vehicle)
         self.reward_scale = float(reward_scale)
-        self.max_episode_steps = int(max_episode_steps)
+        self.max_episode_steps = check_max_episode_steps(max_episode_steps)
         self.render_mode = None
         self.worlds = [World(self.vehicle, config) for _ in range(num_envs)]
         self._hover = hover_action(self.vehicle)
@@ -82,7 +92,7 @@ class BirotorVecEnv(InitialStates, VecEnv):
             rng, _ = seeding.np_random(None)
             self._rngs[i] = rng
         if options and "state" in options:  # as BirotorEnv.reset: a given start, the rng untouched
-            start = np.asarray(options["state"], dtype=float)
+            start = check_reset_state(self.vehicle, options["state"])
         else:
             start = self.distribution.sample(rng, self.vehicle)
         self._states[i] = self.worlds[i].reset(start)
@@ -101,7 +111,7 @@ class BirotorVecEnv(InitialStates, VecEnv):
         for i, opt in enumerate(options[: self.num_envs]):  # a bad start is refused before any world moves
             if opt and "state" in opt:
                 try:
-                    check_state(self.vehicle, opt["state"])  # what World.reset checks
+                    check_reset_state(self.vehicle, opt["state"])  # as BirotorEnv.reset: finite, in the box
                 except ValueError as exc:
                     raise ValueError(f"reset options of world {i}: {exc}") from None
         for i, seed in enumerate(self._seeds):
@@ -114,13 +124,20 @@ class BirotorVecEnv(InitialStates, VecEnv):
         return self._obs()
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions, dtype=float).reshape(self.num_envs, -1)
+        self._actions = None  # a refused action leaves no earlier one behind
+        self._actions = check_action(actions, self.vehicle, self.num_envs)  # CommandError: (num_envs, act_dim)
 
     def step_wait(self):
         if self._actions is None:
             raise RuntimeError("step_wait called without step_async")
         a, cmd = action_to_command(self._actions, self.vehicle)
         self._actions = None
+        # World.step's own check (a non-finite command) for all worlds at once, before any world moves:
+        # a refusal midway would leave the first worlds stepped and _steps/_returns/_prev behind them.
+        if not np.isfinite(cmd).all():
+            bad = np.flatnonzero(~np.isfinite(cmd).all(axis=1)).tolist()
+            raise CommandError(f"action of world(s) {bad} has a non-finite value: {self._actions_repr(a, bad)}; "
+                               "no world was stepped")
         for i, world in enumerate(self.worlds):
             self._states[i] = world.step(cmd[i])
             self._speeds[i] = world.motors.speed
@@ -143,6 +160,10 @@ class BirotorVecEnv(InitialStates, VecEnv):
             self._reset_one(k)
             obs[k] = self._obs(np.array([k]))[0]
         return obs, (r * self.reward_scale).astype(np.float32), done, infos
+
+    @staticmethod
+    def _actions_repr(a: np.ndarray, rows: list[int]) -> str:
+        return ", ".join(f"{i}: {a[i].tolist()}" for i in rows[:4]) + (" ..." if len(rows) > 4 else "")
 
     def close(self) -> None:
         self.worlds = []
