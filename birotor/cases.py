@@ -10,6 +10,11 @@ much". Every case runs in three phases, and only the first one touches a simulat
    :func:`runlog.metrics.evaluate` - the report's numbers come from the files alone;
 3. **report**: tables (ours beside the thesis's), figures and ``report.md``.
 
+All of it is written into a staging folder inside ``--out`` and replaces the previous case's
+outputs there (``runs/``, ``plots/``, ``rollout_reference/``, ``report.md``, ``results.json``) only
+once complete (:class:`StagedOutput`); other files in ``--out`` are left alone, and an interrupted
+or failed run leaves ``--out`` as it was.
+
 The cases:
 
 * **Case 1** (thesis 6.2, Figs. 6.2-6.15, Table 6.2): the horizontal step from (2, 0) for 4 s,
@@ -41,11 +46,16 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
+import signal
 import subprocess
 import sys
+import tempfile
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -829,25 +839,170 @@ class CaseResult:
     tables: str  # the report's tables, also printed
 
 
+# What a case writes in --out, each replaced as a whole by the next run of a case there (a name
+# this run does not write, e.g. plots/ under --no-plots, is removed: it would describe another
+# run). Anything else in --out (a user's notes) is left alone. The report last: it is what a
+# reader opens, so it appears only once everything it links to is in place.
+OUTPUT_NAMES = ("runs", "plots", "rollout_reference", "results.json", "report.md")
+STAGING_PREFIX = ".cases-staging."
+PREVIOUS_PREFIX = ".cases-previous."
+
+
+@contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) until the block is done, then raise KeyboardInterrupt: the few renames
+    that swap a case's outputs (and their rollback) are not cut in half. Elsewhere than in the main
+    thread (where no signal handler can be set) the block just runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
+class StagedOutput:
+    """A case's outputs built in a fresh staging folder inside ``out`` and swapped in once complete.
+
+    The folder (``out/.cases-staging.XXXX.tmp``, :func:`tempfile.mkdtemp`: it can be nothing that is
+    there) is inside ``out`` rather than beside it so that it is certainly on ``out``'s file system
+    (every rename is atomic, also when ``out`` is a mount point) and so that making it is the check
+    that ``out`` itself can be written, before any work. Every file of the run goes there under its
+    final name relative to ``out`` (``runs/pd_no_tail.mcap``, ``plots/...``, ``report.md``, ...).
+
+    :meth:`commit` replaces :data:`OUTPUT_NAMES` in ``out`` with the staged ones (the previous ones are
+    first moved aside, then removed; on an error the previous ones are put back) and leaves every other
+    file of ``out`` alone. :meth:`close` (or leaving the ``with`` block) removes the staging folder with
+    whatever is in it, and, when nothing was committed, the directories this object made for ``out``
+    (if still empty): an interrupted or failed run leaves ``out`` as it was.
+    """
+
+    def __init__(self, out: str | Path, what: str = "--out") -> None:
+        self.out = Path(out)
+        self.what = what
+        if os.path.lexists(self.out) and not self.out.is_dir():
+            raise ValueError(f"{what} {self.out} exists and is not a directory")
+        self._made: list[Path] = []  # the directories made for out, deepest first
+        p = self.out
+        while not os.path.lexists(p) and p != p.parent:
+            self._made.append(p)
+            p = p.parent
+        self.committed = False
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.dir = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, suffix=".tmp", dir=self.out))
+        except OSError as exc:
+            self._remove_made()
+            raise ValueError(f"cannot write {what} {self.out}: {exc.strerror or exc}") from None
+
+    def final(self, path: str | Path) -> Path:
+        """Where ``path`` (inside the staging folder) will be once committed; any other path unchanged."""
+        path = Path(path)
+        try:
+            return self.out / path.relative_to(self.dir)
+        except ValueError:
+            return path
+
+    def commit(self) -> list[str]:
+        """Replace the case's outputs in ``out`` by the staged ones (see the class doc); returns the
+        names of the previous ones that were replaced or removed."""
+        with _sigint_deferred():
+            try:
+                previous = Path(tempfile.mkdtemp(prefix=PREVIOUS_PREFIX, suffix=".tmp", dir=self.out))
+            except OSError as exc:
+                raise ValueError(f"cannot write {self.what} {self.out}: {exc.strerror or exc}") from None
+            moved_old: list[str] = []
+            moved_new: list[str] = []
+            try:
+                for name in OUTPUT_NAMES:
+                    if os.path.lexists(self.out / name):
+                        os.replace(self.out / name, previous / name)
+                        moved_old.append(name)
+                for name in OUTPUT_NAMES:
+                    if os.path.lexists(self.dir / name):
+                        os.replace(self.dir / name, self.out / name)
+                        moved_new.append(name)
+            except BaseException:
+                for name in reversed(moved_new):
+                    os.replace(self.out / name, self.dir / name)
+                for name in reversed(moved_old):
+                    os.replace(previous / name, self.out / name)
+                shutil.rmtree(previous, ignore_errors=True)
+                raise
+            self.committed = True
+            shutil.rmtree(previous, ignore_errors=True)
+        self.close()
+        return moved_old
+
+    def close(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+        if not self.committed:
+            self._remove_made()
+
+    def _remove_made(self) -> None:
+        for d in self._made:
+            try:
+                d.rmdir()
+            except OSError:  # gone already, or no longer empty (something else was put there): kept
+                break
+
+    def __enter__(self) -> StagedOutput:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def run_case(options: CaseOptions, log=print) -> CaseResult:
-    """Fly, evaluate from the files, plot and write ``report.md`` for one case (see the module doc)."""
+    """Fly, evaluate from the files, plot and write ``report.md`` for one case (see the module doc).
+
+    Everything is built in a staging folder (:class:`StagedOutput`) and replaces the previous case's
+    outputs in ``--out`` only once complete: a re-run leaves exactly its own outputs there (no stale
+    runs or plots), an interrupted or failed one leaves ``--out`` as it was."""
     out = Path(options.out)
-    if out.exists() and not out.is_dir():
+    if os.path.lexists(out) and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
-    runs_dir = out / "runs"
-    plots_dir = out / "plots"
-    plan = plan_case(options, runs_dir)  # every input error before any work
+    plan = plan_case(options, out / "runs")  # every input error before any work
     for note in plan.notes:
         log(f"note: {note}", flush=True)
     if options.via == "fly" and not fly_available():
         raise ValueError("--via fly needs the ROS graph (birotor/graph.py), which is not available in this install")
-    out.mkdir(parents=True, exist_ok=True)
+    with StagedOutput(out) as staged:  # --out can be written: a one-line error naming it otherwise
+        result = _run_staged(options, _restage(plan, out / "runs", staged.dir / "runs"), out, staged, log)
+        replaced = staged.commit()
+    if replaced:
+        log(f"case {options.case}: replaced the previous " + ", ".join(n + "/" if "." not in n else n for n in replaced)
+            + f" in {out}", flush=True)
+    log(f"case {options.case} done: {result.report}", flush=True)
+    return result
+
+
+def _restage(plan: Plan, runs_dir: Path, staged_runs: Path) -> Plan:
+    """``plan`` with every run file in ``staged_runs`` instead of ``runs_dir`` (same names)."""
+    groups = {label: [Episode(e.case, e.index, e.choice, e.start, e.duration,
+                              staged_runs / e.path.relative_to(runs_dir), e.seed) for e in eps]
+              for label, eps in plan.groups.items()}
+    return Plan(groups, dict(plan.choices), list(plan.notes))
+
+
+def _run_staged(options: CaseOptions, plan: Plan, out: Path, staged: StagedOutput, log) -> CaseResult:
+    """The case's work, every file written into ``staged.dir``; the paths it reports (report.md,
+    results.json, the returned CaseResult) are the final ones in ``out``."""
+    stage = staged.dir
+    plots_dir = stage / "plots"
     t0 = time.perf_counter()
     produced = produce(plan, options, log)
     evaluated = evaluate_plan(plan, options, log)
     comparison = None
     if options.via == "fly":
-        comparison = compare_with_rollout(plan, options, out / "rollout_reference", log)
+        comparison = compare_with_rollout(plan, options, stage / "rollout_reference", log)
+        for row in comparison:
+            row["fly"], row["rollout"] = str(staged.final(row["fly"])), str(staged.final(row["rollout"]))
     titles = {label: c.title for label, c in plan.choices.items()}
     plots: list[Path] = []
     sections: list[str] = []
@@ -862,23 +1017,23 @@ def run_case(options: CaseOptions, log=print) -> CaseResult:
     modes = sorted({r.mode for rs in evaluated.results.values() for r in rs})
     sw = software()
     tables = "\n\n".join(sections)
-    report = _report(options, plan, evaluated, produced, comparison, tables, plots, out, sw, modes, total)
-    report_path = out / "report.md"
-    report_path.write_text(report)
-    results_json = out / "results.json"
-    results_json.write_text(json.dumps(json_safe({
+    final_plots = [staged.final(p) for p in plots]
+    report = _report(options, plan, evaluated, produced, comparison, tables, final_plots, out, sw, modes, total)
+    (stage / "report.md").write_text(report)
+    (stage / "results.json").write_text(json.dumps(json_safe({
         "case": options.case, "command": options.command, "via": options.via, "modes": modes, "software": sw,
         "controllers": {label: {"kind": c.kind, "tail": c.tail, "strategy": c.strategy,
                                 "policy": None if c.policy_path is None else str(c.policy_path)}
                         for label, c in plan.choices.items()},
-        "runs": {label: [{"file": str(r.path), **r.metrics} for r in rs] for label, rs in evaluated.results.items()},
+        "runs": {label: [{**r.metrics, "file": str(staged.final(r.path))} for r in rs]
+                 for label, rs in evaluated.results.items()},
         "summary": data, "fly_vs_rollout": comparison, "notes": plan.notes,
         "timing": {"produce": produced, "evaluate_wall_s": evaluated.seconds,
                    "evaluate_one_core_s": evaluated.cpu_seconds, "messages": evaluated.messages, "total_s": total},
     }), indent=1))
-    log(f"case {options.case} done in {total:.1f} s: {report_path}", flush=True)
-    runs = [e.path for eps in plan.groups.values() for e in eps]
-    return CaseResult(report_path, results_json, plots, runs, tables)
+    log(f"case {options.case}: complete in {total:.1f} s", flush=True)
+    runs = [staged.final(e.path) for eps in plan.groups.values() for e in eps]
+    return CaseResult(out / "report.md", out / "results.json", final_plots, runs, tables)
 
 
 def _rel(path: Path, base: Path) -> str:

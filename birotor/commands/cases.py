@@ -1,8 +1,12 @@
 """``birotor cases 1|2|3``: the thesis's experiments, evaluated from run files, beside its numbers.
 
 Writes into ``--out`` (default ``runs/case<N>/``): ``runs/*.mcap`` (one per episode),
-``plots/*.png``, ``report.md`` and ``results.json``. See :mod:`birotor.cases` for what each
-case flies and how it is scored.
+``plots/*.png``, ``report.md`` and ``results.json`` (``--via fly``: also ``rollout_reference/``).
+They are built in a staging folder inside ``--out`` and replace the previous case's outputs
+there only once complete (:class:`birotor.cases.StagedOutput`): re-running a case into the same
+folder leaves exactly that run's outputs, an interrupted or failed run leaves the folder as it
+was, and other files in it are kept. See :mod:`birotor.cases` for what each case flies and how
+it is scored.
 """
 
 from __future__ import annotations
@@ -32,7 +36,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="1: horizontal step from (2, 0); 2: random starts (Table 6.3); 3: curriculum vs vanilla")
     parser.add_argument("--via", choices=cases.VIAS, default="rollout",
                         help="rollout: in this process (default); fly: through the ROS graph of `birotor fly`")
-    parser.add_argument("--out", type=Path, metavar="DIR", help="output directory (default runs/case<N>)")
+    parser.add_argument("--out", type=Path, metavar="DIR",
+                        help="output directory (default runs/case<N>); a completed run replaces the runs/, plots/, "
+                             "rollout_reference/, report.md and results.json a previous one left there")
     parser.add_argument("--controllers", metavar="LIST",
                         help="comma-separated subset of pd,policy (default both; a missing policy is then skipped)")
     parser.add_argument("--vehicles", metavar="LIST",
