@@ -48,7 +48,7 @@ from controller_nodes.pd import PDController, PDGains, tunable_names
 from controller_nodes.runner import run
 from runlog.metrics import SETTLING_FRACTION
 from runlog.metrics import settling_time as metrics_settling_time
-from sim_node.params import VehicleParams
+from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import InitialStateDistribution
 
 # Search box per tunable, in the gain's own units. Wide around Table 6.1 (a few times
@@ -73,6 +73,15 @@ BAD_REWARD = -1e9  # a non-finite score (should not happen: commands are validat
 CORNER_TOLERANCE = 0.1  # m: |p| at the end of a corner episode above this counts as not returning
 # Per failed corner: more than the best attainable total (20 starts x 400 steps x 25 = 2e5).
 CORNER_PENALTY = 1e6
+# Budget bounds, refused up front rather than met as a MemoryError deep in the search. A tuning
+# episode holds its whole trajectory in memory (controller_nodes.runner.run preallocates it): an
+# hour of sim time is 360,000 steps, tens of MB, as `birotor rollout` holds at most. Every particle
+# flies every start (and the 4 corners) in each iteration, and one iteration's episodes are listed
+# at once: a few thousand particles x a few hundred starts keeps that list to a few hundred MB
+# (the thesis: tens of particles, 20 starts).
+MAX_DURATION = 3600.0  # s per tuning episode
+MAX_PARTICLES = 2000
+MAX_STARTS = 200
 
 
 def settling_time(
@@ -109,12 +118,20 @@ class TunerConfig:
     social: float = 1.49618
 
     def __post_init__(self) -> None:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         for name in ("particles", "iterations", "starts", "workers"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if self.particles < 2:
             raise ValueError(f"particles must be >= 2 (a swarm), got {self.particles}")
+        if self.particles > MAX_PARTICLES:
+            raise ValueError(f"particles must be at most {MAX_PARTICLES} (each flies every start in every iteration, "
+                             f"and an iteration's episodes are held in memory at once), got {self.particles}")
+        if self.starts > MAX_STARTS:
+            raise ValueError(f"starts must be at most {MAX_STARTS} (every particle flies each of them in every "
+                             f"iteration, and an iteration's episodes are held in memory at once), got {self.starts}")
         if isinstance(self.nm_evals, bool) or not isinstance(self.nm_evals, int) or self.nm_evals < 0:
             raise ValueError(f"nm_evals must be an integer >= 0, got {self.nm_evals!r}")
         if self.workers > 2:
@@ -125,6 +142,15 @@ class TunerConfig:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.duration <= 0:
             raise ValueError(f"duration must be > 0 s, got {self.duration}")
+        dt = SimConfig().dt
+        if self.duration < dt / 2:  # rounds to no control step: every episode would score 0
+            raise ValueError(f"duration {self.duration:g} s is shorter than one control step ({dt:g} s)")
+        if self.duration > MAX_DURATION:
+            raise ValueError(f"duration must be at most {MAX_DURATION:g} s (an episode's trajectory is held in "
+                             f"memory, as `birotor rollout` holds at most), got {self.duration:g}")
+        if self.settling_target > 0 and not self.settling_aware:
+            raise ValueError(f"settling_target {self.settling_target:g} s has no effect without settling_penalty > 0 "
+                             "(the tie-break subtracts penalty x seconds late); give both, or neither")
         InitialStateDistribution.vanilla(self.p_max)  # validates p_max against the box
 
     @property
@@ -310,11 +336,16 @@ class TuneResult:
 def tune(config: TunerConfig, start: PDGains | None = None, out: TextIO | None = None) -> TuneResult:
     """PSO over the bounded gains, then Nelder-Mead from the swarm's best; maximizes the objective.
 
-    Progress goes to ``out`` (default: standard output at call time).
+    Progress goes to ``out`` (default: standard output at call time). Interrupted (Ctrl-C) after
+    the starting gains were scored, it prints the best gains evaluated so far there, marked as
+    interrupted, and raises KeyboardInterrupt again. ValueError if ``start`` uses the printed
+    (wrong-signed) Eq. 3.18: the tuner tunes the corrected law.
     """
     out = out if out is not None else sys.stdout
     start = start if start is not None else PDGains.thesis(config.tail)
-    start = replace(start, printed_eq_3_18=False)
+    if start.printed_eq_3_18:
+        raise ValueError("starting gains have printed_eq_3_18: true (the thesis's misprinted Eq. 3.18); the tuner "
+                         "tunes the corrected law: set it false or leave it out")
 
     def say(text: str) -> None:
         print(text, file=out, flush=True)
@@ -338,8 +369,34 @@ def _tune(config: TunerConfig, start: PDGains, pool_map: Callable[..., Any], say
         + (f", Case-1 settling {start_eval.settling:.3f} s" if config.settling_aware else "")
     )
 
+    # The best candidate evaluated so far, for an interrupted run to show (watched only: the search
+    # does not read it).
+    best: dict[str, Any] = {"objective": start_eval.objective, "reward": start_eval.reward, "gains": start}
+
     def score(unit: np.ndarray) -> np.ndarray:
-        return np.array([e.objective for e in obj.evaluate([obj.to_gains(u) for u in unit])])
+        candidates = [obj.to_gains(u) for u in unit]
+        evals = obj.evaluate(candidates)
+        for g, e in zip(candidates, evals, strict=True):
+            if e.objective > best["objective"]:
+                best.update(objective=e.objective, reward=e.reward, gains=g)
+        return np.array([e.objective for e in evals])
+
+    try:
+        return _search(config, start, obj, start_eval, rng, score, say)
+    except KeyboardInterrupt:
+        say(f"INTERRUPTED after {obj.evaluations} evaluations: nothing written; best gains so far "
+            f"(objective {best['objective']:.1f}, reward {best['reward']:.1f}; start {start_eval.objective:.1f}), "
+            "as evaluated (not refined further):")
+        for name, value in asdict(best["gains"]).items():
+            say(f"  {name}: {value}")
+        raise
+
+
+def _search(
+    config: TunerConfig, start: PDGains, obj: Objective, start_eval: Evaluation, rng: np.random.Generator,
+    score: Callable[[np.ndarray], np.ndarray], say: Callable[[str], None],
+) -> TuneResult:
+    n_ep = len(obj.starts)
 
     def report(it: int, best: float) -> None:
         say(f"PSO {it:3d}/{config.iterations}: best objective {best:.1f} ({best / n_ep:.1f} per episode), "

@@ -4,6 +4,15 @@ Writes a gains YAML in the ros__parameters layout (:meth:`PDGains.to_yaml`) whos
 records the exact command that reproduces it, the seed, the reward and the date. The
 output is checked before the (long) search starts and written atomically, so a bad path
 costs nothing and an interrupted run leaves no half-written file.
+
+``--out`` must be a new file or an existing regular file (which it replaces, as regenerating
+the shipped gains does); anything else there (a device such as /dev/null, a FIFO, a socket, a
+dangling symbolic link) is refused, and so is the ``--start`` file. A symbolic link to a
+regular file is written through: its target gets the gains, the link stays. The file is
+staged under a name of its own beside the target (:class:`runlog.writer.StagedFile`, made
+before the search: that is the check that it can be written) and renamed onto it. The tuned
+gains are printed before the file is written, and an interrupted search prints the best
+gains found so far, so neither a failed write nor Ctrl-C loses them.
 """
 
 from __future__ import annotations
@@ -11,12 +20,15 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
+import re
 import shlex
+import stat
 from dataclasses import asdict
 from pathlib import Path
 
 from controller_nodes.pd import PDGains
-from training.pd_tuner import TunerConfig, tune
+from runlog.writer import StagedFile, same_file
+from training.pd_tuner import TunerConfig, TuneResult, tune
 
 HELP = "PSO then Nelder-Mead tuning of the PD gains"
 
@@ -67,22 +79,81 @@ def _command_line(args: argparse.Namespace, out: Path) -> str:
     return shlex.join([*words, "--out", str(out)])
 
 
-def run(args: argparse.Namespace) -> int:
-    config = TunerConfig(
-        tail=args.tail, seed=args.seed, particles=args.particles, iterations=args.iterations,
-        nm_evals=args.nm_evals, starts=args.starts, duration=args.duration, workers=args.workers,
-        tune_theta_max=args.tune_theta_max, corner_check=args.corner_check, settling_target=args.settling_target,
-        settling_penalty=args.settling_penalty,
-    )
-    out = args.out or Path(f"pd_gains_tuned_{'tail' if args.tail else 'no_tail'}.yaml")
+# TunerConfig fields set by an option of the same name (its messages name the field).
+_OPTION_FIELDS = ("seed", "particles", "iterations", "nm_evals", "starts", "duration", "workers",
+                  "settling_target", "settling_penalty")
+
+
+def _config(args: argparse.Namespace) -> TunerConfig:
+    """The validated TunerConfig; its ValueError reworded to name the options (``--nm-evals``)."""
+    try:
+        return TunerConfig(
+            tail=args.tail, seed=args.seed, particles=args.particles, iterations=args.iterations,
+            nm_evals=args.nm_evals, starts=args.starts, duration=args.duration, workers=args.workers,
+            tune_theta_max=args.tune_theta_max, corner_check=args.corner_check,
+            settling_target=args.settling_target, settling_penalty=args.settling_penalty,
+        )
+    except ValueError as exc:
+        pattern = r"^(" + "|".join(_OPTION_FIELDS) + r")\b|\b(nm_evals|settling_target|settling_penalty)\b"
+        raise ValueError(re.sub(pattern, lambda m: "--" + m.group(0).replace("_", "-"), str(exc))) from None
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a directory")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _destination(out: Path, start: Path | None) -> Path:
+    """The file the gains go to: ``out``, or the regular file a symbolic link ``out`` points to
+    (written through, the link kept). ValueError naming --out for anything that is not a new or
+    regular file, and for the --start file."""
     if out.is_dir():
         raise ValueError(f"--out {out} is a directory; give a file name")
-    if not out.parent.resolve().is_dir():
-        raise ValueError(f"--out {out}: directory {out.parent} does not exist")
-    if not os.access(out.parent.resolve(), os.W_OK):
-        raise ValueError(f"--out {out}: directory {out.parent} is not writable")
+    target = out
+    if os.path.lexists(out):
+        if out.is_symlink():
+            if not out.exists():
+                raise ValueError(f"--out {out} is a symbolic link to nothing ({os.readlink(out)}); "
+                                 "give a file name, or a link to a regular file")
+            target = out.resolve()
+        mode = out.stat().st_mode
+        if not stat.S_ISREG(mode):
+            via = f" (a link to {target})" if target != out else ""
+            raise ValueError(f"--out {out}{via} exists and is {_kind(mode)}, not a regular file: the gains would "
+                             "replace it; give a file name")
+    if start is not None and same_file(out, start):
+        raise ValueError(f"--out {out} is the --start file {start}: the tuned gains would replace the starting "
+                         "gains; choose another --out")
+    return target
+
+
+def run(args: argparse.Namespace) -> int:
+    config = _config(args)
     start = PDGains.from_yaml(args.start, tail=args.tail) if args.start is not None else PDGains.thesis(args.tail)
-    result = tune(config, start)
+    if start.printed_eq_3_18:
+        raise ValueError(f"--start {args.start}: printed_eq_3_18: true (the thesis's misprinted Eq. 3.18); the "
+                         "tuner tunes the corrected law: set it false or leave it out")
+    out = args.out or Path(f"pd_gains_tuned_{'tail' if args.tail else 'no_tail'}.yaml")
+    target = _destination(out, args.start)
+    # The staging directory is made now, beside the target: an --out that cannot be written is
+    # refused here, before the search, not after it. Its directory must exist (not made).
+    what = "--out" if target == out else f"--out {out} ->"
+    with StagedFile(target, what=what, make_parents=False) as staged:
+        result = tune(config, start)
+        _write(args, config, result, out, staged)
+    print(f"wrote {out}" + (f" (-> {target})" if target != out else ""))
+    return 0
+
+
+def _write(args: argparse.Namespace, config: TunerConfig, result: TuneResult, out: Path, staged: StagedFile) -> None:
+    """Print the tuned gains, then write them to ``staged`` and commit it (a failed write still
+    leaves them on the screen)."""
+    print(f"tuned gains ({'with' if args.tail else 'no'} tail):")
+    for name, value in asdict(result.gains).items():
+        print(f"  {name}: {value}")
 
     def fmt(value: float | None) -> str:
         return "never" if value is None else f"{value:.3f} s"
@@ -102,11 +173,10 @@ def run(args: argparse.Namespace) -> int:
             if config.corner_check else []
         ),
     ])
-    tmp = out.with_name(out.name + ".tmp")
-    result.gains.to_yaml(tmp, provenance=provenance, tail=args.tail)
-    PDGains.from_yaml(tmp, tail=args.tail)  # what we ship must load back
-    tmp.replace(out)
-    print(f"wrote {out}")
-    for name, value in asdict(result.gains).items():
-        print(f"  {name}: {value}")
-    return 0
+    try:
+        result.gains.to_yaml(staged.path, provenance=provenance, tail=args.tail)
+        PDGains.from_yaml(staged.path, tail=args.tail)  # what we ship must load back
+        staged.commit()
+    except (OSError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ValueError(f"cannot write --out {out}: {reason}; the tuned gains are printed above") from None
