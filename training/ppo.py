@@ -33,8 +33,11 @@
   not a multiple is rounded up; ``config.json`` and ``policy.json`` record the rounded count as
   ``total_timesteps`` and the asked one as ``requested_timesteps``.
 * **Checkpoints**: ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every``
-  steps, and at an interrupt (SIGINT, Ctrl-C: the run stops after the current env step and
-  saves one, through a temporary file; a second Ctrl-C quits at once and saves none). Each
+  steps, and at an interrupt (SIGINT, Ctrl-C, or SIGTERM: the run stops after the current env step
+  and saves one; a second signal quits at once and saves none; one before training starts, while
+  the model is built or warm-started, stops at once with nothing written). Every model file
+  (checkpoints, ``best_model.zip``, ``final_model.zip``) is written through a temporary file
+  (:func:`save_model`). Each
   checkpoint carries the run's configuration (``birotor_config``). ``resume``
   continues one to the configured total: the curriculum stage follows from the step count; a
   checkpoint of another strategy, observation, vehicle or exploration is refused; the
@@ -42,7 +45,8 @@
   and the records say so (``resumed_from``). Resuming into the checkpoint's own run folder keeps
   that run's best-parameter record when the scores are comparable.
 * **Output folder**: one that holds another run's outputs is refused unless ``overwrite``
-  (which removes those outputs first) or the resumed checkpoint lies in it; one that holds such
+  (which removes those outputs first, in ``checkpoints/`` and ``tb/`` only what a run writes:
+  :func:`removal_plan`) or it is the resumed checkpoint's own run folder; one that holds such
   files (``config.json``, ``tb/``, ...) without being recognisably a training run's is refused
   either way (:func:`is_training_run`).
 
@@ -53,14 +57,18 @@ from intra-op threads.
 from __future__ import annotations
 
 import copy
+import io
 import json
 import math
-import shutil
+import os
+import pickle
+import re
 import signal
 import sys
 import threading
 import time
 import zipfile
+import zlib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -107,7 +115,16 @@ CURRICULUM_TABLE_6_4: tuple[tuple[float, int], ...] = (
 THESIS_STEPS = 10_000_000  # vanilla (6.2.3) and point-to-point
 BEST_WINDOW = 20  # 5.2.2: the last 20 training episodes
 DEFAULT_SDE_SAMPLE_FREQ = 4
-SEED_MAX = 2**32 - 1  # numpy's and stable-baselines3's seed range
+SEED_MAX = 2**32 - 1  # numpy's and stable-baselines3's seed range (birotor.commands.train repeats it)
+# log_std_init: the Gaussian's std (gSDE: its noise scale) is e^x in float32, which overflows to inf above
+# ~88 and the first update then fills the parameters with NaN; far below 0 it is no exploration at all.
+# Actions are normalized to [-1, 1]: e^2 = 7.4 already clips nearly every sample, and e^-20 = 2e-9 is
+# noise no rollout can see (the shipped recipes use -0.5 and -2).
+LOG_STD_INIT_RANGE = (-20.0, 2.0)
+# learning_rate: Adam moves each parameter by about the step size per update; from 1 up the first update
+# throws a 64-64 network's weights (of size ~0.1) far off and the next rollout's actions are NaN
+# (PPO's usual range is 1e-5 to 1e-3).
+LEARNING_RATE_MAX = 1.0
 # What a run writes into its folder (train): another run's files there are refused unless overwrite.
 RUN_OUTPUTS = ("config.json", "policy.npz", "policy.json", "best_model.zip", "final_model.zip", "warm_start.json",
                "checkpoints", "tb")
@@ -235,8 +252,15 @@ class TrainConfig:
                 or self.sde_sample_freq < -1 or self.sde_sample_freq == 0:
             raise ValueError(f"sde_sample_freq must be -1 (once per rollout) or a positive integer, "
                              f"got {self.sde_sample_freq!r}")
-        if not math.isfinite(self.log_std_init):
-            raise ValueError(f"log_std_init must be finite, got {self.log_std_init!r}")
+        low, high = LOG_STD_INIT_RANGE
+        if not (math.isfinite(self.log_std_init) and low <= self.log_std_init <= high):
+            raise ValueError(f"log_std_init (--log-std-init) must be from {low:g} to {high:g} (the std is "
+                             f"e^log_std_init, {math.exp(low):.0e} to {math.exp(high):.1f}, for actions in [-1, 1]; "
+                             f"beyond, the first update fails on NaN), got {self.log_std_init!r}")
+        if not self.learning_rate <= LEARNING_RATE_MAX:
+            raise ValueError(f"learning_rate (--learning-rate) must be at most {LEARNING_RATE_MAX:g} (Adam's step "
+                             f"size; PPO uses 1e-5 to 1e-3, and from 1 up the first update fails on NaN), "
+                             f"got {self.learning_rate!r}")
         if self.target_kl is not None and not (math.isfinite(self.target_kl) and self.target_kl > 0):
             raise ValueError(f"target_kl must be a positive number, got {self.target_kl!r}")
         if not self.gamma < 1:
@@ -362,21 +386,39 @@ class ProgressCallback(BaseCallback):
             self._bar.close()
 
 
+class TrainInterrupted(KeyboardInterrupt):
+    """A run stopped by SIGINT (Ctrl-C) or SIGTERM (``signum``), what it kept already said on stderr."""
+
+    def __init__(self, signum: int = signal.SIGINT) -> None:
+        super().__init__()
+        self.signum = signum
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # both stop a run with a checkpoint (StopOnSignal)
+
+
+def _signal_name(signum: int) -> str:
+    return "SIGTERM" if signum == signal.SIGTERM else "interrupt"
+
+
 class StopOnSignal(BaseCallback):
-    """Ends ``learn`` at the next env step once :meth:`request` was called (train's SIGINT
+    """Ends ``learn`` at the next env step once :meth:`request` was called (train's SIGINT and SIGTERM
     handler): the run then saves a checkpoint to resume from. A second request stops at once
     (KeyboardInterrupt), perhaps in the middle of an update, and saves none."""
 
     def __init__(self) -> None:
         super().__init__()
         self.requested = False
+        self.signum: int = signal.SIGINT
 
-    def request(self, _signum: int = 0, _frame: Any = None) -> None:
+    def request(self, signum: int = signal.SIGINT, _frame: Any = None) -> None:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        print("\n[train] interrupt: stopping after this step to save a checkpoint (interrupt again to quit at once, "
-              "without one)", file=sys.stderr, flush=True)
+        self.signum = signal.SIGTERM if signum == signal.SIGTERM else signal.SIGINT
+        again = "interrupt again" if self.signum == signal.SIGINT else "a second signal"
+        print(f"\n[train] {_signal_name(self.signum)}: stopping after this step to save a checkpoint ({again} to "
+              "quit at once, without one)", file=sys.stderr, flush=True)
 
     def _on_step(self) -> bool:
         return not self.requested
@@ -513,7 +555,7 @@ class BestModelCallback(BaseCallback):
         self.export(self.out_dir / "policy.npz")
         if self.config.strategy == "curriculum":
             self.export(self.out_dir / f"stage{self.stage}_policy.npz")
-        self.model.save(self.out_dir / "best_model.zip")
+        save_model(self.model, self.out_dir / "best_model.zip")
 
     def _on_rollout_end(self) -> None:
         self._keep_if_better(self._score())
@@ -611,6 +653,37 @@ def _sb3_version() -> str:
 
 
 # --- training ----------------------------------------------------------------------------
+def _write_error(path: Path, exc: OSError) -> OSError:
+    return OSError(f"cannot write {path}: {exc.strerror or exc}; the file there before, if any, is unchanged")
+
+
+def save_model(model: Any, path: Path) -> Path:
+    """``model.save`` to a temporary file beside ``path``, renamed over it once complete: a full disk or
+    a kill mid-write never leaves a truncated checkpoint under the final name. A failure names the file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        model.save(tmp)
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise _write_error(path, exc) from exc
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+class AtomicCheckpointCallback(CheckpointCallback):
+    """SB3's CheckpointCallback (``ppo_<steps>_steps.zip`` every ``save_freq`` calls), each written through
+    a temporary file (:func:`save_model`)."""
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.save_freq == 0:
+            save_model(self.model, Path(self._checkpoint_path(extension="zip")))
+        return True
+
+
 def make_vec_env(config: TrainConfig) -> BirotorVecEnv:
     dist = distribution_for(config.strategy, config.p_max, config.p2p_distance)
     env = BirotorVecEnv(config.n_envs, config.vehicle, dist, config.obs, reward_scale=config.reward_scale)
@@ -708,9 +781,14 @@ def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any] | None, 
     in the checkpoint, else the run's ``config.json`` beside it (``RUN/final_model.zip``,
     ``RUN/best_model.zip``, ``RUN/checkpoints/ppo_N_steps.zip``); (data, None, None) without either."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"checkpoint {path} is a folder, not a checkpoint file ({CHECKPOINT_KINDS})")
     if not path.is_file():
         raise ValueError(f"checkpoint {path} does not exist")
     if not zipfile.is_zipfile(path):
+        if _starts_like_a_zip(path):
+            raise ValueError(f"{path} is damaged: a zip file whose end is missing (truncated, as by a full disk or "
+                             f"an interrupted copy); resume from another checkpoint ({CHECKPOINT_KINDS})")
         raise ValueError(f"{path} is not a stable-baselines3 checkpoint ({CHECKPOINT_KINDS})")
     try:
         with zipfile.ZipFile(path) as archive:
@@ -719,7 +797,21 @@ def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any] | None, 
                 if any(n.endswith(".npy") for n in names):
                     raise ValueError(f"{path} is a policy file (weights only, for the controller), not a "
                                      f"stable-baselines3 checkpoint: resume from {CHECKPOINT_KINDS}")
+                if _starts_like_a_zip(path) and any(n.endswith("data.pkl") for n in names):
+                    # A cut stable-baselines3 zip: its own directory is gone, and what zipfile finds is
+                    # the directory of the PyTorch archive inside one of its .pth entries.
+                    raise ValueError(f"{path} is damaged: truncated (the end of the checkpoint is missing, as after a "
+                                     f"full disk or an interrupted copy); resume from another checkpoint "
+                                     f"({CHECKPOINT_KINDS})")
                 raise ValueError(f"{path} is not a stable-baselines3 checkpoint (no 'data' entry; {CHECKPOINT_KINDS})")
+            try:
+                bad = archive.testzip()
+            except (zipfile.BadZipFile, zlib.error, EOFError) as exc:
+                raise ValueError(f"{path} is damaged (its contents do not decompress: {exc}); resume from another "
+                                 "checkpoint") from exc
+            if bad is not None:
+                raise ValueError(f"{path} is damaged: its entry {bad} fails its CRC check (a corrupted copy); "
+                                 "resume from another checkpoint")
             data = json.loads(archive.read("data"))
     except (zipfile.BadZipFile, OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path} is not a readable stable-baselines3 checkpoint: {exc}") from exc
@@ -728,12 +820,68 @@ def read_checkpoint(path: Path) -> tuple[dict[str, Any], dict[str, Any] | None, 
     stored = data.get("birotor_config")
     if isinstance(stored, dict):
         return data, stored, str(path)
-    run_dir = path.parent.parent if path.parent.name == "checkpoints" else path.parent
-    beside = run_dir / "config.json"
+    beside = checkpoint_run_dir(path) / "config.json"
     record = _read_json(beside)
     if isinstance(record, dict):
         return data, record, str(beside)
     return data, None, None
+
+
+def _starts_like_a_zip(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(4) == b"PK\x03\x04"
+    except OSError:
+        return False
+
+
+def checkpoint_run_dir(checkpoint: Path) -> Path:
+    """The run folder a checkpoint belongs to: ``RUN`` of ``RUN/final_model.zip``, ``RUN/best_model.zip``
+    and ``RUN/checkpoints/ppo_N_steps.zip``."""
+    checkpoint = Path(checkpoint)
+    return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
+
+
+def _damaged_entry(path: Path) -> tuple[str, str] | None:
+    """The first ``.pth`` entry of a checkpoint that torch cannot load (weights only), and why in one line."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for name in archive.namelist():
+                if not name.endswith(".pth"):
+                    continue
+                try:
+                    torch.load(io.BytesIO(archive.read(name)), map_location="cpu", weights_only=True)
+                except Exception as exc:  # torch raises many types for damaged bytes
+                    return name, _one_line(exc)
+    except (zipfile.BadZipFile, OSError):
+        return None
+    return None
+
+
+def _one_line(exc: BaseException) -> str:
+    """A short reason from an exception's text (torch's weights_only failure is a page of advice)."""
+    text = str(exc)
+    marker = "WeightsUnpickler error:"
+    if marker in text:
+        text = text.split(marker, 1)[1]
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    reason = lines[0] if lines else type(exc).__name__
+    return reason if len(reason) <= 200 else reason[:197] + "..."
+
+
+def load_resume(resume: Path, env: BirotorVecEnv, config: TrainConfig) -> PPO:
+    """``PPO.load`` of a checkpoint with this run's hyperparameters; a damaged or mismatched one is a
+    one-line ValueError naming the file (and the entry torch could not load)."""
+    try:
+        return PPO.load(resume, env=env, device="cpu", custom_objects=resume_objects(config))
+    except Exception as exc:  # SB3 raises many types for a bad or mismatched zip
+        damaged = _damaged_entry(resume) if isinstance(exc, pickle.UnpicklingError | RuntimeError | EOFError) \
+            or "weights_only" in str(exc) else None
+        if damaged is not None:
+            raise ValueError(f"cannot resume from {resume}: it is damaged, its entry {damaged[0]} cannot be loaded "
+                             f"({damaged[1]}); resume from another checkpoint") from exc
+        raise ValueError(f"cannot resume from {resume}: {_one_line(exc)} (do --tail and --obs match the "
+                         "checkpoint?)") from exc
 
 
 def _setting(key: str, value: Any) -> str:
@@ -819,20 +967,84 @@ def _latest_checkpoint(run_dir: Path) -> Path | None:
     return max(found)[3] if found else None
 
 
+def _resumable(run_dir: Path) -> Path | None:
+    """What ``--resume`` can continue in ``run_dir``: its latest checkpoint (:func:`_latest_checkpoint`),
+    else its ``best_model.zip`` (a full checkpoint too, at the steps of its parameters); None without."""
+    latest = _latest_checkpoint(run_dir)
+    if latest is not None:
+        return latest
+    best = run_dir / "best_model.zip"
+    try:
+        read_checkpoint(best)
+    except (ValueError, TypeError):
+        return None
+    return best
+
+
+def _resume_hint(run_dir: Path) -> str:
+    """How to go on from what ``run_dir`` holds (for refusals and interrupt messages); "" without anything."""
+    found = _resumable(run_dir)
+    if found is None:
+        return ""
+    if found.name == "best_model.zip":
+        return f"continue that run from its best parameters with --resume {found} (no later checkpoint)"
+    return f"continue that run with --resume {found}"
+
+
+def resume_from_folder(folder: Path) -> Path:
+    """``--resume RUN``: the run folder's checkpoint to continue (:func:`_resumable`)."""
+    folder = Path(folder)
+    run_dir = folder.parent if folder.name == "checkpoints" and not (folder / "checkpoints").is_dir() else folder
+    found = _resumable(run_dir)
+    if found is None:
+        raise ValueError(f"--resume {folder} is a folder without a readable checkpoint (final_model.zip, "
+                         f"checkpoints/ppo_<steps>_steps.zip or best_model.zip): give a checkpoint file, nothing "
+                         "was written")
+    return found
+
+
 def resumes_in_place(resume: Path | None, out_dir: Path) -> Path | None:
-    """``resume`` if that checkpoint lies in ``out_dir`` (the run goes on in place), else None."""
-    if resume is not None and Path(resume).resolve().is_relative_to(Path(out_dir).resolve()):
+    """``resume`` if ``out_dir`` is that checkpoint's own run folder (:func:`checkpoint_run_dir`: the run
+    goes on in place), else None. A checkpoint further below ``out_dir`` (another run's, copied in) is not."""
+    if resume is not None and checkpoint_run_dir(Path(resume)).resolve() == Path(out_dir).resolve():
         return Path(resume)
     return None
 
 
+def _writable_ancestor_problem(out_dir: Path) -> str | None:
+    """Why ``out_dir`` (or the folder it would be made in) cannot be written, None if it can."""
+    here = Path(out_dir).absolute()
+    while not here.exists() and here != here.parent:
+        here = here.parent
+    if not here.is_dir():
+        return f"{here} is not a folder"
+    if os.access(here, os.W_OK | os.X_OK):
+        return None
+    try:
+        read_only = bool(os.statvfs(here).f_flag & os.ST_RDONLY)
+    except OSError:
+        read_only = False
+    return f"{here} is on a read-only file system" if read_only else f"no permission to write in {here}"
+
+
 def check_out_dir(out_dir: Path, in_place: Path | None, overwrite: bool) -> list[Path]:
-    """Refuse an output folder holding another run's outputs (``ros2 bag record -o``'s rule), unless the
-    resumed checkpoint lies in it (``in_place``, from :func:`resumes_in_place`: the run goes on in place)
-    or ``overwrite``: then return the outputs to remove before the new run writes. A folder that holds
-    such files without being a training run's (:func:`is_training_run`) is refused either way."""
+    """Refuse an output folder holding another run's outputs (``ros2 bag record -o``'s rule), unless it is
+    the resumed checkpoint's own run folder (``in_place``, from :func:`resumes_in_place`: the run goes on
+    in place) or ``overwrite``: then return the outputs to remove before the new run writes (of
+    ``checkpoints/`` and ``tb/`` only what a run writes there goes: :func:`removal_plan`). A folder that
+    holds such files without being a training run's (:func:`is_training_run`) is refused either way, and
+    so is one that cannot be written."""
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"--out {out_dir} is a file, not a folder")
+    problem = _writable_ancestor_problem(out_dir)
+    if problem is not None:
+        raise ValueError(f"--out {out_dir} cannot be written ({problem}): nothing was written")
+    for name in ("checkpoints", "tb"):
+        sub = out_dir / name
+        if (sub.exists() or sub.is_symlink()) and not sub.is_dir():
+            kind = "a broken symbolic link" if sub.is_symlink() and not sub.exists() else "a file"
+            raise ValueError(f"{sub} is {kind}, not a folder, and the run writes into it: nothing was written or "
+                             "deleted; move it away or choose another --out")
     outputs = _run_outputs(out_dir)
     if not outputs:
         return []
@@ -848,10 +1060,89 @@ def check_out_dir(out_dir: Path, in_place: Path | None, overwrite: bool) -> list
                          f"{FORMAT}): nothing was written or deleted; choose another --out")
     if overwrite:
         return outputs
-    latest = _latest_checkpoint(out_dir)
-    go_on = f", continue that run with --resume {latest}" if latest is not None else ""
+    hint = _resume_hint(out_dir)
+    go_on = f", {hint}" if hint else ""
     raise ValueError(f"{out_dir} holds another training run's outputs ({names}), nothing was written: choose "
                      f"another --out{go_on}, or replace them with --overwrite")
+
+
+TB_RUN = re.compile(rf"(?:{'|'.join(STRATEGIES)})_(?:tail|notail)_\d+")  # SB3's tb/<tb_log_name>_<N> of train
+CHECKPOINT_NAME = re.compile(r"ppo_(\d+)_steps\.zip")  # AtomicCheckpointCallback's and the interrupt's
+TEMPORARY_NAME = re.compile(r"ppo_\d+_steps\.zip\.tmp")  # save_model's, left by a kill mid-write
+
+
+@dataclass
+class RemovalPlan:
+    """What ``--overwrite`` deletes: ``files``, then ``folders`` if that left them empty; ``kept``: what it
+    leaves (in ``checkpoints/`` and ``tb/``, files the run did not write)."""
+
+    files: list[Path]
+    folders: list[Path]
+    kept: list[Path]
+
+
+def _checkpoint_at(path: Path, steps: int) -> bool:
+    try:
+        return int(read_checkpoint(path)[0].get("num_timesteps") or -1) == steps
+    except (ValueError, TypeError):
+        return False
+
+
+def removal_plan(outputs: list[Path]) -> RemovalPlan:
+    """The files of ``outputs`` (from :func:`_run_outputs`) that a run wrote: the top-level files; in
+    ``checkpoints/`` the ``ppo_<N>_steps.zip`` that are checkpoints at N steps and leftover temporary
+    files; in ``tb/`` the event files of SB3's run folders (``<strategy>_<tail|notail>_<N>``). A
+    symbolic link among them is removed as a link; ``checkpoints/`` or ``tb/`` as a link to a folder is
+    kept and the run's files in that folder go. Raises ValueError, before anything is deleted, if a
+    removal cannot be made."""
+    plan = RemovalPlan([], [], [])
+    for path in outputs:
+        if path.name == "checkpoints" and path.is_dir():
+            for f in sorted(path.iterdir()):
+                m = CHECKPOINT_NAME.fullmatch(f.name)
+                if f.is_file() and (TEMPORARY_NAME.fullmatch(f.name) or (m and _checkpoint_at(f, int(m.group(1))))):
+                    plan.files.append(f)
+                else:
+                    plan.kept.append(f)
+        elif path.name == "tb" and path.is_dir():
+            for run in sorted(path.iterdir()):
+                if not (run.is_dir() and not run.is_symlink() and TB_RUN.fullmatch(run.name)):
+                    plan.kept.append(run)
+                    continue
+                for f in sorted(run.iterdir()):
+                    (plan.files if f.is_file() and f.name.startswith("events.out.tfevents.") else plan.kept).append(f)
+                plan.folders.append(run)
+        elif path.is_dir() and not path.is_symlink():
+            raise ValueError(f"{path} is a folder where a run writes a file: --overwrite deletes no folder of "
+                             "unknown content, nothing was written or deleted; move it away or choose another --out")
+        else:
+            plan.files.append(path)
+            continue
+        if not path.is_symlink():
+            plan.folders.append(path)
+    for f in plan.files:
+        parent = f.parent.resolve() if f.parent.is_symlink() else f.parent
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise ValueError(f"--overwrite cannot delete {f} (no permission to change {parent}, or a read-only "
+                             "file system): nothing was written or deleted")
+    return plan
+
+
+def remove_outputs(plan: RemovalPlan) -> None:
+    """Carry out a :func:`removal_plan` (checked beforehand); say what was kept."""
+    for f in plan.files:
+        try:
+            f.unlink(missing_ok=True)
+        except OSError as exc:
+            raise OSError(f"--overwrite: cannot delete {f}: {exc.strerror or exc}") from exc
+    for folder in plan.folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            pass  # not empty: it holds what the run did not write
+    if plan.kept:
+        shown = ", ".join(str(p) for p in plan.kept[:4]) + (", ..." if len(plan.kept) > 4 else "")
+        print(f"[train] --overwrite kept {len(plan.kept)} file(s) the run did not write: {shown}", flush=True)
 
 
 def _write_record(out_dir: Path, record: dict[str, Any]) -> None:
@@ -892,7 +1183,7 @@ def _carry_over_best(best: BestModelCallback, out_dir: Path, config: TrainConfig
 
 
 def _no_checkpoint(out_dir: Path, why: str) -> None:
-    latest = _latest_checkpoint(out_dir)
+    latest = _resumable(out_dir)
     last = f"the latest one is {latest} (--resume {latest})" if latest is not None else "there is none to resume from"
     print(f"[train] {why}: no checkpoint saved at this point; {last}", file=sys.stderr, flush=True)
 
@@ -905,8 +1196,7 @@ def _save_interrupted(model: PPO, out_dir: Path, record: dict[str, Any]) -> Path
     tmp = path.with_name(path.name + ".tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        model.save(tmp)
-        tmp.replace(path)
+        save_model(model, path)
         record["trained_timesteps"] = int(model.num_timesteps)
         record["interrupted_at_timesteps"] = int(model.num_timesteps)
         _write_record(out_dir, record)
@@ -927,14 +1217,23 @@ def _save_interrupted(model: PPO, out_dir: Path, record: dict[str, Any]) -> Path
     return path
 
 
+def _interrupted_before_start(signum: int, out_dir: Path, during: str) -> TrainInterrupted:
+    print(f"[train] {_signal_name(signum)} {during}, before training started: nothing was written or deleted, "
+          f"{out_dir} is as it was", file=sys.stderr, flush=True)
+    return TrainInterrupted(signum)
+
+
 def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progress: bool = True,
           overwrite: bool = False, log_every: int = 200_000) -> TrainResult:
     """Train per ``config``; write TensorBoard logs, checkpoints, ``final_model.zip`` and the best policy.
 
     Everything that can be refused (a bad or mismatched ``resume``, an occupied ``out_dir``) is
-    refused before anything is written. SIGINT (Ctrl-C) stops the run after the current step with a
-    checkpoint in ``checkpoints/`` and then raises KeyboardInterrupt. ``progress``: the tqdm bar;
-    the ``[train]`` lines every ``log_every`` steps are printed either way."""
+    refused before anything is written; nothing is written either (nor deleted by ``overwrite``) until
+    the model is built (and, ``init`` "pd", warm-started): SIGINT or SIGTERM before then leaves
+    ``out_dir`` as it was. From then on SIGINT (Ctrl-C) or SIGTERM stops the run after the current step
+    with a checkpoint in ``checkpoints/`` and then raises :class:`TrainInterrupted` (a KeyboardInterrupt).
+    ``resume`` may be a run folder: its latest checkpoint (:func:`resume_from_folder`). ``progress``: the
+    tqdm bar; the ``[train]`` lines every ``log_every`` steps are printed either way."""
     torch.set_num_threads(1)
     out_dir = Path(out_dir)
     start = 0
@@ -945,6 +1244,9 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         if config.init == "pd":
             raise ValueError("--init pd builds a new policy by cloning the PD, and --resume continues a checkpoint's: "
                              "give one of them")
+        if resume.is_dir():
+            folder, resume = resume, resume_from_folder(resume)
+            print(f"[train] --resume {folder} is a run folder: continuing its checkpoint {resume}", flush=True)
         data, prior, source = read_checkpoint(resume)
         check_resume(config, resume, data, prior, source)
         start = int(data.get("num_timesteps") or 0)
@@ -958,7 +1260,12 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
                              f"{skipped} (each needs a rollout's end inside it, "
                              f"{config.rollout_size} steps): train longer or use fewer worlds")
     in_place = resumes_in_place(resume, out_dir)
-    removals = check_out_dir(out_dir, in_place, overwrite)
+    removals = removal_plan(check_out_dir(out_dir, in_place, overwrite))
+    if resume is not None:
+        doomed = {p.resolve() for p in removals.files}
+        if resume.resolve() in doomed:
+            raise ValueError(f"--overwrite would delete {resume}, the checkpoint --resume continues: nothing was "
+                             "written or deleted; copy it elsewhere first or choose another --out")
     print(f"training {config.strategy} {'with' if config.tail else 'without'} tail, obs={config.obs}, "
           f"{config.total_timesteps} steps, seed {config.seed}"
           f"{f', from {resume} at {start} steps' if resume is not None else ''} -> {out_dir}", flush=True)
@@ -966,15 +1273,51 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
     if resume is not None:
         record["resumed_from"] = {"checkpoint": str(resume), "timesteps": start, "config": prior,
                                   "config_source": source}
-    env = make_vec_env(config)
-    if resume is not None:
+
+    # Build (and warm-start) the model before anything is written: a signal here raises at once, and the
+    # folder stays as it was. The flag catches an interrupt that a library turned into another exception.
+    handler_installed = threading.current_thread() is threading.main_thread()
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS} if handler_installed else {}
+    arrived: list[int] = []
+
+    def before_start(signum: int, _frame: Any) -> None:
+        arrived.append(signum)
+        raise KeyboardInterrupt
+
+    stop = StopOnSignal()
+    if handler_installed:
+        for s in STOP_SIGNALS:
+            signal.signal(s, before_start)
+    try:
+        during = "while building the model"
+        env = make_vec_env(config)
+        fitted: dict[str, Any] | None = None
+        warm: Any = None
         try:
-            model = PPO.load(resume, env=env, device="cpu", custom_objects=resume_objects(config))
-        except Exception as exc:  # SB3 raises many types for a bad or mismatched zip
+            if resume is not None:
+                model = load_resume(resume, env, config)
+                model.tensorboard_log = str(out_dir / "tb")
+            else:
+                model = make_model(config, env, str(out_dir / "tb"))
+                if config.init == "pd":
+                    from controller_nodes.pd import PDGains
+                    from training.warmstart import WarmStartConfig, warm_start_from_pd
+
+                    during = "during the PD warm start"
+                    warm = WarmStartConfig(samples=config.warm_start_samples, seed=config.seed)
+                    fitted = warm_start_from_pd(model, env, config.vehicle, PDGains.default(config.tail), warm,
+                                                config.gamma)
+        except BaseException as exc:
             env.close()
-            raise ValueError(f"cannot resume from {resume}: {exc} (do --tail and --obs match the checkpoint?)") from exc
-        model.tensorboard_log = str(out_dir / "tb")
-        if prior is not None:
+            if arrived:
+                raise _interrupted_before_start(arrived[0], out_dir, during) from None
+            if isinstance(exc, KeyboardInterrupt):  # not our handler's (another thread, a caller's)
+                raise _interrupted_before_start(signal.SIGINT, out_dir, during) from None
+            raise
+        if handler_installed:
+            for s in STOP_SIGNALS:
+                signal.signal(s, stop.request)  # from here on a signal stops the run with a checkpoint
+        if resume is not None and prior is not None:
             changed = [k for k in (*RESUME_APPLIED, "learning_rate", "lr_schedule", "n_envs", "select", "eval_every",
                                    "eval_episodes", "seed", "budget", "timesteps", "checkpoint_every")
                        if k in prior and prior[k] != record[k]]
@@ -982,25 +1325,45 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
                 print("[train] resume: " + ", ".join(f"{OPTION_NAMES.get(k, k)} {prior[k]} -> {record[k]}"
                                                      for k in changed) + " (applied from the first update on)",
                       flush=True)
-        else:
+        elif resume is not None:
             print(f"[train] resume: no record of {resume}'s run (not in it, no config.json beside it): its strategy "
                   "and observation cannot be checked", flush=True)
-    for path in removals:  # --overwrite: the previous run's outputs go, so that the two never mix
-        if path.is_dir():
-            shutil.rmtree(path)
-        else:
-            path.unlink()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _write_record(out_dir, record)
-    if resume is None:
-        model = make_model(config, env, str(out_dir / "tb"))
-        if config.init == "pd":
-            from controller_nodes.pd import PDGains
-            from training.warmstart import WarmStartConfig, warm_start_from_pd
+        _start_writing(out_dir, removals, record, fitted, warm, handler_installed)
+        return _learn(config, out_dir, model, env, record, stop, in_place, resume, progress, log_every)
+    finally:
+        if handler_installed:
+            for s, old in previous.items():
+                signal.signal(s, old if old is not None else signal.SIG_DFL)
 
-            warm = WarmStartConfig(samples=config.warm_start_samples, seed=config.seed)
-            fitted = warm_start_from_pd(model, env, config.vehicle, PDGains.default(config.tail), warm, config.gamma)
-            (out_dir / "warm_start.json").write_text(json.dumps(json_safe({**asdict(warm), **fitted}), indent=2) + "\n")
+
+def _start_writing(out_dir: Path, removals: RemovalPlan, record: dict[str, Any], fitted: dict[str, Any] | None,
+                   warm: Any, signals_blocked: bool) -> None:
+    """--overwrite's removals (checked by :func:`removal_plan`), then the record and the warm start's: with
+    SIGINT and SIGTERM held back (delivered after), so that a signal cannot cut the removals in half."""
+    blocked = signals_blocked and hasattr(signal, "pthread_sigmask")
+    if blocked:
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        remove_outputs(removals)  # --overwrite: the previous run's outputs go, so that the two never mix
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            _write_record(out_dir, record)
+            if fitted is not None:
+                path = out_dir / "warm_start.json"
+                tmp = path.with_name(path.name + ".tmp")
+                tmp.write_text(json.dumps(json_safe({**asdict(warm), **fitted}), indent=2) + "\n")
+                tmp.replace(path)
+        except OSError as exc:
+            raise OSError(f"cannot write to --out {out_dir}: {exc.strerror or exc}"
+                          f"{f' ({exc.filename})' if exc.filename else ''}") from exc
+    finally:
+        if blocked:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
+def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, record: dict[str, Any],
+           stop: StopOnSignal, in_place: Path | None, resume: Path | None, progress: bool,
+           log_every: int) -> TrainResult:
     model.birotor_config = record  # type: ignore[attr-defined]  # saved in every checkpoint (read_checkpoint)
     total = config.total_timesteps
     planned = config.planned_timesteps(model.num_timesteps)
@@ -1008,7 +1371,6 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         print(f"[train] {total} steps is not a whole number of rollouts ({config.n_envs} worlds x {config.n_steps} "
               f"steps = {config.rollout_size}): training to {planned} steps", flush=True)
     remaining = total - model.num_timesteps
-    stop = StopOnSignal()
     best = BestModelCallback(out_dir, config, record=record, stop=stop)
     if in_place is not None:
         stage = 0
@@ -1017,7 +1379,7 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         _carry_over_best(best, out_dir, config, stage)
     callbacks: list[BaseCallback] = [stop, best, ProgressCallback(planned, best, log_every=log_every, bar=progress)]
     callbacks.append(
-        CheckpointCallback(
+        AtomicCheckpointCallback(
             save_freq=max(1, config.checkpoint_every // config.n_envs),
             save_path=str(out_dir / "checkpoints"),
             name_prefix="ppo",
@@ -1025,8 +1387,6 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
     )
     if config.strategy == "curriculum":
         callbacks.insert(0, CurriculumCallback(config.schedule, best, config.log_std_init, config.stage_reset_std))
-    handler_installed = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, stop.request) if handler_installed else None
     try:
         model.learn(
             total_timesteps=remaining,
@@ -1039,26 +1399,33 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         # it can come in the middle of an update, whose parameters are no checkpoint to resume from.
         _no_checkpoint(out_dir, f"quit at once at {model.num_timesteps} steps, perhaps in the middle of an update")
         env.close()
-        raise
-    finally:
-        if handler_installed:
-            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+        raise TrainInterrupted(stop.signum) from None
     if stop.requested:
         try:
             _save_interrupted(model, out_dir, record)
+        except KeyboardInterrupt:
+            raise TrainInterrupted(stop.signum) from None
         finally:
             env.close()
-        raise KeyboardInterrupt
-    model.save(out_dir / "final_model.zip")
-    policy_path = out_dir / "policy.npz"
-    if not math.isfinite(best.best_return):
-        # Nothing scored (fewer than 20 episodes finished: a very short run; or the curriculum's last
-        # stage): the final parameters, as policy.npz and best_model.zip, the score recorded as null.
-        best.best_timesteps = model.num_timesteps
-        best.save_best()
-    record["trained_timesteps"] = int(model.num_timesteps)
-    _write_record(out_dir, record)
-    env.close()
+        raise TrainInterrupted(stop.signum)
+    try:
+        save_model(model, out_dir / "final_model.zip")
+        policy_path = out_dir / "policy.npz"
+        if not math.isfinite(best.best_return):
+            # Nothing scored (fewer than 20 episodes finished: a very short run; or the curriculum's last
+            # stage): the final parameters, as policy.npz and best_model.zip, the score recorded as null.
+            best.best_timesteps = model.num_timesteps
+            best.save_best()
+        record["trained_timesteps"] = int(model.num_timesteps)
+        _write_record(out_dir, record)
+    except KeyboardInterrupt:  # a second signal while the final outputs were written (each one whole or not)
+        _no_checkpoint(out_dir, f"quit at once at {model.num_timesteps} steps while writing the final outputs")
+        raise TrainInterrupted(stop.signum) from None
+    finally:
+        env.close()
+    if stop.requested:
+        print(f"[train] {_signal_name(stop.signum)} after the last update: the run finished, its outputs are "
+              "complete", file=sys.stderr, flush=True)
     return TrainResult(out_dir, policy_path, best.best_return, model.num_timesteps, model)
 
 

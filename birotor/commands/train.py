@@ -8,19 +8,27 @@ loadable by ``controller_nodes.policy``; ``best_model.zip`` (those parameters) a
 Ctrl-C), ``tb/`` (TensorBoard) and ``config.json`` (the configuration used, the steps trained).
 
 A folder holding another run's outputs is refused, as ``ros2 bag record -o`` refuses an
-existing folder, unless ``--resume`` continues a checkpoint inside it or ``--overwrite`` is given
-(which deletes only the outputs of a folder recognisably a training run's).
+existing folder, unless ``--resume`` continues a checkpoint of that very run (``--out`` its run
+folder) or ``--overwrite`` is given (which deletes only the outputs of a folder recognisably a
+training run's, and of ``checkpoints/`` and ``tb/`` only what a run writes there).
+
+SIGINT (Ctrl-C) and SIGTERM stop a run after the current step with a checkpoint (exit 130 and 143);
+before training starts (while the model is built or warm-started) they stop it at once, nothing written.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
+from typing import Any
 
 from training.observation import OBS_MODES
 
 HELP = "PPO training (vanilla, curriculum, point-to-point)"
+SEED_MAX = 2**32 - 1  # training.ppo.SEED_MAX, not imported here: that loads torch while the options are parsed
 
 
 def _positive_int(text: str) -> int:
@@ -34,8 +42,6 @@ def _positive_int(text: str) -> int:
 
 
 def _seed(text: str) -> int:
-    from training.ppo import SEED_MAX  # here, not at the top: torch loads only for a command that trains
-
     try:
         value = int(text)
     except ValueError as exc:
@@ -106,12 +112,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "_s<seed>); one holding another run's outputs is refused (as `ros2 bag record -o` "
                              "refuses an existing folder): see --resume and --overwrite")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace the outputs of an earlier run in --out (they are deleted first); a folder "
-                             "that is not recognisably a training run's (config.json of `birotor train`, or a "
-                             "policy.json) is refused, nothing deleted")
+                        help="replace the outputs of an earlier run in --out, deleted once the new model is built: "
+                             "config.json, policy.npz, policy.json, stage<k>_policy.*, best_model.zip, "
+                             "final_model.zip, warm_start.json, the checkpoints/ppo_<steps>_steps.zip and the "
+                             "TensorBoard run folders tb/<strategy>_<tail|notail>_<N>/ (their event files); other "
+                             "files in checkpoints/ and tb/ are kept, a symbolic link is removed as a link (one "
+                             "as checkpoints/ or tb/ is kept). A folder that is not recognisably a training run's "
+                             "(config.json of `birotor train`, or a policy.json) is refused, nothing deleted")
     parser.add_argument("--resume", type=Path, default=None,
                         help="continue a stable-baselines3 checkpoint (OUT/final_model.zip, OUT/best_model.zip or "
-                             "OUT/checkpoints/ppo_<steps>_steps.zip, which Ctrl-C also writes) to --timesteps; "
+                             "OUT/checkpoints/ppo_<steps>_steps.zip, which Ctrl-C and SIGTERM also write; or a run "
+                             "folder OUT: its checkpoint with the most steps) to --timesteps; "
                              "--strategy, --tail, --obs, --sde and --log-std-init must be the checkpoint run's, the "
                              "other options apply from the first update on; with --out its own run folder the run "
                              "goes on in place")
@@ -119,10 +130,48 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="no progress bar (the [train] log lines every 200k steps stay)")
 
 
+class _StoppedBeforeStart(Exception):
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _import_training() -> Any:
+    """``training.ppo``, whose import (torch, stable-baselines3) takes seconds: SIGINT or SIGTERM then
+    stops the command with a one-line message (torch can turn a KeyboardInterrupt amid its imports into
+    another exception, a traceback)."""
+    import importlib
+
+    arrived: list[int] = []
+
+    def stop(signum: int, _frame: Any) -> None:
+        arrived.append(signum)
+        raise KeyboardInterrupt
+
+    main = threading.current_thread() is threading.main_thread()
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:
+        return importlib.import_module("training.ppo")
+    except BaseException:
+        if not arrived:
+            raise
+        print(f"[train] {'SIGTERM' if arrived[0] == signal.SIGTERM else 'interrupt'} before training started: "
+              "nothing was written", file=sys.stderr, flush=True)
+        raise _StoppedBeforeStart(arrived[0]) from None
+    finally:
+        for s, old in previous.items():
+            signal.signal(s, old if old is not None else signal.SIG_DFL)
+
+
 def run(args: argparse.Namespace) -> int:
     import math
 
-    from training.ppo import DEFAULT_SDE_SAMPLE_FREQ, SELECTION_KEY, TrainConfig, train
+    try:
+        ppo = _import_training()
+    except _StoppedBeforeStart as exc:
+        return 143 if exc.signum == signal.SIGTERM else 130
+    DEFAULT_SDE_SAMPLE_FREQ, SELECTION_KEY, TrainConfig, train = (  # names of training.ppo
+        ppo.DEFAULT_SDE_SAMPLE_FREQ, ppo.SELECTION_KEY, ppo.TrainConfig, ppo.train)
 
     # Contradictory options (--budget with --timesteps, --sde-sample-freq without --sde, --init pd with
     # --resume) are refused by TrainConfig and train, before anything is written: one-line errors.
@@ -152,7 +201,13 @@ def run(args: argparse.Namespace) -> int:
         f"{args.strategy}_{'tail' if args.tail else 'notail'}_{args.obs.replace('+', '_')}"
         f"{'_pdinit' if args.init == 'pd' else ''}{'_sde' if args.sde else ''}_s{args.seed}"
     )
-    result = train(config, out, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
+    try:
+        result = train(config, out, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
+    except ppo.TrainInterrupted as exc:  # what was kept is said already
+        if exc.signum == signal.SIGTERM:
+            print("terminated", file=sys.stderr)
+            return 143
+        raise
     # The score --select ranked by, under the name the policy file records it (training.ppo.SELECTION_KEY).
     score = f"{result.best_mean_return:.3f}" if math.isfinite(result.best_mean_return) else \
         "none (nothing scored: the final parameters were exported)"
