@@ -12,6 +12,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from train_helpers import interrupted_training
 
 from birotor import cli
 from training import ppo
@@ -109,25 +110,9 @@ def test_overwrite_refuses_before_deleting_anything(run, monkeypatch):
 
 # --- 4: SIGTERM is a Ctrl-C; the refusal names a resumable best_model.zip ----------------------------
 def test_sigterm_saves_a_checkpoint_and_exits_143(tmp_path):
-    import subprocess
-    import sys
-    import time
-
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "birotor.cli", "train", "--strategy", "vanilla", "--n-envs", "4", "--timesteps",
-         "2000000", "--checkpoint-every", "1024", "--no-progress", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        while not list((out / "checkpoints").glob("ppo_*_steps.zip")) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 143, err
+    returncode, err = interrupted_training(out, signal.SIGTERM, timeout=60)
+    assert returncode == 143, err
     steps = json.loads((out / "config.json").read_text())["interrupted_at_timesteps"]
     assert (out / "checkpoints" / f"ppo_{steps}_steps.zip").is_file() and "SIGTERM: stopping" in err
     assert err.strip().splitlines()[-1] == "terminated"

@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from train_helpers import interrupted_training
 
 from birotor import cli
 from controller_nodes.policy import load_policy_controller
@@ -461,25 +462,10 @@ def test_ctrl_c_saves_a_checkpoint_to_resume_from(tmp_path):
     """Item 16: SIGINT stops after the current step, saves checkpoints/ppo_<N>_steps.zip, exits 130;
     the run resumes in place from it. --checkpoint-every sets the periodic ones."""
     import signal
-    import subprocess
-    import sys
-    import time
 
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "birotor.cli", "train", "--strategy", "vanilla", "--n-envs", "4", "--timesteps",
-         "2000000", "--checkpoint-every", "1024", "--no-progress", "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 120
-        while not list((out / "checkpoints").glob("ppo_*_steps.zip")) and time.monotonic() < deadline:
-            time.sleep(0.2)  # a periodic checkpoint (every 1024 steps): training is under way
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 130, err
+    returncode, err = interrupted_training(out, signal.SIGINT)
+    assert returncode == 130, err
     record = _strict_json(out / "config.json")
     steps = record["interrupted_at_timesteps"]
     ckpt = out / "checkpoints" / f"ppo_{steps}_steps.zip"
