@@ -849,19 +849,23 @@ PREVIOUS_PREFIX = ".cases-previous."
 
 
 @contextmanager
-def _sigint_deferred() -> Iterator[None]:
-    """Hold a Ctrl-C (SIGINT) until the block is done, then raise KeyboardInterrupt: the few renames
-    that swap a case's outputs (and their rollback) are not cut in half. Elsewhere than in the main
-    thread (where no signal handler can be set) the block just runs."""
+def _signals_deferred() -> Iterator[None]:
+    """Hold a SIGINT (Ctrl-C) or SIGTERM until the block is done, then raise KeyboardInterrupt: the few
+    renames that swap a case's outputs (and their rollback) are not cut in half. Elsewhere than in the
+    main thread (where no signal handler can be set) the block just runs."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     caught: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    held = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in held}
     try:
+        for s in held:
+            signal.signal(s, lambda signum, frame: caught.append(signum))
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, old in previous.items():  # (None: a handler not set from Python; the default then)
+            signal.signal(s, old if old is not None else signal.SIG_DFL)
     if caught:
         raise KeyboardInterrupt
 
@@ -911,7 +915,7 @@ class StagedOutput:
     def commit(self) -> list[str]:
         """Replace the case's outputs in ``out`` by the staged ones (see the class doc); returns the
         names of the previous ones that were replaced or removed."""
-        with _sigint_deferred():
+        with _signals_deferred():
             try:
                 previous = Path(tempfile.mkdtemp(prefix=PREVIOUS_PREFIX, suffix=".tmp", dir=self.out))
             except OSError as exc:

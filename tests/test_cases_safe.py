@@ -152,14 +152,16 @@ def test_a_failed_swap_puts_the_previous_outputs_back(tmp_path, monkeypatch):
     assert _snapshot(out) == before and not _leftovers(out)
 
 
-def test_ctrl_c_while_swapping_is_held_until_the_swap_is_done():
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_while_swapping_is_held_until_the_swap_is_done(sig):
     done = []
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     with pytest.raises(KeyboardInterrupt):
-        with cases._sigint_deferred():
-            os.kill(os.getpid(), signal.SIGINT)
+        with cases._signals_deferred():
+            os.kill(os.getpid(), sig)
             done.append(True)  # not cut short
     assert done == [True]
-    assert signal.getsignal(signal.SIGINT) is not None
+    assert {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} == before  # put back
 
 
 def test_unwritable_out_is_a_one_line_error_before_any_work(tmp_path, capsys, monkeypatch):

@@ -42,6 +42,15 @@ def run(base, tmp_path) -> Path:
 
 
 # --- 1: in place means --out is the checkpoint's own run folder -------------------------------------------
+def test_a_checkpoint_named_from_its_own_folder_resumes_in_place(run, monkeypatch):
+    """`cd RUN/checkpoints && birotor train ... --resume ppo_1024_steps.zip --out ..` (a review of the fix: a
+    relative name's parent is '.', whose name is empty, so it was taken for another run's)."""
+    monkeypatch.chdir(run / "checkpoints")
+    assert ppo.resumes_in_place(Path("ppo_1024_steps.zip"), Path("..")) is not None
+    monkeypatch.chdir(run)
+    assert ppo.resumes_in_place(Path("best_model.zip"), Path(".")) is not None
+
+
 def test_a_checkpoint_below_out_is_not_a_resume_in_place(run, tmp_path, monkeypatch):
     shutil.copytree(run, run / "older_run")
     before = _files(run)

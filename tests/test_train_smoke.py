@@ -599,7 +599,8 @@ def test_the_ctrl_c_checkpoint_goes_through_a_temporary_file(tmp_path):
     model = SimpleNamespace(num_timesteps=2052, save=lambda path: save(path, True))
     with pytest.raises(KeyboardInterrupt):
         _save_interrupted(model, tmp_path, {})
-    assert written[-1].name == "ppo_2052_steps.zip.tmp"
+    final = tmp_path / "checkpoints" / "ppo_2052_steps.zip"
+    assert written[-1] != final and written[-1].parent.parent == final.parent  # a temporary name beside it
     assert list((tmp_path / "checkpoints").iterdir()) == [] and not (tmp_path / "config.json").exists()
     model.save = lambda path: save(path, False)
     assert _save_interrupted(model, tmp_path, {}) == tmp_path / "checkpoints" / "ppo_2052_steps.zip"

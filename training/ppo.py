@@ -83,6 +83,7 @@ from torch import nn
 from tqdm import tqdm
 
 from runlog.metrics import SETTLING_FRACTION, settling_time
+from runlog.writer import StagedFile
 from sim_node.params import VehicleParams
 from sim_node.task import hover_action
 from training.env import distribution_for
@@ -661,17 +662,20 @@ def save_model(model: Any, path: Path) -> Path:
     """``model.save`` to a temporary file beside ``path``, renamed over it once complete: a full disk or
     a kill mid-write never leaves a truncated checkpoint under the final name. A failure names the file."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     try:
-        model.save(tmp)
-        tmp.replace(path)
+        with StagedFile(path, what="checkpoint", make_parents=False) as staged:
+            model.save(staged.path)
+            staged.commit()
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise _write_error(path, exc) from exc
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path
+
+
+def write_json(path: Path, data: Any) -> None:
+    """``data`` as indented JSON to ``path``, through a temporary file renamed over it (:class:`StagedFile`)."""
+    with StagedFile(path, what="file", make_parents=False) as staged:
+        staged.path.write_text(json.dumps(json_safe(data), indent=2, allow_nan=False) + "\n")
+        staged.commit()
 
 
 class AtomicCheckpointCallback(CheckpointCallback):
@@ -838,7 +842,7 @@ def _starts_like_a_zip(path: Path) -> bool:
 def checkpoint_run_dir(checkpoint: Path) -> Path:
     """The run folder a checkpoint belongs to: ``RUN`` of ``RUN/final_model.zip``, ``RUN/best_model.zip``
     and ``RUN/checkpoints/ppo_N_steps.zip``."""
-    checkpoint = Path(checkpoint)
+    checkpoint = Path(checkpoint).absolute()  # (a bare name's parent is '.', whose name is empty)
     return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint.parent
 
 
@@ -1068,7 +1072,8 @@ def check_out_dir(out_dir: Path, in_place: Path | None, overwrite: bool) -> list
 
 TB_RUN = re.compile(rf"(?:{'|'.join(STRATEGIES)})_(?:tail|notail)_\d+")  # SB3's tb/<tb_log_name>_<N> of train
 CHECKPOINT_NAME = re.compile(r"ppo_(\d+)_steps\.zip")  # AtomicCheckpointCallback's and the interrupt's
-TEMPORARY_NAME = re.compile(r"ppo_\d+_steps\.zip\.tmp")  # save_model's, left by a kill mid-write
+TEMPORARY_NAME = re.compile(r"ppo_\d+_steps\.zip\.tmp")  # an earlier version's save_model, left by a kill mid-write
+STAGING_NAME = re.compile(r"\.ppo_\d+_steps\.zip\..+\.tmp")  # save_model's StagedFile folder, left by a kill
 
 
 @dataclass
@@ -1102,6 +1107,11 @@ def removal_plan(outputs: list[Path]) -> RemovalPlan:
                 m = CHECKPOINT_NAME.fullmatch(f.name)
                 if f.is_file() and (TEMPORARY_NAME.fullmatch(f.name) or (m and _checkpoint_at(f, int(m.group(1))))):
                     plan.files.append(f)
+                elif f.is_dir() and not f.is_symlink() and STAGING_NAME.fullmatch(f.name):
+                    inside = sorted(f.iterdir())
+                    plan.files += [g for g in inside if g.is_file() and CHECKPOINT_NAME.fullmatch(g.name)]
+                    plan.kept += [g for g in inside if not (g.is_file() and CHECKPOINT_NAME.fullmatch(g.name))]
+                    plan.folders.append(f)
                 else:
                     plan.kept.append(f)
         elif path.name == "tb" and path.is_dir():
@@ -1146,10 +1156,7 @@ def remove_outputs(plan: RemovalPlan) -> None:
 
 
 def _write_record(out_dir: Path, record: dict[str, Any]) -> None:
-    path = out_dir / "config.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(json_safe(record), indent=2, allow_nan=False) + "\n")
-    tmp.replace(path)
+    write_json(out_dir / "config.json", record)
 
 
 def _carry_over_best(best: BestModelCallback, out_dir: Path, config: TrainConfig, stage: int) -> None:
@@ -1193,7 +1200,6 @@ def _save_interrupted(model: PPO, out_dir: Path, record: dict[str, Any]) -> Path
     to a temporary file and renamed, so that ``checkpoints/`` never holds a truncated one (a further Ctrl-C
     during the save leaves none)."""
     path = out_dir / "checkpoints" / f"ppo_{model.num_timesteps}_steps.zip"
-    tmp = path.with_name(path.name + ".tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         save_model(model, path)
@@ -1201,14 +1207,12 @@ def _save_interrupted(model: PPO, out_dir: Path, record: dict[str, Any]) -> Path
         record["interrupted_at_timesteps"] = int(model.num_timesteps)
         _write_record(out_dir, record)
     except KeyboardInterrupt:
-        tmp.unlink(missing_ok=True)
         if path.is_file():
             print(f"[train] interrupted at {model.num_timesteps} steps: saved {path}", file=sys.stderr, flush=True)
         else:
             _no_checkpoint(out_dir, f"interrupted again while saving the checkpoint at {model.num_timesteps} steps")
         raise
     except Exception as exc:  # report it, and let the interrupt go on
-        tmp.unlink(missing_ok=True)
         print(f"[train] interrupted at {model.num_timesteps} steps; saving a checkpoint failed: {exc}",
               file=sys.stderr, flush=True)
         return None
@@ -1285,15 +1289,16 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         raise KeyboardInterrupt
 
     stop = StopOnSignal()
-    if handler_installed:
-        for s in STOP_SIGNALS:
-            signal.signal(s, before_start)
-    try:
+    env: BirotorVecEnv | None = None
+    try:  # (the handlers are installed inside: the finally below always puts the previous ones back)
+        if handler_installed:
+            for s in STOP_SIGNALS:
+                signal.signal(s, before_start)
         during = "while building the model"
-        env = make_vec_env(config)
         fitted: dict[str, Any] | None = None
         warm: Any = None
         try:
+            env = make_vec_env(config)
             if resume is not None:
                 model = load_resume(resume, env, config)
                 model.tensorboard_log = str(out_dir / "tb")
@@ -1308,7 +1313,8 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
                     fitted = warm_start_from_pd(model, env, config.vehicle, PDGains.default(config.tail), warm,
                                                 config.gamma)
         except BaseException as exc:
-            env.close()
+            if env is not None:
+                env.close()
             if arrived:
                 raise _interrupted_before_start(arrived[0], out_dir, during) from None
             if isinstance(exc, KeyboardInterrupt):  # not our handler's (another thread, a caller's)
@@ -1328,7 +1334,7 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
         elif resume is not None:
             print(f"[train] resume: no record of {resume}'s run (not in it, no config.json beside it): its strategy "
                   "and observation cannot be checked", flush=True)
-        _start_writing(out_dir, removals, record, fitted, warm, handler_installed)
+        _start_writing(out_dir, removals, record, fitted, warm)
         return _learn(config, out_dir, model, env, record, stop, in_place, resume, progress, log_every)
     finally:
         if handler_installed:
@@ -1337,28 +1343,19 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
 
 
 def _start_writing(out_dir: Path, removals: RemovalPlan, record: dict[str, Any], fitted: dict[str, Any] | None,
-                   warm: Any, signals_blocked: bool) -> None:
-    """--overwrite's removals (checked by :func:`removal_plan`), then the record and the warm start's: with
-    SIGINT and SIGTERM held back (delivered after), so that a signal cannot cut the removals in half."""
-    blocked = signals_blocked and hasattr(signal, "pthread_sigmask")
-    if blocked:
-        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+                   warm: Any) -> None:
+    """--overwrite's removals (checked by :func:`removal_plan`), then the record and the warm start's. The
+    caller's handler by then only flags a first SIGINT or SIGTERM (:class:`StopOnSignal`), so a signal does
+    not cut the removals in half; the run stops with a checkpoint at its first step."""
+    remove_outputs(removals)  # --overwrite: the previous run's outputs go, so that the two never mix
     try:
-        remove_outputs(removals)  # --overwrite: the previous run's outputs go, so that the two never mix
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            _write_record(out_dir, record)
-            if fitted is not None:
-                path = out_dir / "warm_start.json"
-                tmp = path.with_name(path.name + ".tmp")
-                tmp.write_text(json.dumps(json_safe({**asdict(warm), **fitted}), indent=2) + "\n")
-                tmp.replace(path)
-        except OSError as exc:
-            raise OSError(f"cannot write to --out {out_dir}: {exc.strerror or exc}"
-                          f"{f' ({exc.filename})' if exc.filename else ''}") from exc
-    finally:
-        if blocked:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        _write_record(out_dir, record)
+        if fitted is not None:
+            write_json(out_dir / "warm_start.json", {**asdict(warm), **fitted})
+    except OSError as exc:
+        raise OSError(f"cannot write to --out {out_dir}: {exc.strerror or exc}"
+                      f"{f' ({exc.filename})' if exc.filename else ''}") from exc
 
 
 def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, record: dict[str, Any],
