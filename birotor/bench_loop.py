@@ -47,69 +47,82 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 # --- ping-pong nodes -----------------------------------------------------------------------
-def _pingpong(role: str, args: list[str] | None) -> int:
-    import rclpy
+WARMUP_ROUND_TRIPS = 200
+
+
+def _pingpong_node(role: str) -> Any:
+    """The ``ping`` or ``pong`` node, built after ``rclpy.init`` (:func:`birotor.ros_util.node_main`, which
+    also makes a bad ``--ros-args`` or ``count`` a one-line error and exit 2)."""
     from rclpy.node import Node
-    from rclpy.signals import SignalHandlerOptions
     from std_msgs.msg import Float64MultiArray
 
     from birotor.ros_util import RELIABLE, LeanExecutor, Stop
 
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    Stop.install()
-    node = Node(f"bench_{role}", namespace="/birotor", start_parameter_services=False)
-    try:
-        count = node.declare_parameter("count", 5000).value
-        ex = LeanExecutor(node)
-        if role == "pong":
-            pub = node.create_publisher(Float64MultiArray, "bench/pong", RELIABLE)
-            node.create_subscription(Float64MultiArray, "bench/ping", pub.publish, RELIABLE)
-            while not Stop.requested:
-                ex.spin_once(0.1)
+    class PingPong(Node):
+        def __init__(self) -> None:
+            super().__init__(f"bench_{role}", namespace="/birotor", start_parameter_services=False)
+            self.count = self.declare_parameter("count", 5000).value
+            if role == "ping" and not (isinstance(self.count, int) and self.count >= 1):
+                raise ValueError(f"count must be an integer >= 1 (round trips measured), got {self.count!r}")
+            self.ex = LeanExecutor(self)
+            self.got = 0
+            if role == "pong":
+                self.pub = self.create_publisher(Float64MultiArray, "bench/pong", RELIABLE)
+                self.create_subscription(Float64MultiArray, "bench/ping", self.pub.publish, RELIABLE)
+            else:
+                self.pub = self.create_publisher(Float64MultiArray, "bench/ping", RELIABLE)
+                self.sub = self.create_subscription(Float64MultiArray, "bench/pong", self._on_pong, RELIABLE)
+
+        def _on_pong(self, _msg: Float64MultiArray) -> None:
+            self.got += 1
+
+        def run(self) -> int:
+            if role == "pong":
+                while not Stop.requested:
+                    self.ex.spin_once(0.1)
+                return 0
+            while not Stop.requested and (self.pub.get_subscription_count() < 1 or self.sub.get_publisher_count() < 1):
+                self.ex.spin_once(0.02)
+            time.sleep(0.5)
+            msg = Float64MultiArray(data=[1.0, 2.0])
+            rtts = []
+            for i in range(WARMUP_ROUND_TRIPS + self.count):
+                if Stop.requested:
+                    return 1
+                want = self.got + 1
+                t0 = time.perf_counter()
+                self.pub.publish(msg)
+                deadline = t0 + 2.0
+                while self.got < want and time.perf_counter() < deadline:
+                    self.ex.spin_once(0.1)
+                if self.got < want:
+                    print(json.dumps({"error": f"pong {i} lost"}), flush=True)
+                    return 1
+                if i >= WARMUP_ROUND_TRIPS:
+                    rtts.append(time.perf_counter() - t0)
+            total = sum(rtts)
+            rtts.sort()
+            print(json.dumps({"round_trips": len(rtts), "per_second": len(rtts) / total,
+                              "rtt_p50_us": rtts[len(rtts) // 2] * 1e6,
+                              "rtt_p99_us": rtts[int(len(rtts) * 0.99)] * 1e6}), flush=True)
             return 0
-        pub = node.create_publisher(Float64MultiArray, "bench/ping", RELIABLE)
-        got = [0]
 
-        def on_pong(_msg: Float64MultiArray) -> None:
-            got[0] += 1
+        def close(self) -> None:
+            pass
 
-        sub = node.create_subscription(Float64MultiArray, "bench/pong", on_pong, RELIABLE)
-        while not Stop.requested and (pub.get_subscription_count() < 1 or sub.get_publisher_count() < 1):
-            ex.spin_once(0.02)
-        time.sleep(0.5)
-        msg = Float64MultiArray(data=[1.0, 2.0])
-        rtts = []
-        for i in range(200 + count):
-            if Stop.requested:
-                return 1
-            want = got[0] + 1
-            t0 = time.perf_counter()
-            pub.publish(msg)
-            deadline = t0 + 2.0
-            while got[0] < want and time.perf_counter() < deadline:
-                ex.spin_once(0.1)
-            if got[0] < want:
-                print(json.dumps({"error": f"pong {i} lost"}), flush=True)
-                return 1
-            if i >= 200:  # warm-up
-                rtts.append(time.perf_counter() - t0)
-        total = sum(rtts)
-        rtts.sort()
-        print(json.dumps({"round_trips": len(rtts), "per_second": len(rtts) / total,
-                          "rtt_p50_us": rtts[len(rtts) // 2] * 1e6, "rtt_p99_us": rtts[int(len(rtts) * 0.99)] * 1e6}),
-              flush=True)
-        return 0
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    return PingPong()
 
 
 def ping_main(args: list[str] | None = None) -> int:
-    return _pingpong("ping", args)
+    from birotor.ros_util import node_main
+
+    return node_main(lambda: _pingpong_node("ping"), args, "ping")
 
 
 def pong_main(args: list[str] | None = None) -> int:
-    return _pingpong("pong", args)
+    from birotor.ros_util import node_main
+
+    return node_main(lambda: _pingpong_node("pong"), args, "pong")
 
 
 # --- the benchmark --------------------------------------------------------------------------

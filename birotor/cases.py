@@ -43,6 +43,7 @@ Decisions where the thesis is silent (documented in the report too):
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
@@ -884,6 +885,10 @@ class StagedOutput:
     file of ``out`` alone. :meth:`close` (or leaving the ``with`` block) removes the staging folder with
     whatever is in it, and, when nothing was committed, the directories this object made for ``out``
     (if still empty): an interrupted or failed run leaves ``out`` as it was.
+
+    While it is open it holds an exclusive lock (``flock``) on ``out`` itself (no lock file is left): a
+    second ``birotor cases`` into the same folder is refused at once instead of swapping its outputs in
+    between the first one's.
     """
 
     def __init__(self, out: str | Path, what: str = "--out") -> None:
@@ -897,10 +902,18 @@ class StagedOutput:
             self._made.append(p)
             p = p.parent
         self.committed = False
+        self._lock: int | None = None
         try:
             self.out.mkdir(parents=True, exist_ok=True)
+            self._lock = os.open(self.out, os.O_RDONLY | os.O_DIRECTORY)
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
             self.dir = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, suffix=".tmp", dir=self.out))
+        except BlockingIOError:
+            self._unlock()
+            raise ValueError(f"{what} {self.out} is in use by another `birotor cases` run (it holds the folder's "
+                             "lock until its outputs are in place): wait for it, or give another --out") from None
         except OSError as exc:
+            self._unlock()
             self._remove_made()
             raise ValueError(f"cannot write {what} {self.out}: {exc.strerror or exc}") from None
 
@@ -947,6 +960,12 @@ class StagedOutput:
         shutil.rmtree(self.dir, ignore_errors=True)
         if not self.committed:
             self._remove_made()
+        self._unlock()
+
+    def _unlock(self) -> None:
+        if self._lock is not None:
+            os.close(self._lock)  # (releases the flock)
+            self._lock = None
 
     def _remove_made(self) -> None:
         for d in self._made:

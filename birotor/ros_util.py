@@ -516,6 +516,12 @@ def _init_rclpy(args: list[str] | None) -> None:
         os.dup2(captured.fileno(), 2)
         try:
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        except _rclpy.UnknownROSArgsError as exc:  # e.g. `--ros-args --bogus`: rclpy's message is the bare list
+            failed = True
+            unknown = str(exc).strip("[]").replace("'", "")  # (its message is the Python list's repr)
+            raise ValueError(f"unknown ROS argument(s) after --ros-args: {unknown} (those rcl "
+                             "takes: -p NAME:=VALUE, -r FROM:=TO, --params-file FILE, --log-level LEVEL, "
+                             "-e/--enclave NAME)") from None
         except BaseException:
             failed = True
             raise

@@ -186,6 +186,25 @@ def test_unwritable_out_is_a_one_line_error_before_any_work(tmp_path, capsys, mo
     assert not (tmp_path / "new").exists()  # the directories it made for --out are removed again
 
 
+def test_a_second_run_into_the_same_out_is_refused_while_the_first_holds_it(tmp_path, capsys, monkeypatch):
+    def no_work(*args, **kwargs):
+        raise AssertionError("flew although another run holds --out")
+
+    out = tmp_path / "user"
+    _user_folder(out)
+    before = _snapshot(out)
+    with cases.StagedOutput(out):  # the first run, still working
+        monkeypatch.setattr(cases, "produce", no_work)
+        assert main(_case2(out, tmp_path)) == 1
+        err = capsys.readouterr().err
+        assert err == (f"birotor cases: error: --out {out} is in use by another `birotor cases` run (it holds the "
+                       "folder's lock until its outputs are in place): wait for it, or give another --out\n")
+    assert _snapshot(out) == before and not _leftovers(out)
+    monkeypatch.undo()
+    assert main(_case2(out, tmp_path)) == 0  # the lock went with the first run
+    assert not _leftovers(out)
+
+
 @pytest.mark.skipif(importlib.util.find_spec("birotor.graph") is None,
                     reason="birotor/graph.py (the ROS graph of `birotor fly`) is not in this checkout yet")
 def test_via_fly_into_an_occupied_out(tmp_path, capsys):

@@ -28,7 +28,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 
 ROOT = Path(__file__).resolve().parents[1]
 BRINGUP = ROOT / "ros_pkgs" / "birotor_bringup"
-WHAT = {"sim": "sim node", "controller": "controller node", "mux": "command mux", "recorder": "recorder node"}
+WHAT = {"sim": "sim node", "controller": "controller node", "mux": "command mux", "recorder": "recorder node",
+        "ping": "ping", "pong": "pong"}
 MODULES = {"sim": "sim_node.node", "controller": "controller_nodes.node", "mux": "controller_nodes.mux",
            "recorder": "runlog.recorder_node"}
 
@@ -54,6 +55,13 @@ def _refused(proc: subprocess.CompletedProcess[str], which: str, message: str) -
     ("sim", ["-p", "start:=[1,2.5]"], "Sequence should be of same type"),
     ("sim", ["--params-file", "/nonexistent.yaml"], "Couldn't parse params file: '--params-file /nonexistent.yaml'"),
     ("sim", ["-r", "__ns:="], "Couldn't parse remap rule: '-r __ns:='"),
+    # rclpy's UnknownROSArgsError (its message was the bare list, with a traceback)
+    ("sim", ["--bogus", "x"], "unknown ROS argument(s) after --ros-args: --bogus, x (those rcl takes: -p"),
+    ("ping", ["--bogus"], "unknown ROS argument(s) after --ros-args: --bogus"),
+    # ping and pong (bench loop's ends) start through node_main like the others
+    ("ping", ["-p", "count:=abc"], "parameter 'count' to 'abc' of type 'STRING', expecting type 'INTEGER'"),
+    ("ping", ["-p", "count:=0"], "count must be an integer >= 1 (round trips measured), got 0"),
+    ("pong", ["-p", "cont:=3"], "unknown parameter cont"),
     # rclpy refuses while the node is built (InvalidParameterTypeException)
     ("sim", ["-p", "use_sim_time:=1"], "parameter 'use_sim_time' to '1' of type 'INTEGER', expecting type 'BOOL'"),
     # the start's box (SimNodeConfig): the run would end at its first step
