@@ -259,8 +259,9 @@ def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wa
     the probe keeps re-publishing state 0 as the sim does, and the controller's retry
     (START_RETRY_S after its answer), forwarded by the mux, brings it, not the sim's 10 s wait."""
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray
+    from std_msgs.msg import Float64MultiArray, String
 
+    from birotor.ros_util import LATCHED
     from controller_nodes.answering import START_RETRY_S
     from sim_node import ros_messages as rm
     from sim_node.node import RELIABLE
@@ -282,6 +283,11 @@ def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wa
         probe.spin_until(lambda: False, 0.5)  # the probe's answer subscription matched the controller's writer
         pub.publish(state0)
         assert probe.spin_until(lambda: bool(answers), 10), graph.log("pd")
+        if not wait_for_subscribers:  # the mux has taken the answer and forwarded it (to no one) before the
+            # probe subscribes: on a loaded machine its delivery to the mux could lag past the subscription
+            active: list[str] = []
+            probe.node.create_subscription(String, "mux/active", lambda m: active.append(m.data), LATCHED)
+            assert probe.spin_until(lambda: "pd" in active, 10), graph.log("mux")
         probe.spin_until(lambda: False, 0.2)
         assert len(answers) == 1  # forwarded by the mux to no one (lost), or held
         sub = probe.node.create_subscription(Float64MultiArray, "cmd/thrust",

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import argparse
 import errno
 import json
 import shutil
@@ -253,7 +254,11 @@ def test_an_unwritable_out_is_named(tmp_path, monkeypatch):
     assert not (tmp_path / "ro").exists()
 
 
-def test_the_command_repeats_the_seed_bound():
+def test_the_command_and_the_config_share_the_seed_bound():
     from birotor.commands import train as command
 
-    assert command.SEED_MAX == ppo.SEED_MAX
+    assert command._seed(str(ppo.SEED_MAX)) == 2**32 - 1
+    with pytest.raises(argparse.ArgumentTypeError, match="from 0 to 4294967295"):
+        command._seed(str(ppo.SEED_MAX + 1))
+    with pytest.raises(ValueError, match="from 0 to 4294967295"):
+        replace(CFG, seed=ppo.SEED_MAX + 1)

@@ -11,3 +11,7 @@
 Importing this package imports nothing heavy: the controller node uses
 :mod:`training.observation` without torch or stable-baselines3.
 """
+
+# A training seed's range: numpy's legacy seeding (np.random.seed, which stable-baselines3's set_random_seed
+# calls) takes 0 .. 2**32 - 1. Here, so that `birotor train`'s option check needs no torch.
+SEED_MAX = 2**32 - 1

@@ -86,6 +86,7 @@ from runlog.metrics import SETTLING_FRACTION, settling_time
 from runlog.writer import StagedFile
 from sim_node.params import VehicleParams
 from sim_node.task import hover_action
+from training import SEED_MAX
 from training.env import distribution_for
 from training.export import FORMAT, actor_arrays, export_policy, json_safe
 from training.observation import check_obs_mode
@@ -116,7 +117,6 @@ CURRICULUM_TABLE_6_4: tuple[tuple[float, int], ...] = (
 THESIS_STEPS = 10_000_000  # vanilla (6.2.3) and point-to-point
 BEST_WINDOW = 20  # 5.2.2: the last 20 training episodes
 DEFAULT_SDE_SAMPLE_FREQ = 4
-SEED_MAX = 2**32 - 1  # numpy's and stable-baselines3's seed range (birotor.commands.train repeats it)
 # log_std_init: the Gaussian's std (gSDE: its noise scale) is e^x in float32, which overflows to inf above
 # ~88 and the first update then fills the parameters with NaN; far below 0 it is no exploration at all.
 # Actions are normalized to [-1, 1]: e^2 = 7.4 already clips nearly every sample, and e^-20 = 2e-9 is

@@ -25,10 +25,10 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from training import SEED_MAX
 from training.observation import OBS_MODES
 
 HELP = "PPO training (vanilla, curriculum, point-to-point)"
-SEED_MAX = 2**32 - 1  # training.ppo.SEED_MAX, not imported here: that loads torch while the options are parsed
 
 
 def _positive_int(text: str) -> int:
