@@ -917,6 +917,15 @@ class StagedOutput:
             self._remove_made()
             raise ValueError(f"cannot write {what} {self.out}: {exc.strerror or exc}") from None
 
+    def leftovers(self) -> list[Path]:
+        """Staging and previous-output folders in ``out`` other than this run's: left by a run that was
+        killed (SIGKILL, a power cut) before it could remove them; a previous-output folder holds outputs
+        it had moved aside while swapping. Nothing else uses them while this run holds the lock, but
+        they are the user's to look at (a killed flight's ``.part`` can be recovered), so they are named,
+        not removed."""
+        return sorted(p for p in self.out.iterdir() if p != self.dir and p.is_dir() and not p.is_symlink()
+                      and p.name.startswith((STAGING_PREFIX, PREVIOUS_PREFIX)) and p.name.endswith(".tmp"))
+
     def final(self, path: str | Path) -> Path:
         """Where ``path`` (inside the staging folder) will be once committed; any other path unchanged."""
         path = Path(path)
@@ -996,6 +1005,10 @@ def run_case(options: CaseOptions, log=print) -> CaseResult:
     if options.via == "fly" and not fly_available():
         raise ValueError("--via fly needs the ROS graph (birotor/graph.py), which is not available in this install")
     with StagedOutput(out) as staged:  # --out can be written: a one-line error naming it otherwise
+        for left in staged.leftovers():
+            kind = "outputs it had moved aside" if left.name.startswith(PREVIOUS_PREFIX) else "its unfinished work"
+            log(f"note: {left} is left from a `birotor cases` run that was killed ({kind}); kept, remove it when "
+                "done with it", flush=True)
         result = _run_staged(options, _restage(plan, out / "runs", staged.dir / "runs"), out, staged, log)
         replaced = staged.commit()
     if replaced:

@@ -205,6 +205,20 @@ def test_a_second_run_into_the_same_out_is_refused_while_the_first_holds_it(tmp_
     assert not _leftovers(out)
 
 
+def test_folders_a_killed_run_left_are_named_and_kept(tmp_path, capsys):
+    out = tmp_path / "user"
+    _user_folder(out)
+    (out / (cases.PREVIOUS_PREFIX + "abc.tmp") / "runs").mkdir(parents=True)  # killed mid-swap: the old runs/
+    (out / (cases.STAGING_PREFIX + "def.tmp") / "runs").mkdir(parents=True)
+    (out / (cases.STAGING_PREFIX + "def.tmp") / "runs" / "pd_no_tail.mcap.part").write_bytes(b"partial")
+    assert main(_case2(out, tmp_path)) == 0
+    text = capsys.readouterr().out
+    for name in (cases.PREVIOUS_PREFIX + "abc.tmp", cases.STAGING_PREFIX + "def.tmp"):
+        assert f"note: {out / name} is left from a `birotor cases` run that was killed" in text, text
+    assert _leftovers(out) == [cases.PREVIOUS_PREFIX + "abc.tmp", cases.STAGING_PREFIX + "def.tmp"]
+    assert (out / (cases.STAGING_PREFIX + "def.tmp") / "runs" / "pd_no_tail.mcap.part").read_bytes() == b"partial"
+
+
 @pytest.mark.skipif(importlib.util.find_spec("birotor.graph") is None,
                     reason="birotor/graph.py (the ROS graph of `birotor fly`) is not in this checkout yet")
 def test_via_fly_into_an_occupied_out(tmp_path, capsys):
