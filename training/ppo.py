@@ -1070,7 +1070,13 @@ def check_out_dir(out_dir: Path, in_place: Path | None, overwrite: bool) -> list
                      f"another --out{go_on}, or replace them with --overwrite")
 
 
-TB_RUN = re.compile(rf"(?:{'|'.join(STRATEGIES)})_(?:tail|notail)_\d+")  # SB3's tb/<tb_log_name>_<N> of train
+def tb_log_name(strategy: str, tail: bool) -> str:
+    """The TensorBoard run name :func:`train` gives SB3 (which writes ``tb/<name>_<N>``)."""
+    return f"{strategy}_{'tail' if tail else 'notail'}"
+
+
+# SB3's tb/<tb_log_name>_<N> folders of train's runs
+TB_RUN = re.compile(rf"(?:{'|'.join(re.escape(tb_log_name(s, t)) for s in STRATEGIES for t in (False, True))})_\d+")
 CHECKPOINT_NAME = re.compile(r"ppo_(\d+)_steps\.zip")  # AtomicCheckpointCallback's and the interrupt's
 TEMPORARY_NAME = re.compile(r"ppo_\d+_steps\.zip\.tmp")  # an earlier version's save_model, left by a kill mid-write
 STAGING_NAME = re.compile(r"\.ppo_\d+_steps\.zip\..+\.tmp")  # save_model's StagedFile folder, left by a kill
@@ -1389,7 +1395,7 @@ def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, r
             total_timesteps=remaining,
             callback=CallbackList(callbacks),
             reset_num_timesteps=resume is None,
-            tb_log_name=f"{config.strategy}_{'tail' if config.tail else 'notail'}",
+            tb_log_name=tb_log_name(config.strategy, config.tail),
         )
     except KeyboardInterrupt:
         # The second Ctrl-C ("quit at once"; the first only asks to stop after the current env step):
