@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tune-pd": ("birotor.commands.tune_pd", "PSO then Nelder-Mead tuning of the PD gains"),
     "train": ("birotor.commands.train", "PPO training (vanilla, curriculum, point-to-point)"),
     "bench": ("birotor.commands.bench", "the benchmarks"),
-    "node": ("birotor.commands.node", "run one ROS node (sim, controller, mux, recorder) in this process"),
+    "node": ("birotor.commands.node", "run one ROS node (sim, controller, mux, recorder; ping, pong) in this process"),
 }
 
 

@@ -314,6 +314,10 @@ def parameter_overrides(node: Node) -> list[str]:
     return list(getattr(node, "_parameter_overrides", {}))
 
 
+# Parameters rclpy declares on every node itself (not the node's own, and not in its --help).
+ROS_OWN_PARAMETERS = frozenset({"start_type_description_service"})
+
+
 def check_parameters(node: Node) -> None:
     """Reject a parameter override (``-p name:=...`` or a params file) the node does not declare:
     rclpy ignores one silently, so a typo (``comand_timeout``) would fly with the default."""
@@ -326,7 +330,7 @@ def check_parameters(node: Node) -> None:
         raise ValueError(f"{qos[0]}: this node takes no QoS overrides (its QoS is fixed: birotor/ros_util.py "
                          "explains each profile)")
     if unknown:
-        declared = sorted(node._parameters)
+        declared = sorted(n for n in node._parameters if n not in ROS_OWN_PARAMETERS)
         raise ValueError(f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} "
                          f"(this node's parameters: {', '.join(declared)})")
 

@@ -13,9 +13,16 @@ its layout: ``layout.dim[0]`` is the array's one dimension (size 2, stride 2) an
 the thrust tagged with the current state's stamp arrives; a reply with an older tag (a late
 one, or a second one after a mux swap) is *stale*: counted and ignored, so a late reply can
 never shift the pairing. A thrust without a tag (a third-party controller) answers whatever
-state is current when it arrives. In realtime mode any answer newer than the held one is
-taken (zero-order hold by tag), except one tagged later than the current state (an answer from
-before a reset). The tail torque (std_msgs/Float64, no room for a tag) is
+state is current when it arrives; so that an early, extra or burst one cannot stay queued and shift
+the pairing for the rest of the run, the node drops every command already queued when a state goes
+out (it was sent before that state, so it answers none), before state 0 always and before every state
+once untagged answers came (:attr:`SimCore.untagged_answers`), counted as stale. What stays beyond
+any fix without the tag: an untagged reply later than the lockstep timeout, or an extra one still
+in flight when the next state goes out, is taken as that state's answer, and the run goes on one
+step behind (tag the answers for a deterministic run). In realtime mode any answer newer than the
+held one is taken (zero-order hold by tag), except one tagged later than the current state (an
+answer from before a reset). A command before the run (the node's wait for its graph) answers no
+state: counted stale. The tail torque (std_msgs/Float64, no room for a tag) is
 published *before* the thrust, and the latest one is applied with the tagged thrust.
 
 Command checks: a non-finite or wrong-length command is rejected (it never reaches the world;
@@ -378,10 +385,13 @@ class SimCore:
         self.awaiting: int | None = None  # lockstep: stamp of the state waiting for its answer
         self.held_tag: int | None = None  # tag of the last accepted answer
         self.answered = False
+        self.untagged_answers = False  # lockstep: a thrust without the tag came (module doc)
         self.done = False
         self.terminated = False
         self.problem_this_step = False
         self._reported_counts = (0, 0, 0, 0, 0)  # the problem counters at the previous report (status)
+        self._run_counts = (0, 0, 0, 0, 0)  # ... at the start of the run (a reset's; start-up's for the first)
+        self._restarted = False
         self._next_diag_ns = 0
         self._pub_wall: dict[int, float] = {}
         self.latency = SampleRing(100_000)  # the last ~17 min at 100 Hz
@@ -425,7 +435,13 @@ class SimCore:
     def on_thrust(self, tag: int | None, data: Any, wall: float | None = None) -> None:
         """A thrust message's tag and values (anything array-like). ``wall``: when it arrived
         (perf_counter s, for the command latency; default now)."""
-        if tag is not None:
+        if not self._restarted:  # before the run (the node's wait for its graph): it answers no state
+            self.count.stale_replies += 1
+            return
+        if tag is None:
+            if self.lockstep:
+                self.untagged_answers = True
+        else:
             # lockstep: only the answer to the current state; realtime: any answer newer than the held
             # one, but none from the future: after a reset an answer to a state of the previous run can
             # still be in flight, and taking it as the newest would make every answer of the new run stale.
@@ -499,6 +515,15 @@ class SimCore:
         self.awaiting = 0
         self.answered = False
         self._last_tick = None
+        if self._restarted:  # a reset: the new run's final report judges the new run (status)
+            self._run_counts = self._problem_counts()
+            if self.wall_start is not None:  # its steps/s counts from here, as its steps do
+                self.wall_start, self.wall_end = time.perf_counter(), None
+        self._restarted = True
+
+    def dropped_queued(self, n: int) -> None:
+        """``n`` commands were queued when a state went out (lockstep; module doc): stale."""
+        self.count.stale_replies += n
 
     def step(self) -> None:
         """One control step with the command of this step; the new state then awaits its answer."""
@@ -566,18 +591,19 @@ class SimCore:
 
         diagnostic_msgs conventions: the level says how things stand *now*, the counters keep the
         history. ERROR once the vehicle left the box (Eq. 4.20); WARN if a command was rejected or
-        a step was late, missed or flown with the motors cut since the previous report (in the
-        final report: since start-up, as the counters, which a reset does not clear); OK
-        otherwise, with the run's state as the message, and any clamped command (the controller
-        asked for more than the actuators give: saturation, not a fault) named in it."""
+        a step was late, missed or flown with the motors cut since the previous report (``final``,
+        the reports of a finished run: in the run, since its start or its reset, where the counters
+        keep everything since start-up); OK otherwise, with the run's state as the message, and any
+        clamped command (the controller asked for more than the actuators give: saturation, not a
+        fault) named in it."""
         counts = self._problem_counts()
-        since = (0, 0, 0, 0, 0) if final else self._reported_counts
+        since = self._run_counts if final else self._reported_counts
         self._reported_counts = counts
         if self.terminated:
             return 2, f"left the box (+-5 m, Eq. 4.20) at t = {self.now_ns / 1e9:g} s"
         deltas = [a - b for a, b in zip(counts, since, strict=True)]
         news = [f"{n} {what}" for n, what in zip(deltas, _PROBLEM_NAMES, strict=True) if n > 0]
-        when = " since start-up" if final else " since the last report"
+        when = " in this run" if final else " since the last report"
         last = f"; last: {self.count.last_problem}" if self.count.last_problem else ""
         if any(deltas[:-1]):  # a fault (the last counter, clamped commands, is saturation)
             return 1, ", ".join(news) + when + last

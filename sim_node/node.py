@@ -176,6 +176,7 @@ class SimNode(Node):
         self.msgs = StepMessages(v)
         self._sim_clock = SimClock(self)
         self._started = False  # run() has begun the run (a reset before that has nothing to restart)
+        self._untagged_said = False
         self.status_name, self.hardware_id = status_identity(self, "sim")
 
     def _on_tail(self, data: bytes) -> None:
@@ -196,7 +197,15 @@ class SimNode(Node):
             self.core.count.rejected_commands += 1
             self.core.problem(f"rejected thrust command: {exc}")
             return
-        self.core.on_thrust(tag_from_label(label), values)
+        tag = tag_from_label(label)
+        self.core.on_thrust(tag, values)
+        if tag is None and not self._untagged_said and self.core.lockstep:
+            self._untagged_said = True
+            self.get_logger().warn(
+                "untagged thrust commands: lockstep pairs each with the state current when it arrives, so a "
+                "reply later than lockstep_timeout is taken for the next state's; commands queued before a "
+                "state goes out are dropped as stale. Tag the answers (layout.dim[0].label = "
+                "'answers_ns=<state stamp ns>') for a deterministic run")
 
     def _on_progress(self, data: bytes) -> None:
         try:
@@ -230,8 +239,20 @@ class SimNode(Node):
         return response
 
     # --- publishing ----------------------------------------------------------------------
+    def _drop_queued_commands(self) -> None:
+        """Lockstep, before a state goes out: take every thrust already queued, none of which can answer
+        it (sent before it): counted stale (sim_node.lockstep's module doc). Off the loop's path for
+        tagged answers: only before state 0, and before every state once untagged answers came."""
+        take, n = self.sub_thrust.handle.take_message, 0
+        while take(Float64MultiArray, True) is not None:
+            n += 1
+        if n:
+            self.core.dropped_queued(n)
+
     def _publish_state(self) -> None:
         core = self.core
+        if core.lockstep and (core.k == 0 or core.untagged_answers):
+            self._drop_queued_commands()
         t, world = core.now_ns, core.world
         core.published(t, time.perf_counter())
         msgs = self.msgs
@@ -246,7 +267,7 @@ class SimNode(Node):
     def publish_diagnostics(self, final: bool = False) -> None:
         core = self.core
         values = core.report(final or core.done)
-        level, message = core.status(final)
+        level, message = core.status(final or core.done)  # a finished run's reports judge the whole run
         status = DiagnosticStatus(
             level=_LEVELS[level], name=self.status_name, message=message, hardware_id=self.hardware_id,
             values=[KeyValue(key=k, value=val) for k, val in values.items()],

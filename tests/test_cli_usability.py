@@ -143,3 +143,13 @@ def test_train_resume_from_a_non_checkpoint_writes_nothing(tmp_path: Path, capsy
     err = capsys.readouterr().err
     assert "is not a stable-baselines3 checkpoint" in err and "\n" not in err.strip()
     assert not out.exists()
+
+
+def test_bench_without_a_name_asks_for_one(capsys) -> None:
+    """argparse called the benchmark's options required too (helper review 2026-12-22)."""
+    from birotor.cli import main
+
+    assert main(["bench"]) == 2
+    err = capsys.readouterr().err
+    assert err.endswith("birotor bench: error: name a benchmark: sim, converge, loop, train, soak\n"), err
+    assert "options" not in err

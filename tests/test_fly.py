@@ -47,9 +47,14 @@ def _parent_is_us(pid: int) -> bool:
 
 
 @pytest.mark.parametrize("tail", [False, True], ids=["no_tail", "tail"])
-def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_orphans: None) -> None:
+def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_orphans: None,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
     plan = fly_cmd.plan_from_args(fly_args(tail=tail, duration=DURATION, out=tmp_path / "fly.mcap"))
+    if tail:  # an earlier run of the same name: replaced, and said (helper review 2026-12-22)
+        (tmp_path / "fly.mcap").write_bytes(b"an earlier run")
     result = fly_cmd.fly(plan, tmp_path / "logs")
+    replaced = f"birotor fly: replaced the previous {tmp_path / 'fly.mcap'}"
+    assert (replaced in capsys.readouterr().err) == tail
     run = read_run(result.out)
     assert not run.problems and not run.partial
     vehicle = VehicleParams.for_tail(tail)

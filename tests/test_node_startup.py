@@ -139,7 +139,7 @@ def test_a_refused_node_is_not_closed_and_an_unexpected_error_keeps_its_tracebac
     # the misspelled parameter: refused (2), and close() (where the recorder finishes its file) never ran
     assert proc.returncode == 0 and proc.stdout.splitlines() == ["2"], (proc.stdout, proc.stderr)
     assert proc.stderr == "probe node: error: unknown parameter typo (this node's parameters: " \
-                          "start_type_description_service, use_sim_time)\n", proc.stderr
+                          "use_sim_time)\n", proc.stderr  # (not rclpy's own start_type_description_service)
     proc = _script(PROBE.format(bug=True))  # not a start-up error of rcl's or ours: a bug, with its traceback
     assert proc.returncode == 1 and proc.stdout == "", proc.stdout
     assert "Traceback" in proc.stderr and "TypeError: a bug, not a bad parameter" in proc.stderr

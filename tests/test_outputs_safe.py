@@ -149,6 +149,16 @@ def test_rollout_keeps_the_part_a_cut_short_flight_left(cut: Path, tmp_path: Pat
     assert _leftovers(tmp_path, "FLIGHT.mcap", "FLIGHT.mcap.part") == []
 
 
+def test_rollout_says_it_replaced_an_earlier_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`birotor rollout --controller pd` writes runs/pd_no_tail.mcap, where `birotor fly` recorded the README's
+    first flight: replaced silently before (helper review 2026-12-22)."""
+    out = tmp_path / "FLIGHT.mcap"
+    assert _rollout(out) == 0
+    assert "replaced" not in capsys.readouterr().err
+    assert _rollout(out) == 0
+    assert capsys.readouterr().err == f"birotor rollout: replaced the previous {out}\n"
+
+
 def test_cases_keep_the_part_beside_an_episode_and_name_the_file(cut: Path, tmp_path: Path) -> None:
     path = tmp_path / "runs" / "pd_no_tail.mcap"
     path.parent.mkdir()

@@ -70,6 +70,66 @@ class _Probe:
         close_probe(self.rclpy, self.executor, [self.node], [self.context])
 
 
+def test_an_untagged_controller_keeps_its_lockstep_pairing_through_a_command_before_the_run(graph: Graph) -> None:
+    """A third-party controller that does not tag its answers (README, "Pairing in lockstep") sends a
+    command before the run: it answers no state, so it is counted stale and never flown (helper review
+    2026-12-22: one such command left the whole run one step behind, nothing counted). The states flown
+    are exactly those of the same answers stepped in this process. (What the tag alone can prevent, an
+    extra or late untagged answer in flight while the next state goes out, is not staged: README.)"""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from sim_node import ros_messages as rm
+    from sim_node.node import RELIABLE
+    from sim_node.params import VehicleParams
+    from sim_node.world import World
+
+    vehicle = VehicleParams.no_tail()
+    hover = vehicle.hover_thrust
+
+    def answer_for(k: int) -> list[float]:  # each state's own answer, told apart by its value
+        return [hover + 0.01 * (k % 10), hover]
+
+    probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
+    states: dict[int, np.ndarray] = {}
+    diags: list[tuple[int, dict[str, str]]] = []
+    try:
+        pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
+
+        def on_state(msg: JointState) -> None:
+            k = round(rm.time_to_ns(msg.header.stamp) / 1e7)
+            first = k not in states
+            states[k] = rm.state_from_msg(vehicle, msg)
+            if first:
+                pub.publish(Float64MultiArray(data=answer_for(k)))
+
+        probe.node.create_subscription(JointState, "state", on_state, RELIABLE)
+        probe.node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda m: diags.extend((s.level, {kv.key: kv.value for kv in s.values}) for s in m.status
+                                   if s.name == "birotor/sim"), RELIABLE)
+        graph.start_node("sim", "sim", {"mode": "lockstep", "duration": 0.3, "start": [0.5, 0.0],
+                                        "settle_time": 1.0, "lockstep_timeout": 0.5})
+        assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 30), graph.log("sim")
+        pub.publish(Float64MultiArray(data=[0.0, 0.0]))  # motors off; the sim still settles for 1 s: before state 0
+        assert probe.spin_until(lambda: any(d.get("state") == "finished" for _, d in diags), 60), graph.log("sim")
+    finally:
+        probe.close()
+    level, final = next((lv, d) for lv, d in diags if d.get("state") == "finished")
+    assert final["steps"] == "30" and final["late_steps"] == "0", final
+    assert level in (0, b"\x00"), level  # OK: a stale reply is not a fault (DiagnosticStatus.level is a byte)
+    assert final["stale_replies"] == "1", final
+    world = World(vehicle)
+    world.reset(np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    expected = {0: world.state.copy()}
+    for k in range(30):
+        expected[k + 1] = world.step(np.array(answer_for(k))).copy()
+    assert sorted(states) == list(range(31))
+    diff = max(float(np.max(np.abs(states[k] - expected[k]))) for k in range(31))
+    assert diff <= 1e-9, diff
+
+
 def test_bad_commands_on_the_live_topic_are_rejected_and_counted(graph: Graph, tmp_path: Path) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState

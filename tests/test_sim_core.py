@@ -7,6 +7,7 @@ sim and controller exchange the same bytes as on the graph and must fly exactly 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -381,7 +382,7 @@ def test_status_level_says_how_things_stand_now_and_the_counters_keep_the_histor
     assert level == 1 and message.startswith("1 late steps since the last report") and "late step 0" in message
     assert core.status()[0] == 0 and core.report()["late_steps"] == "1"  # the history stays in the counters
     level, message = core.status(final=True)
-    assert level == 1 and "since start-up" in message
+    assert level == 1 and "in this run" in message
     core.on_thrust(None, [99.0, 1.0])  # clamped only: saturation, not a fault, but said
     level, message = core.status()
     assert level == 0 and message.startswith("waiting; 1 clamped commands since the last report")
@@ -406,3 +407,31 @@ def test_a_sim_core_is_built_with_numpy_percentile_warm() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split()[-2:] == ["False", "True"], out.stdout  # not imported before; set up by SimCore
+
+
+def test_a_finished_runs_reports_judge_that_run_and_a_reset_starts_a_new_one() -> None:
+    """Helper review 2026-12-22: a run with 7 rejected commands ended on an OK 'finished' report (the level
+    judged only the time since the previous report), and after a mid-run reset steps/s divided the new
+    run's steps by the old run's wall time."""
+    core = _core(start=(0.5, 0.0), duration=0.02)
+    core.on_thrust(0, [float("nan"), 1.0])  # rejected
+    assert core.status()[0] == 1
+    assert core.status()[0] == 0  # reported: the next periodic report is OK again
+    level, message = core.status(final=True)  # a finished run's reports (sim_node.node) judge the whole run
+    assert level == 1 and message.startswith("1 rejected commands in this run"), message
+    core.wall_start = time.perf_counter() - 100.0  # a run 100 s old ...
+    core.restart()  # ... reset: the new run is judged on its own, and its rate counts from the reset
+    assert core.status(final=True) == (0, "running")
+    assert time.perf_counter() - core.wall_start < 1.0 and core.wall_end is None
+    assert core.report()["rejected_commands"] == "1"  # the counters keep the history
+
+
+def test_a_command_before_the_run_answers_nothing_and_untagged_answers_are_noted() -> None:
+    core = SimCore(SimNodeConfig(start=(0.5, 0.0)))
+    core.on_thrust(None, [1.0, 1.0])  # during the node's wait for its graph
+    assert core.count.stale_replies == 1 and core.thrust_time_ns is None and not core.untagged_answers
+    core.restart()
+    core.on_thrust(None, [1.0, 1.0])
+    assert core.answered and core.untagged_answers  # the node now drops what is queued before each state
+    core.dropped_queued(3)
+    assert core.count.stale_replies == 4

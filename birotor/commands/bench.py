@@ -12,7 +12,7 @@ import argparse
 import importlib
 import sys
 
-HELP = "the benchmarks: sim, converge, loop, train"
+HELP = "the benchmarks: sim, converge, loop, train, soak"
 
 # name -> (module, configure function, run function, one-line help)
 BENCHMARKS: dict[str, tuple[str, str, str, str]] = {
@@ -33,11 +33,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
     lines = "\n".join(f"  {name:<9} {spec[3]}" for name, spec in BENCHMARKS.items())
     parser.description = f"Benchmarks. `birotor bench NAME --help` for a benchmark's options.\n\n{lines}"
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("benchmark", choices=list(BENCHMARKS), metavar="NAME", help="one of: " + ", ".join(BENCHMARKS))
+    parser.usage = "%(prog)s [-h] NAME ..."
+    # (optional to argparse only so that its error for a missing NAME does not call the options required too)
+    parser.add_argument("benchmark", nargs="?", choices=list(BENCHMARKS), metavar="NAME",
+                        help="one of: " + ", ".join(BENCHMARKS))
     parser.add_argument("options", nargs=argparse.REMAINDER, help="the benchmark's own options")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.benchmark is None:
+        print(f"usage: birotor bench [-h] NAME ...\nbirotor bench: error: name a benchmark: {', '.join(BENCHMARKS)}",
+              file=sys.stderr)
+        return 2
     module_name, configure_name, run_name, help_text = BENCHMARKS[args.benchmark]
     try:
         module = importlib.import_module(module_name)

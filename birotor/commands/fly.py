@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import signal
 import sys
 import tempfile
@@ -355,6 +356,8 @@ def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, de
             part.replace(out)
             print(f"birotor fly: interrupted; the run so far is in {out}", file=sys.stderr)
         raise
+    if os.path.lexists(out):  # (said: a run file of the same name, e.g. an earlier flight's, is gone now)
+        print(f"birotor fly: replaced the previous {out}", file=sys.stderr)
     part.replace(out)
     return FlyResult(out=out, domain_id=domain, wall_time=time.monotonic() - started, exit_codes=codes,
                      rss_mb=peak, pids=pids)

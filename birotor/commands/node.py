@@ -15,7 +15,7 @@ import argparse
 import importlib
 import sys
 
-HELP = "run one ROS node (sim, controller, mux, recorder) in this process"
+HELP = "run one ROS node (sim, controller, mux, recorder; ping, pong) in this process"
 
 NODES: dict[str, tuple[str, str]] = {
     "sim": ("sim_node.node", "main"),

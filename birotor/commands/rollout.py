@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -145,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
             duration=args.duration,
         )
         stats = write_trajectory(staged.path, traj, metadata, dt=config.dt)  # the rosbag2 record names out
+        replaced = os.path.lexists(out)
         staged.commit()
     t_settle = settling_time_x(traj.times, traj.states[:, 0], goal[0])
     settle = settling_text(t_settle, float(traj.states[0, 0]), goal[0])
@@ -155,4 +158,6 @@ def run(args: argparse.Namespace) -> int:
         f"settling_time_x {settle} -> {out} ({stats.messages} messages, {stats.bytes / 1024:.0f} KiB, "
         f"{stats.messages_per_second:.0f} msg/s)"
     )
+    if replaced:  # (said, as a replaced recording of `birotor fly` into the same default name is otherwise gone unseen)
+        print(f"birotor rollout: replaced the previous {out}", file=sys.stderr)
     return 0

@@ -18,8 +18,9 @@
     duration: 4.0              # sim seconds, 0 = forever
     lockstep_timeout: 1.0      # wall seconds to wait for a controller's answer (then: zero-order hold, late step)
     command_timeout: 0.1       # sim seconds: an older command cuts the motors (ESC signal loss)
-    wait_for_subscribers: 1    # state subscribers (controllers + recorder) to wait for before the first step
-    wait_for_recorder: false   # also wait for subscribers of rotor_thrust, odom, /clock, /diagnostics
+    wait_for_subscribers: 1    # state subscribers to wait for before the first step: count them all (controllers
+                               # + 1 with a recorder: the launch files do), or the run may start without one
+    wait_for_recorder: false   # also wait for subscribers of rotor_thrust, odom, /clock, /diagnostics (a recorder)
     settle_time: 0.0           # wall seconds the graph must stay matched before the first step
     exit_when_done: false      # exit after duration (the launch files end the launch with it)
     stop_on_exit: true         # end the run when the vehicle leaves the 10 m box (Eq. 4.20)
