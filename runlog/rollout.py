@@ -1,9 +1,10 @@
 """Write an in-process :class:`~controller_nodes.runner.Trajectory` as a run file.
 
-Same topics, types and message builders (:mod:`sim_node.ros_messages`) as the ROS graph
-records, so ``birotor eval`` cannot tell the two apart. Messages are serialized with
-``rclpy.serialization.serialize_message`` (the same FastCDR code the graph uses); ``rclpy`` is
-imported here, lazily, and nowhere else in :mod:`runlog`.
+Same topics, types and bytes as the ROS graph records, so ``birotor eval`` cannot tell the two
+apart: the messages are packed by the simulator node's own packers (:class:`sim_node.lockstep.StepMessages`,
+:mod:`sim_node.cdr`; tested to decode exactly as rclpy's serialization of the
+:mod:`sim_node.ros_messages` builders does), which cost a fraction of building rclpy messages and
+serializing them (``birotor cases 2`` spent most of its flying time there). No rclpy.
 
 Timing: step k is at ``t_k = k * dt_ns`` (integer nanoseconds, no float drift). At every
 ``t_k`` the simulator's messages (clock, state with the generalized forces of the step that
@@ -20,7 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from runlog.writer import GRAPH_WRITER_QOS, RunWriter
+from sim_node import cdr
 from sim_node import ros_messages as rm
 
 if TYPE_CHECKING:
@@ -57,11 +61,13 @@ def write_trajectory(
 ) -> WriteStats:
     """Serialize every step of ``traj`` into the run file ``path``; returns size and speed figures.
 
-    ``dt`` defaults to the spacing of ``traj.times`` (the sim config's control step).
+    ``dt`` defaults to the spacing of ``traj.times`` (the sim config's control step). A trajectory with
+    a non-finite or misshapen row is refused (``ValueError``) before the file is created.
     """
-    from rclpy.serialization import serialize_message  # the one rclpy import of runlog
+    from sim_node.lockstep import StepMessages
 
     vehicle = traj.vehicle
+    _check_rows(traj)
     if dt is None:
         sim = metadata.get("sim_config")
         dt = float(sim["dt"]) if isinstance(sim, dict) and "dt" in sim else float(traj.times[1] - traj.times[0])
@@ -78,17 +84,39 @@ def write_trajectory(
     with RunWriter(path, metadata, compression=compression) as writer:
         for topic, msgtype in topics.items():
             writer.add_channel(topic, msgtype, [GRAPH_WRITER_QOS])  # as the sim node and the mux offer them
+        msgs, write, tail = StepMessages(vehicle), writer.write, vehicle.tail
+        commands = traj.commands.tolist()
         for k in range(n):
             t = k * step_ns
-            writer.write(rm.CLOCK_TOPIC, serialize_message(rm.clock_msg(t)), t)
-            writer.write(t_state, serialize_message(rm.state_msg(vehicle, t, traj.states[k], traj.forces[k])), t)
-            writer.write(t_thrust, serialize_message(rm.rotor_thrust_msg(traj.rotor_thrust[k], t)), t)
-            writer.write(t_odom, serialize_message(rm.odom_msg(vehicle, t, traj.states[k])), t)
+            x = traj.states[k]
+            write(rm.CLOCK_TOPIC, msgs.clock(t), t)
+            write(t_state, msgs.state(t, x, traj.forces[k]), t)
+            write(t_thrust, msgs.rotor_thrust(traj.rotor_thrust[k], t), t)
+            write(t_odom, msgs.odom(t, x), t)
             if k + 1 < n:
-                command = traj.commands[k + 1]
-                writer.write(t_cmd, serialize_message(rm.thrust_cmd_msg(command)), t)
-                if vehicle.tail:
-                    writer.write(t_tail, serialize_message(rm.tail_cmd_msg(command[2])), t)
+                command = commands[k + 1]
+                write(t_cmd, cdr.float64_array2(command[0], command[1]), t)
+                if tail:
+                    write(t_tail, cdr.float64(command[2]), t)
         count = writer.messages_written
     seconds = time.perf_counter() - started
     return WriteStats(path=path, messages=count, bytes=path.stat().st_size, seconds=seconds)
+
+
+def _check_rows(traj: Trajectory) -> None:
+    """What the message builders of :mod:`sim_node.ros_messages` check, for the whole trajectory at once:
+    every row of the right length and finite (a packed message would carry a NaN where rclpy's
+    builders refuse it)."""
+    v = traj.vehicle
+    n = len(traj.times)
+    n_q = len(v.coordinate_names)
+    for what, values, width in (("state", traj.states, v.state_dim), ("generalized forces", traj.forces, n_q),
+                                ("rotor thrust", traj.rotor_thrust, 2), ("command", traj.commands, v.command_dim)):
+        a = np.asarray(values, dtype=float)
+        if a.shape != (n, width):
+            raise ValueError(f"trajectory {what} must be {n} rows of {width} values, got shape {a.shape}")
+        bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
+        if what == "command":
+            bad = bad[bad > 0]  # (row 0, the initial zero command, is not written)
+        if bad.size:
+            raise ValueError(f"trajectory {what} at step {int(bad[0])} has a non-finite value: {a[bad[0]].tolist()}")

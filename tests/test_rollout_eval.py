@@ -69,6 +69,53 @@ def test_read_back_with_mcap_ros2(rollout):
         assert frames.quaternion_to_theta(q) == pytest.approx(traj.states[k, 2], abs=1e-12)
 
 
+def test_every_message_decodes_as_rclpys_serialization_of_the_builders(rollout):
+    """The rollout's messages are packed by the sim node's packers (runlog.rollout): each decodes exactly
+    as rclpy's serialization of the sim_node.ros_messages builder for the same step does."""
+    import importlib
+
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from sim_node import ros_messages as rm
+
+    path, traj = rollout
+    v = traj.vehicle
+    step_ns = 10_000_000
+    expected = {}
+    for k in range(len(traj.times)):
+        t = k * step_ns
+        expected[("/clock", t)] = rm.clock_msg(t)
+        expected[("/birotor/state", t)] = rm.state_msg(v, t, traj.states[k], traj.forces[k])
+        expected[("/birotor/rotor_thrust", t)] = rm.rotor_thrust_msg(traj.rotor_thrust[k], t)
+        expected[("/birotor/odom", t)] = rm.odom_msg(v, t, traj.states[k])
+        if k + 1 < len(traj.times):
+            expected[("/birotor/cmd/thrust", t)] = rm.thrust_cmd_msg(traj.commands[k + 1])
+            if v.tail:
+                expected[("/birotor/cmd/tail_torque", t)] = rm.tail_cmd_msg(traj.commands[k + 1][2])
+    seen = 0
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            pkg, _, name = schema.name.split("/")
+            msg_type = getattr(importlib.import_module(f"{pkg}.msg"), name)
+            want = expected[(channel.topic, message.log_time)]
+            assert deserialize_message(message.data, msg_type) == \
+                deserialize_message(serialize_message(want), msg_type), (channel.topic, message.log_time)
+            seen += 1
+    assert seen == len(expected)
+
+
+def test_a_non_finite_trajectory_is_refused_before_the_file_is_made(rollout, tmp_path):
+    from runlog.rollout import write_trajectory
+
+    _, traj = rollout
+    bad = replace(traj, states=traj.states.copy())
+    bad.states[7, 2] = np.nan
+    out = tmp_path / "bad.mcap"
+    with pytest.raises(ValueError, match=r"trajectory state at step 7 has a non-finite value"):
+        write_trajectory(out, bad, {}, dt=0.01)
+    assert not out.exists()
+
+
 def test_read_back_with_rosbags(rollout):
     from rosbags.highlevel import AnyReader
 
