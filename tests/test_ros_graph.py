@@ -188,8 +188,10 @@ def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, 
     for name in ("a", "b"):
         graph.start_node("controller", name, {"use_sim_time": True, "output": f"controllers/{name}/cmd"})
     # 0.25 s: a source silent for 5 steps is not dead on a loaded machine (load average ~9 made
-    # spurious a -> b fallbacks with 0.05 s); the fallback below then costs ~25 steps
-    graph.start_node("mux", "mux", {"sources": ["a", "b"], "a.timeout": TIMEOUT, "b.timeout": TIMEOUT})
+    # spurious a -> b fallbacks with 0.05 s); the fallback below then costs ~25 steps. b, the backup,
+    # gets 4 times that: once (a fresh clone beside another job) b was silent for over 0.25 s just as a
+    # died, and the mux fell back through None (a -> None, None -> b): load, not the fallback tested.
+    graph.start_node("mux", "mux", {"sources": ["a", "b"], "a.timeout": TIMEOUT, "b.timeout": 4 * TIMEOUT})
     graph.start_node("recorder", "recorder", {"out": str(out)})
     from std_msgs.msg import String
 
