@@ -132,6 +132,22 @@ class World:
         self.last_forces = np.zeros(len(vehicle.coordinate_names))
         self.reset(np.zeros(vehicle.state_dim))
 
+    # --- pickling (gymnasium's and SB3's copies of an env: deepcopy, SubprocVecEnv) --------------
+    _RAW = ("_b", "_t", "_s", "_thrust_vec", "_centre")  # cffi pointers and structs: rebuilt, not pickled
+
+    def __getstate__(self) -> dict[str, Any]:
+        # pymunk pickles the space with its bodies and joint (one pickle keeps self.body and the space's
+        # body the same object); the raw pointers into them are taken again in __setstate__.
+        return {k: v for k, v in self.__dict__.items() if k not in self._RAW}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._b = self.body._body
+        self._t = self.tail_body._body if self.tail_body is not None else None
+        self._s = self.space._space
+        self._thrust_vec = _ffi.new("cpVect *")[0]
+        self._centre = _ffi.new("cpVect *")[0]
+
     # --- state ------------------------------------------------------------------------
     def reset(self, state: np.ndarray | list[float], rotor_speeds: np.ndarray | None = None) -> np.ndarray:
         """Place the vehicle in ``state`` (SPEC order); rotors at ``rotor_speeds`` (default: hover)."""

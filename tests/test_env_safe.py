@@ -196,3 +196,78 @@ def test_max_episode_steps_one_truncates_every_step():
     vec.reset()
     _, _, done, infos = vec.step(np.tile(hover_action(vec.vehicle), (2, 1)))
     assert done.all() and all(i["TimeLimit.truncated"] and i["episode"]["l"] == 1 for i in infos)
+
+
+# --- an SB3 / gymnasium user's conventions (helper review 2026-12-22) ------------------------------------------
+def test_render_mode_rgb_array_draws_the_vehicle_and_none_warns():
+    import gymnasium as gym
+
+    env = gym.make("Birotor-v0", render_mode="rgb_array", vehicle=VehicleParams.for_tail(True))
+    env.reset(seed=1, options={"state": [1.0, 2.0, 0.3, 0.0, 0.0, 0.0, 0.4, 0.0]})
+    frame = env.render()
+    assert frame.shape == (400, 400, 3) and frame.dtype == np.uint8
+    colours = {tuple(c) for c in frame.reshape(-1, 3)}
+    assert {(20, 20, 20), (40, 90, 220), (210, 50, 40), (40, 160, 60)} <= colours  # body, rotors, tail, goal
+    body = np.argwhere(np.all(frame == (20, 20, 20), axis=2))
+    col, row = body.mean(axis=0)[::-1]  # the body's centre: right of and above the goal (x = 1, p_y = 2 m)
+    assert col > 200 + 30 and row < 200 - 60
+    with pytest.raises(ValueError, match="render_mode 'human': this env renders"):
+        BirotorEnv(render_mode="human")
+    plain = make_env()
+    plain.reset(seed=0)
+    with pytest.warns(UserWarning, match="without a render_mode"):
+        assert plain.render() is None
+
+
+def test_an_unknown_reset_option_is_refused():
+    env = make_env()
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(seed=0, options={"stat": [1.0, 0.0, 0, 0, 0, 0]})
+    vec = BirotorVecEnv(2)
+    vec.set_options({"stat": [1.0, 0.0, 0, 0, 0, 0]})
+    with pytest.raises(ValueError, match="reset options of world 0: unknown reset option"):
+        vec.reset()
+
+
+@pytest.mark.parametrize("tail", [False, True])
+def test_the_env_pickles_and_copies_and_goes_on_the_same_way(tail):
+    import copy
+    import pickle
+
+    env = make_env(VehicleParams.for_tail(tail))
+    env.reset(seed=5)
+    action = np.array([0.2, 0.1, 0.05][: env.action_space.shape[0]])
+    for _ in range(20):
+        env.step(action)
+    twins = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
+    ahead = [env.step(action)[0] for _ in range(50)]
+    for twin in twins:
+        np.testing.assert_allclose([twin.step(action)[0] for _ in range(50)], ahead, rtol=0, atol=1e-9)
+
+
+def test_vec_env_refuses_a_change_to_some_worlds_and_batch_methods_by_name():
+    vec = BirotorVecEnv(3)
+    with pytest.raises(ValueError, match=r"env_method\('set_p_max'\) with indices=\[0\]: BirotorVecEnv's 3 worlds"):
+        vec.env_method("set_p_max", 1.0, indices=[0])
+    with pytest.raises(ValueError, match=r"set_attr\('reward_scale'\) with indices=\[2\]"):
+        vec.set_attr("reward_scale", 2.0, indices=[2])
+    assert vec.distribution.px_high == 3.0 and vec.reward_scale == 1.0  # nothing changed
+    vec.env_method("set_p_max", 1.0)  # all worlds: as before
+    vec.env_method("set_p_max", 1.5, indices=[2, 0, 1])
+    assert vec.distribution.px_high == 1.5
+    with pytest.raises(ValueError, match=r"env_method\('reset'\): BirotorVecEnv has no per-world reset"):
+        vec.env_method("reset")
+
+
+def test_vec_env_infos_carry_the_state_as_the_single_envs_do_and_closed_is_an_error():
+    vec = BirotorVecEnv(2)
+    vec.seed(0)
+    vec.reset()
+    _, _, _, infos = vec.step(np.zeros((2, 2)))
+    assert [sorted(i) for i in infos] == [["state"], ["state"]]
+    np.testing.assert_array_equal(infos[1]["state"], vec._states[1])
+    vec.close()
+    with pytest.raises(RuntimeError, match="BirotorVecEnv is closed"):
+        vec.step(np.zeros((2, 2)))
+    with pytest.raises(RuntimeError, match="BirotorVecEnv is closed"):
+        vec.reset()

@@ -262,3 +262,64 @@ def test_the_command_and_the_config_share_the_seed_bound():
         command._seed(str(ppo.SEED_MAX + 1))
     with pytest.raises(ValueError, match="from 0 to 4294967295"):
         replace(CFG, seed=ppo.SEED_MAX + 1)
+
+
+# --- models this format cannot hold (helper review 2026-12-22, an SB3 user's) ----------------------------------
+def _sb3_model(tmp_path: Path, **policy_kwargs) -> Path:
+    from stable_baselines3 import PPO
+
+    from training.vec_env import BirotorVecEnv
+
+    policy = policy_kwargs.pop("policy", "MlpPolicy")
+    model = PPO(policy, BirotorVecEnv(2), n_steps=64, batch_size=64, n_epochs=1, device="cpu",
+                policy_kwargs=policy_kwargs or None)
+    path = tmp_path / "sb3_model.zip"
+    model.save(path)
+    return path
+
+
+@pytest.mark.parametrize(("kind", "message"), [
+    ("mlp", "this model's policy is ActorCriticPolicy (SB3's MlpPolicy has no tanh on its mean)"),
+    ("tanh_hidden", "this policy's actor hidden layers are ['Linear', 'Tanh', 'Linear', 'Tanh']"),
+    ("three_layers", "this policy's actor hidden layers are ['Linear', 'ReLU', 'Linear', 'ReLU', 'Linear', 'ReLU']"),
+])
+def test_a_model_the_format_cannot_hold_is_refused_by_export_and_resume(tmp_path, kind, message):
+    """Exported silently with the wrong formula (actions off by up to 0.05), or a TypeError; resumed, a
+    traceback at the first rollout's end and a folder later runs refused."""
+    from torch import nn
+
+    from training.export import export_checkpoint
+
+    kwargs: dict = {}
+    if kind == "tanh_hidden":
+        kwargs = {"policy": ppo.TanhActorCriticPolicy, "activation_fn": nn.Tanh}
+    elif kind == "three_layers":
+        kwargs = {"policy": ppo.TanhActorCriticPolicy, "net_arch": {"pi": [64, 64, 64], "vf": [64, 64]}}
+    model = _sb3_model(tmp_path, **kwargs)
+    with pytest.raises(ValueError, match=r"only birotor's TanhActorCriticPolicy .* two ReLU hidden layers") as err:
+        export_checkpoint(model, tmp_path / "p.npz", {"obs": "state"})
+    assert message in str(err.value)
+    assert not (tmp_path / "p.npz").exists()
+    out = tmp_path / "resumed"
+    with pytest.raises(ValueError, match=rf"cannot resume from {model}: only birotor's") as err:
+        train(replace(CFG, timesteps=2048), out, resume=model, progress=False)
+    assert message in str(err.value)
+    assert not out.exists()  # a refused --resume writes nothing
+
+
+def test_a_resumed_run_draws_new_starts_and_noise(run, tmp_path, monkeypatch):
+    """PPO.load reseeded everything with the run's seed and learn() reset the env: a resumed run replayed
+    the starts and the noise of the run's first steps (helper review 2026-12-22). It is now seeded from
+    the resume point (and reproducible from it)."""
+    seeds: list[int] = []
+    original = ppo.PPO.set_random_seed
+
+    def record(self, seed=None):
+        seeds.append(seed)
+        return original(self, seed)
+
+    monkeypatch.setattr(ppo.PPO, "set_random_seed", record)
+    train(replace(CFG, timesteps=2048), tmp_path / "more", resume=run / "checkpoints" / "ppo_1024_steps.zip",
+          progress=False)
+    assert seeds[-1] == ppo.resume_seed(CFG.seed, 1024) != CFG.seed
+    assert len({ppo.resume_seed(0, t) for t in (0, 1024, 2048, 10_002_432)}) == 4

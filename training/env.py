@@ -63,6 +63,21 @@ def distribution_for(strategy: str, p_max: float = 3.0, p2p_distance: float = 2.
 GOAL = (0.0, 0.0)  # the env's goal: the state is the error, so the origin
 
 
+RESET_OPTIONS = ("state",)  # what reset(options=...) takes
+
+
+def check_reset_options(options: Any) -> None:
+    """``reset(options=...)`` is None or a dict of :data:`RESET_OPTIONS` keys: another key (``{"stat": x}``)
+    would otherwise start a random episode without a word."""
+    if options is None:
+        return
+    if not isinstance(options, dict):
+        raise ValueError(f"reset options must be a dict, got {type(options).__name__}")
+    unknown = sorted(str(k) for k in options if k not in RESET_OPTIONS)
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {', '.join(unknown)}: this env takes {', '.join(RESET_OPTIONS)}")
+
+
 def check_reset_state(vehicle: VehicleParams, state: Any) -> np.ndarray:
     """A ``reset(options={"state": x})`` start as the vehicle's state vector, or a ValueError: ``x`` must be
     ``state_dim`` finite values (:func:`sim_node.world.check_state`, what ``World.reset`` checks) inside the
@@ -104,8 +119,8 @@ class InitialStates:
 class BirotorEnv(InitialStates, gym.Env):
     """One bi-rotor in one pymunk world; see the module docstring for spaces and units."""
 
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's convention)
-    render_mode = None
+    # One frame per control step (dt = 0.01 s): a video at 100 fps plays in real time.
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}  # noqa: RUF012 (gymnasium's)
 
     def __init__(
         self,
@@ -114,8 +129,13 @@ class BirotorEnv(InitialStates, gym.Env):
         obs: str = "state",
         config: SimConfig | None = None,
         weights: RewardWeights | None = None,
+        render_mode: str | None = None,
     ) -> None:
         super().__init__()
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode {render_mode!r}: this env renders {self.metadata['render_modes']} "
+                             "(or None)")
+        self.render_mode = render_mode
         self.vehicle = vehicle or VehicleParams.no_tail()
         self.distribution = distribution or InitialStateDistribution.vanilla(3.0)
         self.obs_mode = check_obs_mode(obs)
@@ -133,6 +153,7 @@ class BirotorEnv(InitialStates, gym.Env):
         return o.astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        check_reset_options(options)
         given = check_reset_state(self.vehicle, options["state"]) if options and "state" in options else None
         super().reset(seed=seed)  # after the check: a refused reset leaves the env (and its rng) as it was
         if given is not None:
@@ -152,6 +173,16 @@ class BirotorEnv(InitialStates, gym.Env):
         terminated = bool(out_of_box(self._state))
         return self._observation(), r, terminated, False, {"state": self._state.copy()}
 
+    def render(self) -> np.ndarray | None:
+        """``render_mode="rgb_array"``: the current state as a ``(400, 400, 3)`` uint8 frame
+        (:func:`training.render.render_frame`); without a render mode, None and gymnasium's warning."""
+        if self.render_mode is None:
+            gym.logger.warn("BirotorEnv.render() without a render_mode: make the env with render_mode='rgb_array'")
+            return None
+        from training.render import render_frame
+
+        return render_frame(self.vehicle, self._state)
+
 
 def make_env(
     vehicle: VehicleParams | None = None,
@@ -159,10 +190,11 @@ def make_env(
     obs: str = "state",
     config: SimConfig | None = None,
     max_episode_steps: int = EPISODE_STEPS,
+    render_mode: str | None = None,
 ) -> gym.Env:
     """:class:`BirotorEnv` inside gymnasium's ``TimeLimit`` (4 s = 400 steps)."""
     steps = check_max_episode_steps(max_episode_steps)
-    return TimeLimit(BirotorEnv(vehicle, distribution, obs, config), max_episode_steps=steps)
+    return TimeLimit(BirotorEnv(vehicle, distribution, obs, config, render_mode=render_mode), max_episode_steps=steps)
 
 
 if ENV_ID not in gym.registry:

@@ -30,8 +30,31 @@ def sha256_file(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def check_exportable(policy: Any) -> None:
+    """Refuse (ValueError, saying why) a policy whose deterministic actor is not this format's formula
+    ``a = tanh(relu(relu(x @ w0 + b0) @ w1 + b1) @ w2 + b2)``: :class:`training.ppo.TanhActorCriticPolicy`
+    with two ReLU hidden layers (``birotor train``'s). Another stable-baselines3 policy (SB3's own
+    ``MlpPolicy``, whose mean is not tanh-bounded; other activations; another depth) would be exported
+    with the wrong formula, and its actions would differ from the model's without a word."""
+    want = ("only birotor's TanhActorCriticPolicy (training.ppo; `birotor train`) with two ReLU hidden layers can "
+            "be exported: the policy file's formula is a = tanh(relu(relu(x w0 + b0) w1 + b1) w2 + b2)")
+    name = type(policy).__name__
+    if name != "TanhActorCriticPolicy":
+        raise ValueError(f"{want}; this model's policy is {name} (SB3's MlpPolicy has no tanh on its mean)")
+    hidden = list(getattr(getattr(policy, "mlp_extractor", None), "policy_net", []))
+    kinds = [type(m).__name__ for m in hidden]
+    if kinds != ["Linear", "ReLU", "Linear", "ReLU"]:
+        raise ValueError(f"{want}; this policy's actor hidden layers are {kinds or 'none'}")
+    head: Any = getattr(policy, "action_net", None)
+    head_kinds = [type(m).__name__ for m in head] if hasattr(head, "__iter__") else [type(head).__name__]
+    if head_kinds != ["Linear", "Tanh"]:
+        raise ValueError(f"{want}; this policy's action head is {head_kinds}")
+
+
 def actor_arrays(policy: Any) -> dict[str, np.ndarray]:
-    """The deterministic actor of a :class:`training.ppo.TanhActorCriticPolicy` as numpy arrays."""
+    """The deterministic actor of a :class:`training.ppo.TanhActorCriticPolicy` as numpy arrays
+    (:func:`check_exportable` first)."""
+    check_exportable(policy)
     linears = [m for m in policy.mlp_extractor.policy_net if hasattr(m, "weight")]
     linears.append(policy.action_net[0])
     arrays: dict[str, np.ndarray] = {}

@@ -88,7 +88,7 @@ from sim_node.params import VehicleParams
 from sim_node.task import hover_action
 from training import SEED_MAX
 from training.env import distribution_for
-from training.export import FORMAT, actor_arrays, export_policy, json_safe
+from training.export import FORMAT, actor_arrays, check_exportable, export_policy, json_safe
 from training.observation import check_obs_mode
 from training.vec_env import BirotorVecEnv
 
@@ -873,11 +873,16 @@ def _one_line(exc: BaseException) -> str:
     return reason if len(reason) <= 200 else reason[:197] + "..."
 
 
+def resume_seed(seed: int, timesteps: int) -> int:
+    """The seed of a run resumed at ``timesteps`` (train): another for every resume point, in SEED_MAX's range."""
+    return (seed + 1_000_003 * timesteps) % (SEED_MAX + 1)
+
+
 def load_resume(resume: Path, env: BirotorVecEnv, config: TrainConfig) -> PPO:
     """``PPO.load`` of a checkpoint with this run's hyperparameters; a damaged or mismatched one is a
     one-line ValueError naming the file (and the entry torch could not load)."""
     try:
-        return PPO.load(resume, env=env, device="cpu", custom_objects=resume_objects(config))
+        model = PPO.load(resume, env=env, device="cpu", custom_objects=resume_objects(config))
     except Exception as exc:  # SB3 raises many types for a bad or mismatched zip
         damaged = _damaged_entry(resume) if isinstance(exc, pickle.UnpicklingError | RuntimeError | EOFError) \
             or "weights_only" in str(exc) else None
@@ -886,6 +891,11 @@ def load_resume(resume: Path, env: BirotorVecEnv, config: TrainConfig) -> PPO:
                              f"({damaged[1]}); resume from another checkpoint") from exc
         raise ValueError(f"cannot resume from {resume}: {_one_line(exc)} (do --tail and --obs match the "
                          "checkpoint?)") from exc
+    try:  # a model this run could not export (SB3's own MlpPolicy, ...): refused before anything is written
+        check_exportable(model.policy)
+    except ValueError as exc:
+        raise ValueError(f"cannot resume from {resume}: {exc}") from None
+    return model
 
 
 def _setting(key: str, value: Any) -> str:
@@ -1308,6 +1318,10 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
             if resume is not None:
                 model = load_resume(resume, env, config)
                 model.tensorboard_log = str(out_dir / "tb")
+                # PPO.load reseeds everything with the run's seed, and learn() then resets the env: the
+                # resumed run would replay the starts and the noise of the run's first steps. A seed of the
+                # resume point instead: a resumed run is still reproducible from the same checkpoint.
+                model.set_random_seed(resume_seed(config.seed, model.num_timesteps))
             else:
                 model = make_model(config, env, str(out_dir / "tb"))
                 if config.init == "pd":
@@ -1371,8 +1385,11 @@ def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, r
     total = config.total_timesteps
     planned = config.planned_timesteps(model.num_timesteps)
     if planned != total:
-        print(f"[train] {total} steps is not a whole number of rollouts ({config.n_envs} worlds x {config.n_steps} "
-              f"steps = {config.rollout_size}): training to {planned} steps", flush=True)
+        done = model.num_timesteps
+        what = (f"{total} steps is not a whole number of rollouts" if done % config.rollout_size == 0 else
+                f"resumed at {done} steps, {total - done} steps to go are not a whole number of rollouts")
+        print(f"[train] {what} ({config.n_envs} worlds x {config.n_steps} steps = {config.rollout_size}): training "
+              f"to {planned} steps", flush=True)
     remaining = total - model.num_timesteps
     best = BestModelCallback(out_dir, config, record=record, stop=stop)
     if in_place is not None:

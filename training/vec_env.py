@@ -16,6 +16,13 @@ Bad input is refused before any world moves (the env stays consistent): an actio
 ``(num_envs, act_dim)`` or with a NaN in any world raises :class:`sim_node.world.CommandError`; a reset
 start that is not a finite state inside the box around the goal, and ``max_episode_steps < 1``, a ValueError.
 
+Every step's info carries ``state`` (a copy of the world's state), as :class:`training.env.BirotorEnv`'s
+does. All worlds share one configuration (initial-state distribution, observation, reward scale):
+``env_method`` and ``set_attr`` apply to all of them, and a subset of ``indices`` is refused (a
+``DummyVecEnv`` of :func:`training.env.make_env` configures its envs apart); the batch's own methods
+(``reset``, ``step``, ...) are not ``env_method`` targets. After :meth:`close`, ``reset`` and ``step``
+raise ``RuntimeError``.
+
 Each finished episode's info also carries ``episode = {"r": return, "l": length,
 "t": wall seconds}`` (what SB3's ``Monitor`` adds), with the *unscaled* thesis return,
 so that SB3's ``ep_info_buffer`` and the best-model selection see the thesis's numbers.
@@ -42,6 +49,7 @@ from training.env import (
     InitialStates,
     action_space,
     check_max_episode_steps,
+    check_reset_options,
     check_reset_state,
     observation_space,
 )
@@ -108,12 +116,14 @@ class BirotorVecEnv(InitialStates, VecEnv):
     # --- VecEnv API ---------------------------------------------------------------------
     def reset(self) -> np.ndarray:
         options = list(self._options)
+        self._check_open()
         for i, opt in enumerate(options[: self.num_envs]):  # a bad start is refused before any world moves
-            if opt and "state" in opt:
-                try:
+            try:
+                check_reset_options(opt or None)
+                if opt and "state" in opt:
                     check_reset_state(self.vehicle, opt["state"])  # as BirotorEnv.reset: finite, in the box
-                except ValueError as exc:
-                    raise ValueError(f"reset options of world {i}: {exc}") from None
+            except ValueError as exc:
+                raise ValueError(f"reset options of world {i}: {exc}") from None
         for i, seed in enumerate(self._seeds):
             if seed is not None:
                 self._rngs[i], _ = seeding.np_random(seed)
@@ -124,6 +134,7 @@ class BirotorVecEnv(InitialStates, VecEnv):
         return self._obs()
 
     def step_async(self, actions: np.ndarray) -> None:
+        self._check_open()
         self._actions = None  # a refused action leaves no earlier one behind
         self._actions = check_action(actions, self.vehicle, self.num_envs)  # CommandError: (num_envs, act_dim)
 
@@ -149,14 +160,15 @@ class BirotorVecEnv(InitialStates, VecEnv):
         truncated = (self._steps >= self.max_episode_steps) & ~terminated
         done = terminated | truncated
         obs = self._obs()
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        states = self._states.copy()  # BirotorEnv's step info, one row each (views of one copy)
+        infos: list[dict[str, Any]] = [{"state": states[i]} for i in range(self.num_envs)]
         for j in np.flatnonzero(done):
             k = int(j)
-            infos[k] = {
+            infos[k].update({
                 "terminal_observation": obs[k].copy(),
                 "TimeLimit.truncated": bool(truncated[k]),
                 "episode": {"r": float(self._returns[k]), "l": int(self._steps[k]), "t": time.time() - self._t0},
-            }
+            })
             self._reset_one(k)
             obs[k] = self._obs(np.array([k]))[0]
         return obs, (r * self.reward_scale).astype(np.float32), done, infos
@@ -168,6 +180,10 @@ class BirotorVecEnv(InitialStates, VecEnv):
     def close(self) -> None:
         self.worlds = []
 
+    def _check_open(self) -> None:
+        if not self.worlds:
+            raise RuntimeError("BirotorVecEnv is closed: make a new one")
+
     def _indices(self, indices) -> Sequence[int]:
         if indices is None:
             return range(self.num_envs)
@@ -175,14 +191,35 @@ class BirotorVecEnv(InitialStates, VecEnv):
             return [indices]
         return indices
 
+    def _all_worlds(self, what: str, indices) -> Sequence[int]:
+        """The indices, which for a change must be all the worlds: they share one configuration (one
+        initial-state distribution, one observation), so a change to some of them only, as DummyVecEnv
+        would make it, is refused rather than applied to all."""
+        chosen = self._indices(indices)
+        if sorted(int(i) for i in chosen) != list(range(self.num_envs)):
+            raise ValueError(f"{what} with indices={list(chosen)}: BirotorVecEnv's {self.num_envs} worlds share one "
+                             "configuration, so it applies to all of them (indices=None); use a DummyVecEnv of "
+                             "training.env.make_env for worlds configured apart")
+        return chosen
+
     # Attribute access goes to this object: all worlds share one configuration.
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         return [getattr(self, attr_name) for _ in self._indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        self._all_worlds(f"set_attr({attr_name!r})", indices)
         setattr(self, attr_name, value)
 
+    # VecEnv methods of the whole batch: env_method("reset") on a DummyVecEnv resets each env and returns
+    # its (obs, info); called here it would reset the whole batch once per world.
+    _BATCH_METHODS = frozenset({"reset", "step", "step_async", "step_wait", "close", "seed", "render",
+                                "env_method", "get_attr", "set_attr", "get_images"})
+
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        if method_name in self._BATCH_METHODS:
+            raise ValueError(f"env_method({method_name!r}): BirotorVecEnv has no per-world {method_name}; call "
+                             f"vec_env.{method_name}() on the batch itself")
+        self._all_worlds(f"env_method({method_name!r})", indices)
         result = getattr(self, method_name)(*method_args, **method_kwargs)
         return [result for _ in self._indices(indices)]
 
