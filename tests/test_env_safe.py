@@ -271,3 +271,22 @@ def test_vec_env_infos_carry_the_state_as_the_single_envs_do_and_closed_is_an_er
         vec.step(np.zeros((2, 2)))
     with pytest.raises(RuntimeError, match="BirotorVecEnv is closed"):
         vec.reset()
+
+
+def test_sb3_evaluate_policy_takes_the_unscaled_episode_returns_without_a_warning():
+    import warnings
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from training.ppo import TanhActorCriticPolicy
+
+    model = PPO(TanhActorCriticPolicy, BirotorVecEnv(2), n_steps=64, batch_size=64, device="cpu", seed=0)
+    returns = {}
+    for scale in (1.0, 0.01):
+        vec = BirotorVecEnv(2, reward_scale=scale)
+        vec.seed(7)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # "not wrapped with a Monitor wrapper" before
+            returns[scale], _ = evaluate_policy(model, vec, n_eval_episodes=2, return_episode_rewards=True)
+    assert returns[0.01] == pytest.approx(returns[1.0])  # the thesis's return, whatever the learner's scale

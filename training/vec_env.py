@@ -224,4 +224,9 @@ class BirotorVecEnv(InitialStates, VecEnv):
         return [result for _ in self._indices(indices)]
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices=None) -> list[bool]:
-        return [False for _ in self._indices(indices)]
+        """No wrappers, except that each world's episode ends carry ``episode`` infos as SB3's ``Monitor``
+        adds them (the unscaled thesis return): True for ``Monitor``, so that SB3's ``evaluate_policy``
+        takes those returns (instead of warning and summing the scaled rewards)."""
+        from stable_baselines3.common.monitor import Monitor
+
+        return [wrapper_class is Monitor for _ in self._indices(indices)]
