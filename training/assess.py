@@ -19,7 +19,7 @@ import numpy as np
 
 from controller_nodes.base import Controller
 from controller_nodes.runner import run
-from runlog.metrics import settling_time
+from runlog.metrics import settling_time, steady_state_error
 from sim_node.task import InitialStateDistribution
 
 
@@ -29,10 +29,10 @@ def case1(controller: Controller, duration: float = 4.0) -> dict[str, Any]:
     start[0] = 2.0
     traj = run(controller, start, duration)
     e = traj.errors
-    tail_rows = traj.times > traj.times[-1] - 0.5
     return {
         "settling_time_x": settling_time(traj.times, e[:, 0], 0.02 * 2.0),
-        "steady_state_error": {n: float(np.mean(e[tail_rows, i])) for i, n in enumerate(v.state_names)},
+        # runlog.metrics' window (the last 0.5 s, both ends in: 51 samples), as `birotor eval` and the cases
+        "steady_state_error": steady_state_error(traj.times, e, v.state_names),
         "total_reward": float(np.sum(traj.rewards)),
         "terminated": traj.terminated,
     }
