@@ -573,6 +573,19 @@ def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
     assert (diags[-1]["late_steps"], diags[-1]["motor_cut_steps"]) == ("0", "0"), diags[-1]
 
 
+def _call(probe: _Probe, client, request, attempts: int = 3):
+    """A service call that is sent again when its answer does not come within 5 s: wait_for_service sees the
+    server's request reader only, and an answer sent before the server's response writer matched the
+    client's reader is lost (rclpy's known start-up race; failed once in a fresh clone beside another job).
+    Both calls here are idempotent (a get, a refused set)."""
+    for _ in range(attempts):
+        future = client.call_async(request)
+        if probe.spin_until(future.done, 5):
+            return future
+        client.remove_pending_request(future)
+    raise AssertionError(f"no answer from {client.service_name} in {attempts} calls")
+
+
 def test_parameters_are_readable_and_read_only_and_sim_time_needs_no_clock_subscription(graph: Graph) -> None:
     """ros2 param get/list/dump work (the parameter services); a set is refused, not accepted and
     ignored (the nodes read their parameters once); with use_sim_time rclpy's /clock subscription
@@ -588,13 +601,11 @@ def test_parameters_are_readable_and_read_only_and_sim_time_needs_no_clock_subsc
         get = probe.node.create_client(GetParameters, "sim/get_parameters")
         put = probe.node.create_client(SetParameters, "sim/set_parameters")
         assert get.wait_for_service(timeout_sec=30) and put.wait_for_service(timeout_sec=10)
-        future = get.call_async(GetParameters.Request(names=["mode", "use_sim_time", "command_timeout"]))
-        assert probe.spin_until(future.done, 10)
+        future = _call(probe, get, GetParameters.Request(names=["mode", "use_sim_time", "command_timeout"]))
         mode, sim_time, timeout = future.result().values
         assert (mode.string_value, sim_time.bool_value, timeout.double_value) == ("realtime", True, 0.1)
         value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="lockstep")
-        future = put.call_async(SetParameters.Request(parameters=[ParameterMsg(name="mode", value=value)]))
-        assert probe.spin_until(future.done, 10)
+        future = _call(probe, put, SetParameters.Request(parameters=[ParameterMsg(name="mode", value=value)]))
         (result,) = future.result().results
         assert not result.successful and "read-only" in result.reason, result
         # The graph cache learns a node's endpoints a moment after its services answer (seen once in a
