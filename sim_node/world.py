@@ -137,7 +137,9 @@ class World:
 
     def __getstate__(self) -> dict[str, Any]:
         # pymunk pickles the space with its bodies and joint (one pickle keeps self.body and the space's
-        # body the same object); the raw pointers into them are taken again in __setstate__.
+        # body the same object); the raw pointers into them are taken again in __setstate__. A copy goes on
+        # exactly as the original without the tail; with it to ~1e-13 (pymunk does not pickle the joint's
+        # warm-start impulse, which a reset clears), so a copy is no bit-for-bit twin of a tailed world.
         return {k: v for k, v in self.__dict__.items() if k not in self._RAW}
 
     def __setstate__(self, state: dict[str, Any]) -> None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim_node.params import VehicleParams
+from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import InitialStateDistribution, hover_action
 from sim_node.world import CommandError
 from training.env import BirotorEnv, make_env
@@ -213,6 +213,8 @@ def test_render_mode_rgb_array_draws_the_vehicle_and_none_warns():
     assert col > 200 + 30 and row < 200 - 60
     with pytest.raises(ValueError, match="render_mode 'human': this env renders"):
         BirotorEnv(render_mode="human")
+    assert env.metadata["render_fps"] == 100
+    assert BirotorEnv(config=SimConfig(dt=0.02), render_mode="rgb_array").metadata["render_fps"] == 50
     plain = make_env()
     plain.reset(seed=0)
     with pytest.warns(UserWarning, match="without a render_mode"):
@@ -241,8 +243,9 @@ def test_the_env_pickles_and_copies_and_goes_on_the_same_way(tail):
         env.step(action)
     twins = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
     ahead = [env.step(action)[0] for _ in range(50)]
-    for twin in twins:
-        np.testing.assert_allclose([twin.step(action)[0] for _ in range(50)], ahead, rtol=0, atol=1e-9)
+    for twin in twins:  # exact without the tail; with it, pymunk does not pickle the joint's warm start
+        np.testing.assert_allclose([twin.step(action)[0] for _ in range(50)], ahead, rtol=0,
+                                   atol=1e-12 if tail else 0.0)
 
 
 def test_vec_env_refuses_a_change_to_some_worlds_and_batch_methods_by_name():

@@ -72,10 +72,13 @@ class _Probe:
 
 def test_an_untagged_controller_keeps_its_lockstep_pairing_through_a_command_before_the_run(graph: Graph) -> None:
     """A third-party controller that does not tag its answers (README, "Pairing in lockstep") sends a
-    command before the run: it answers no state, so it is counted stale and never flown (helper review
-    2026-12-22: one such command left the whole run one step behind, nothing counted). The states flown
-    are exactly those of the same answers stepped in this process. (What the tag alone can prevent, an
-    extra or late untagged answer in flight while the next state goes out, is not staged: README.)"""
+    command before the run, while the sim still settles (settle_time 1 s): it answers no state, so it is
+    counted stale (SimCore) and never flown; the states flown are exactly those of the same answers
+    stepped in this process. What this does not stage: a command queued in the few microseconds
+    between an answer's step and the next state's publication, which the node drops
+    (SimNode._drop_queued_commands) -- no test from outside the process can place one there
+    deterministically (helper review 2026-12-22: with settle_time 0 an early command was flown at
+    state 0 in 3 of 6 runs, the real answer then dropped and the loop in step from state 1 on)."""
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray

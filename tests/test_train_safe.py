@@ -89,6 +89,28 @@ def test_overwrite_keeps_files_the_run_did_not_write(run, capsys):
     assert "--overwrite kept 4 file(s) the run did not write" in capsys.readouterr().out
 
 
+def test_overwrite_removes_the_staging_folders_a_kill_left_and_holds_signals_meanwhile(run, monkeypatch):
+    """A kill mid-save leaves .best_model.zip.XXXX.tmp/best_model.zip (the previous run's best) beside the
+    run's files: --overwrite kept it silently (review 2026-12-22). And a second Ctrl-C during the removals
+    (the handler raises at the second) must not cut them in half: SIGINT and SIGTERM are held meanwhile."""
+    staged = run / ".best_model.zip.k1ll3d.tmp"
+    staged.mkdir()
+    (staged / "best_model.zip").write_bytes(b"the previous run's best")
+    (staged / "mine.txt").write_text("a user's\n")
+    blocked: list[set] = []
+    remove = ppo.remove_outputs
+
+    def observed(plan):
+        blocked.append(signal.pthread_sigmask(signal.SIG_BLOCK, []))
+        remove(plan)
+
+    monkeypatch.setattr(ppo, "remove_outputs", observed)
+    train(replace(CFG, gamma=0.95), run, progress=False, overwrite=True)
+    assert not (staged / "best_model.zip").exists() and (staged / "mine.txt").read_text() == "a user's\n"
+    assert {signal.SIGINT, signal.SIGTERM} <= blocked[0]
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # released after
+
+
 def test_overwrite_through_a_symlinked_checkpoints_folder(run, tmp_path):
     disk = tmp_path / "bigdisk" / "ckpts"
     disk.mkdir(parents=True)

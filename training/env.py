@@ -136,6 +136,8 @@ class BirotorEnv(InitialStates, gym.Env):
             raise ValueError(f"render_mode {render_mode!r}: this env renders {self.metadata['render_modes']} "
                              "(or None)")
         self.render_mode = render_mode
+        # one frame per control step: the video plays in real time whatever the sim's dt
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / (config or SimConfig()).dt)}
         self.vehicle = vehicle or VehicleParams.no_tail()
         self.distribution = distribution or InitialStateDistribution.vanilla(3.0)
         self.obs_mode = check_obs_mode(obs)

@@ -945,7 +945,17 @@ def _run_outputs(out_dir: Path) -> list[Path]:
     found = [p for p in found if p.is_file() or (p.is_dir() and any(p.iterdir()))]
     for pattern in RUN_OUTPUT_PATTERNS:
         found += sorted(out_dir.glob(pattern))
+    # StagedFile folders a kill left beside the run's files (.best_model.zip.XXXX.tmp, .config.json.XXXX.tmp)
+    found += sorted(p for p in out_dir.glob(".*.tmp") if _staging_of(p) is not None)
     return found
+
+
+def _staging_of(path: Path) -> str | None:
+    """The run file name whose StagedFile folder ``path`` is (``.<name>.<random>.tmp``), else None."""
+    if not path.is_dir() or path.is_symlink():
+        return None
+    return next((n for n in RUN_OUTPUTS if "." in n and path.name.startswith(f".{n}.") and path.name.endswith(".tmp")),
+                None)
 
 
 def _read_json(path: Path) -> Any:
@@ -1138,6 +1148,9 @@ def removal_plan(outputs: list[Path]) -> RemovalPlan:
                 for f in sorted(run.iterdir()):
                     (plan.files if f.is_file() and f.name.startswith("events.out.tfevents.") else plan.kept).append(f)
                 plan.folders.append(run)
+        elif (staged := _staging_of(path)) is not None:  # a kill's leftover: the run's own file inside goes
+            for f in sorted(path.iterdir()):
+                (plan.files if f.is_file() and f.name == staged else plan.kept).append(f)
         elif path.is_dir() and not path.is_symlink():
             raise ValueError(f"{path} is a folder where a run writes a file: --overwrite deletes no folder of "
                              "unknown content, nothing was written or deleted; move it away or choose another --out")
@@ -1365,9 +1378,19 @@ def train(config: TrainConfig, out_dir: Path, resume: Path | None = None, progre
 def _start_writing(out_dir: Path, removals: RemovalPlan, record: dict[str, Any], fitted: dict[str, Any] | None,
                    warm: Any) -> None:
     """--overwrite's removals (checked by :func:`removal_plan`), then the record and the warm start's. The
-    caller's handler by then only flags a first SIGINT or SIGTERM (:class:`StopOnSignal`), so a signal does
-    not cut the removals in half; the run stops with a checkpoint at its first step."""
-    remove_outputs(removals)  # --overwrite: the previous run's outputs go, so that the two never mix
+    caller's handler by then flags a first SIGINT or SIGTERM (:class:`StopOnSignal`: the run stops with a
+    checkpoint at its first step) and raises at a second, so both are held during the removals."""
+    # --overwrite: the previous run's outputs go, so that the two never mix. SIGINT and SIGTERM are held
+    # meanwhile (delivered after): the caller's handler raises at a second signal, which would cut the
+    # removals in half.
+    held = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
+    if held:
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        remove_outputs(removals)
+    finally:
+        if held:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         _write_record(out_dir, record)

@@ -229,4 +229,4 @@ class BirotorVecEnv(InitialStates, VecEnv):
         takes those returns (instead of warning and summing the scaled rewards)."""
         from stable_baselines3.common.monitor import Monitor
 
-        return [wrapper_class is Monitor for _ in self._indices(indices)]
+        return [issubclass(Monitor, wrapper_class) for _ in self._indices(indices)]
