@@ -176,7 +176,6 @@ class SimNode(Node):
         self.msgs = StepMessages(v)
         self._sim_clock = SimClock(self)
         self._started = False  # run() has begun the run (a reset before that has nothing to restart)
-        self._untagged_said = False
         self.status_name, self.hardware_id = status_identity(self, "sim")
 
     def _on_tail(self, data: bytes) -> None:
@@ -197,10 +196,10 @@ class SimNode(Node):
             self.core.count.rejected_commands += 1
             self.core.problem(f"rejected thrust command: {exc}")
             return
-        tag = tag_from_label(label)
-        self.core.on_thrust(tag, values)
-        if tag is None and not self._untagged_said and self.core.lockstep:
-            self._untagged_said = True
+        core = self.core
+        untagged_before = core.untagged_answers
+        core.on_thrust(tag_from_label(label), values)
+        if core.untagged_answers and not untagged_before:  # the first untagged answer (lockstep)
             self.get_logger().warn(
                 "untagged thrust commands: lockstep pairs each with the state current when it arrives, so a "
                 "reply later than lockstep_timeout is taken for the next state's; commands queued before a "

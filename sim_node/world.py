@@ -118,13 +118,8 @@ class World:
             self.space.add(self.tail_body, self.joint)
         else:
             self.joint = None
-        self._b = self.body._body
-        self._t = self.tail_body._body if self.tail_body is not None else None
-        self._s = self.space._space
+        self._bind_raw()
         self._lo, self._hi = command_bounds(vehicle)
-        # Reused cpVect structs: converting a Python tuple on every call costs twice the call.
-        self._thrust_vec = _ffi.new("cpVect *")[0]
-        self._centre = _ffi.new("cpVect *")[0]
         self.time = 0.0
         self.steps = 0
         self.clipped_commands = 0
@@ -144,6 +139,11 @@ class World:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
+        self._bind_raw()
+
+    def _bind_raw(self) -> None:
+        """The :data:`_RAW` attributes: chipmunk's pointers to the bodies and the space, for the step's
+        direct calls, and reused cpVect structs (converting a Python tuple on every call costs twice the call)."""
         self._b = self.body._body
         self._t = self.tail_body._body if self.tail_body is not None else None
         self._s = self.space._space

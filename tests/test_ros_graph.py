@@ -123,6 +123,7 @@ def test_an_untagged_controller_keeps_its_lockstep_pairing_through_a_command_bef
     assert final["steps"] == "30" and final["late_steps"] == "0", final
     assert level in (0, b"\x00"), level  # OK: a stale reply is not a fault (DiagnosticStatus.level is a byte)
     assert final["stale_replies"] == "1", final
+    assert graph.log("sim").count("untagged thrust commands") == 1  # said once, at the first untagged answer
     world = World(vehicle)
     world.reset(np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.0]))
     expected = {0: world.state.copy()}

@@ -78,6 +78,13 @@ def check_reset_options(options: Any) -> None:
         raise ValueError(f"unknown reset option(s) {', '.join(unknown)}: this env takes {', '.join(RESET_OPTIONS)}")
 
 
+def given_start(vehicle: VehicleParams, options: Any) -> np.ndarray | None:
+    """The start ``reset(options=...)`` gives (checked: :func:`check_reset_options`, :func:`check_reset_state`),
+    or None to draw one from the initial-state distribution; a ValueError before anything moves."""
+    check_reset_options(options)
+    return check_reset_state(vehicle, options["state"]) if options and "state" in options else None
+
+
 def check_reset_state(vehicle: VehicleParams, state: Any) -> np.ndarray:
     """A ``reset(options={"state": x})`` start as the vehicle's state vector, or a ValueError: ``x`` must be
     ``state_dim`` finite values (:func:`sim_node.world.check_state`, what ``World.reset`` checks) inside the
@@ -136,13 +143,13 @@ class BirotorEnv(InitialStates, gym.Env):
             raise ValueError(f"render_mode {render_mode!r}: this env renders {self.metadata['render_modes']} "
                              "(or None)")
         self.render_mode = render_mode
-        # one frame per control step: the video plays in real time whatever the sim's dt
-        self.metadata = {**self.metadata, "render_fps": round(1.0 / (config or SimConfig()).dt)}
         self.vehicle = vehicle or VehicleParams.no_tail()
         self.distribution = distribution or InitialStateDistribution.vanilla(3.0)
         self.obs_mode = check_obs_mode(obs)
         self.weights = weights or RewardWeights.for_vehicle(self.vehicle)
         self.world = World(self.vehicle, config)
+        # one frame per control step: the video plays in real time whatever the sim's dt
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.world.config.dt)}
         self.observation_space = observation_space(self.vehicle, obs)
         self.action_space = action_space(self.vehicle)
         self._hover = hover_action(self.vehicle)
@@ -155,8 +162,7 @@ class BirotorEnv(InitialStates, gym.Env):
         return o.astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        check_reset_options(options)
-        given = check_reset_state(self.vehicle, options["state"]) if options and "state" in options else None
+        given = given_start(self.vehicle, options)
         super().reset(seed=seed)  # after the check: a refused reset leaves the env (and its rng) as it was
         if given is not None:
             start = given

@@ -1380,9 +1380,7 @@ def _start_writing(out_dir: Path, removals: RemovalPlan, record: dict[str, Any],
     """--overwrite's removals (checked by :func:`removal_plan`), then the record and the warm start's. The
     caller's handler by then flags a first SIGINT or SIGTERM (:class:`StopOnSignal`: the run stops with a
     checkpoint at its first step) and raises at a second, so both are held during the removals."""
-    # --overwrite: the previous run's outputs go, so that the two never mix. SIGINT and SIGTERM are held
-    # meanwhile (delivered after): the caller's handler raises at a second signal, which would cut the
-    # removals in half.
+    # --overwrite: the previous run's outputs go, so that the two never mix; signals held (delivered after)
     held = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
     if held:
         signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)

@@ -49,8 +49,7 @@ from training.env import (
     InitialStates,
     action_space,
     check_max_episode_steps,
-    check_reset_options,
-    check_reset_state,
+    given_start,
     observation_space,
 )
 from training.observation import action_to_command, build_observation, check_action, check_obs_mode
@@ -99,9 +98,8 @@ class BirotorVecEnv(InitialStates, VecEnv):
         if rng is None:
             rng, _ = seeding.np_random(None)
             self._rngs[i] = rng
-        if options and "state" in options:  # as BirotorEnv.reset: a given start, the rng untouched
-            start = check_reset_state(self.vehicle, options["state"])
-        else:
+        start = given_start(self.vehicle, options)  # as BirotorEnv.reset: a given start, the rng untouched
+        if start is None:
             start = self.distribution.sample(rng, self.vehicle)
         self._states[i] = self.worlds[i].reset(start)
         self._speeds[i] = self.worlds[i].motors.speed
@@ -119,9 +117,7 @@ class BirotorVecEnv(InitialStates, VecEnv):
         self._check_open()
         for i, opt in enumerate(options[: self.num_envs]):  # a bad start is refused before any world moves
             try:
-                check_reset_options(opt or None)
-                if opt and "state" in opt:
-                    check_reset_state(self.vehicle, opt["state"])  # as BirotorEnv.reset: finite, in the box
+                given_start(self.vehicle, opt or None)  # as BirotorEnv.reset: known options, a finite start in the box
             except ValueError as exc:
                 raise ValueError(f"reset options of world {i}: {exc}") from None
         for i, seed in enumerate(self._seeds):
@@ -219,9 +215,9 @@ class BirotorVecEnv(InitialStates, VecEnv):
         if method_name in self._BATCH_METHODS:
             raise ValueError(f"env_method({method_name!r}): BirotorVecEnv has no per-world {method_name}; call "
                              f"vec_env.{method_name}() on the batch itself")
-        self._all_worlds(f"env_method({method_name!r})", indices)
+        chosen = self._all_worlds(f"env_method({method_name!r})", indices)
         result = getattr(self, method_name)(*method_args, **method_kwargs)
-        return [result for _ in self._indices(indices)]
+        return [result for _ in chosen]
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices=None) -> list[bool]:
         """No wrappers, except that each world's episode ends carry ``episode`` infos as SB3's ``Monitor``
