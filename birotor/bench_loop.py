@@ -53,6 +53,7 @@ WARMUP_ROUND_TRIPS = 200
 def _pingpong_node(role: str) -> Any:
     """The ``ping`` or ``pong`` node, built after ``rclpy.init`` (:func:`birotor.ros_util.node_main`, which
     also makes a bad ``--ros-args`` or ``count`` a one-line error and exit 2)."""
+    from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
 
@@ -61,7 +62,8 @@ def _pingpong_node(role: str) -> Any:
     class PingPong(Node):
         def __init__(self) -> None:
             super().__init__(f"bench_{role}", namespace="/birotor", start_parameter_services=False)
-            self.count = self.declare_parameter("count", 5000).value
+            self.count = self.declare_parameter("count", 5000, ParameterDescriptor(
+                description="ping: the round trips measured, after 200 of warm-up", read_only=True)).value
             if role == "ping" and not (isinstance(self.count, int) and self.count >= 1):
                 raise ValueError(f"count must be an integer >= 1 (round trips measured), got {self.count!r}")
             self.ex = LeanExecutor(self)

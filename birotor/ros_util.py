@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, TypeVar, overload
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -297,15 +297,28 @@ def status_identity(node: Node, task: str) -> tuple[str, str]:
     return (f"{ns}/{task}" if ns else task), (ns or node.get_name())
 
 
-# --- parameters -----------------------------------------------------------------------------
-def param(node: Node, name: str, default: Any, read_only: bool = True) -> Any:
-    """Declare ``name`` (any type: YAML writes 4 for 4.0) and return its value.
+T = TypeVar("T")
 
+
+# --- parameters -----------------------------------------------------------------------------
+@overload
+def param(node: Node, name: str, default: Any, check: Callable[[Any, str], T], description: str,
+          read_only: bool = True) -> T: ...
+@overload
+def param(node: Node, name: str, default: Any, check: None, description: str, read_only: bool = True) -> Any: ...
+def param(node: Node, name: str, default: Any, check: Callable[[Any, str], Any] | None, description: str,
+          read_only: bool = True) -> Any:
+    """Declare ``name`` (any type: YAML writes 4 for 4.0) and return its value, through ``check``
+    (``as_float`` ...: a wrong type is a ValueError naming the parameter) unless that is None.
+
+    ``description`` is what ``ros2 param describe`` (and ``birotor node NAME --help``) shows.
     Read-only unless said otherwise: the nodes read their parameters once at start-up, so
     ``ros2 param get/list/dump`` show them and ``ros2 param set`` is refused (by rclpy: "read-only
     parameter") rather than accepted and ignored."""
-    node.declare_parameter(name, default, ParameterDescriptor(name=name, dynamic_typing=True, read_only=read_only))
-    return node.get_parameter(name).value
+    node.declare_parameter(name, default, ParameterDescriptor(
+        name=name, description=description, dynamic_typing=True, read_only=read_only))
+    value = node.get_parameter(name).value
+    return value if check is None else check(value, name)
 
 
 def parameter_overrides(node: Node) -> list[str]:
@@ -453,10 +466,12 @@ class DeclaredParameters:
 
     def __init__(self) -> None:
         self.declared: dict[str, Any] = {"use_sim_time": False}  # rclpy's own, declared by every node
+        self.descriptions: dict[str, str] = {"use_sim_time": "run on the simulator's /clock (rclpy's own)"}
 
     def declare_parameter(self, name: str, value: Any = None, descriptor: Any = None,
                           ignore_override: bool = False) -> Any:
         self.declared.setdefault(name, value)
+        self.descriptions.setdefault(name, getattr(descriptor, "description", ""))
         return SimpleNamespace(value=self.declared[name])
 
     def get_parameter(self, name: str) -> Any:
@@ -499,9 +514,12 @@ def node_usage(module_name: str, prog: str) -> str:
             mapping(recorder)
         except ValueError as exc:  # a parameter that must be given (the recorder's out): declared all the same
             required = str(exc)
-        lines.append("parameters (-p NAME:=VALUE or a params file, ros__parameters layout), with their defaults:")
-        width = max(len(n) for n in recorder.declared)
-        lines += [f"  {name:<{width}} {_yaml_text(value)}" for name, value in recorder.declared.items()]
+        lines.append("parameters (-p NAME:=VALUE or a params file, ros__parameters layout), default, description:")
+        defaults = {name: _yaml_text(value) for name, value in recorder.declared.items()}
+        width = max(len(n) for n in defaults)
+        value_width = max(len(v) for v in defaults.values())
+        lines += [f"  {name:<{width}} {value:<{value_width}}  {recorder.descriptions[name]}".rstrip()
+                  for name, value in defaults.items()]
         if required:
             lines.append(f"({required})")
         lines.append("")

@@ -121,7 +121,8 @@ def config_from_parameters(node: Node) -> MuxConfig:
     if twist_mux and "sources" in overrides:
         raise ValueError("give the sources either as sources + <name>.* or as twist_mux's topics.<name>.*, not both")
     prefix = "topics." if twist_mux else ""
-    names = param(node, "sources", twist_mux or ["pd"])
+    names = param(node, "sources", twist_mux or ["pd"], None,
+                  "controller names, highest priority first (their parameters: <name>.topic, .priority, .timeout)")
     if names is None:  # sources:=[] (an empty list has no parameter type: rclpy gives no value)
         raise ValueError("parameter sources must name at least one source, e.g. sources:=[pd, policy]")
     if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) for n in names):
@@ -133,24 +134,34 @@ def config_from_parameters(node: Node) -> MuxConfig:
         topic_param = f"{prefix}{name}.topic"
         source = MuxSource(
             name=name,
-            topic=as_str(param(node, f"{prefix}{name}.topic", f"controllers/{name}/cmd"), topic_param),
-            priority=as_int(param(node, f"{prefix}{name}.priority", len(names) - i), f"{prefix}{name}.priority"),
-            timeout=as_float(param(node, f"{prefix}{name}.timeout", 0.5), f"{prefix}{name}.timeout"),
+            topic=param(node, f"{prefix}{name}.topic", f"controllers/{name}/cmd", as_str,
+                        "topic prefix of this source's commands: <topic>/thrust, <topic>/tail_torque"),
+            priority=param(node, f"{prefix}{name}.priority", len(names) - i, as_int,
+                           "the higher, the earlier chosen when the selected source is dead"),
+            timeout=param(node, f"{prefix}{name}.timeout", 0.5, as_float,
+                          "wall seconds without a message after which this source is dead (fallback)"),
         )
         # Any topic the source's controller may publish on (absolute ones too, as twist_mux takes).
         check_topic(node, topic_param, source.topic, suffix="thrust")
         sources.append(source)
     cfg = MuxConfig(
         sources=tuple(sources),
-        tail=as_bool(param(node, "tail", False), "tail"),
-        select=as_str(param(node, "select", "", read_only=False), "select"),  # live (MuxNode._on_parameters)
-        swap_at=as_float(param(node, "swap_at", -1.0), "swap_at"),
-        swap_to=as_str(param(node, "swap_to", ""), "swap_to"),
-        output=as_str(param(node, "output", "cmd"), "output"),
-        wait_for_sources=as_bool(param(node, "wait_for_sources", True), "wait_for_sources"),
-        wait_for_subscribers=as_int(param(node, "wait_for_subscribers", 0), "wait_for_subscribers"),
-        wait_for_recorder=as_bool(param(node, "wait_for_recorder", False), "wait_for_recorder"),
-        realtime_priority=as_int(param(node, "realtime_priority", 0), "realtime_priority"),
+        tail=param(node, "tail", False, as_bool, "true: also forward the tail torque"),
+        select=param(node, "select", "", as_str,
+                     "the selected source, \"\" = by priority; live (also topic mux/select)",
+                     read_only=False),  # MuxNode._on_parameters
+        swap_at=param(node, "swap_at", -1.0, as_float, "sim seconds of a scheduled swap to swap_to; < 0 = none"),
+        swap_to=param(node, "swap_to", "", as_str, "the source a scheduled swap selects"),
+        output=param(node, "output", "cmd", as_str,
+                     "relative prefix forwarded to: <output>/thrust, <output>/tail_torque"),
+        wait_for_sources=param(node, "wait_for_sources", True, as_bool,
+                               "wait until every source's command topic has a publisher before forwarding"),
+        wait_for_subscribers=param(node, "wait_for_subscribers", 0, as_int,
+                                   "readers each output must match before the first forward"),
+        wait_for_recorder=param(node, "wait_for_recorder", False, as_bool,
+                                "also wait for a /diagnostics reader (a recorder) before forwarding"),
+        realtime_priority=param(node, "realtime_priority", 0, as_int,
+                                "1..99: SCHED_FIFO for every thread (needs CAP_SYS_NICE); 0 = normal"),
     )
     # The outputs are created only once the sources are heard (MuxNode.run): checked here, at start-up.
     check_topic(node, "output", cfg.output, suffix="thrust")  # (relative: MuxConfig, as the controller's)

@@ -96,15 +96,21 @@ def config_from_parameters(node: Node) -> ControllerNodeConfig:
     d = ControllerNodeConfig()
     cfg = ControllerNodeConfig(
         vehicle=vehicle_from_parameters(node),
-        controller=as_str(param(node, "controller", d.controller), "controller"),
-        gains_file=as_str(param(node, "gains_file", d.gains_file), "gains_file"),
-        policy_file=as_str(param(node, "policy_file", d.policy_file), "policy_file"),
-        goal=as_floats(param(node, "goal", list(d.goal)), "goal"),  # type: ignore[arg-type]
-        output=as_str(param(node, "output", d.output), "output"),
-        sim=SimConfig(dt=as_float(param(node, "dt", d.sim.dt), "dt")),
-        realtime_priority=as_int(param(node, "realtime_priority", d.realtime_priority), "realtime_priority"),
-        wait_for_subscribers=as_int(param(node, "wait_for_subscribers", d.wait_for_subscribers),
-                                    "wait_for_subscribers"),
+        controller=param(node, "controller", d.controller, as_str, "the control law: pd | policy"),
+        gains_file=param(node, "gains_file", d.gains_file, as_str,
+                         "PD gains YAML (birotor tune-pd writes one); \"\" = the shipped gains"),
+        policy_file=param(node, "policy_file", d.policy_file, as_str,
+                          "policy .npz (or its .json), or a shipped policy's name; required with controller policy"),
+        goal=param(node, "goal", list(d.goal), as_floats,  # type: ignore[arg-type]  # __post_init__ checks its length
+                   "[g_x, g_y] in m, the goal position"),
+        output=param(node, "output", d.output, as_str,
+                     "relative topic prefix of the commands: <output>/thrust, <output>/tail_torque"),
+        sim=SimConfig(dt=param(node, "dt", d.sim.dt, as_float,
+                               "s, the control step (the policy's rotor-speed estimate; PD ignores it)")),
+        realtime_priority=param(node, "realtime_priority", d.realtime_priority, as_int,
+                                "1..99: SCHED_FIFO for every thread (needs CAP_SYS_NICE); 0 = normal"),
+        wait_for_subscribers=param(node, "wait_for_subscribers", d.wait_for_subscribers, as_int,
+                                   "readers (the mux) each command topic must match before the state is subscribed"),
     )
     check_topic(node, "output", cfg.output, suffix="thrust")  # (and tail_torque: the same prefix)
     return cfg

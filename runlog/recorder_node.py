@@ -153,12 +153,16 @@ def create_out(out: Path) -> bool:
 def config_from_parameters(node: Node) -> RecorderConfig:
     """The one mapping of the recorder's ROS parameters onto :class:`RecorderConfig` (every
     parameter is declared before any is judged: :func:`birotor.ros_util.node_usage` lists them)."""
-    out = as_str(param(node, "out", ""), "out")
-    meta_file = as_str(param(node, "metadata_file", ""), "metadata_file")
-    meta_json = as_str(param(node, "metadata_json", ""), "metadata_json")
-    tail = as_bool(param(node, "tail", False), "tail")
-    wait_for_publishers = as_bool(param(node, "wait_for_publishers", True), "wait_for_publishers")
-    nice = as_int(param(node, "nice", DEFAULT_NICE), "nice")
+    out = param(node, "out", "", as_str,
+                "the run file (MCAP, rosbag2-compatible); required; refused if it exists with content")
+    meta_file = param(node, "metadata_file", "", as_str,
+                      "JSON file of the run description (runlog.metadata.run_metadata)")
+    meta_json = param(node, "metadata_json", "", as_str, "the run description as JSON text (instead of metadata_file)")
+    tail = param(node, "tail", False, as_bool, "true: the vehicle with the tail (also records cmd/tail_torque)")
+    wait_for_publishers = param(node, "wait_for_publishers", True, as_bool,
+                                "wait for a publisher of every recorded topic before subscribing to the state")
+    nice = param(node, "nice", DEFAULT_NICE, as_int,
+                 "> 0: lower every thread of the recorder to this niceness (birotor fly: 10 in lockstep)")
     if not out:  # (Path("") is ".": RecorderConfig could not tell it from the current directory)
         raise ValueError("parameter out (the run file) is required")
     if meta_file and meta_json:

@@ -104,8 +104,9 @@ END_SLACK_STEPS = 20  # lockstep: the recorder may be this many steps behind at 
 
 def vehicle_from_parameters(node: Node) -> VehicleParams:
     """``tail`` (bool) and ``vehicle_json`` (a JSON object of VehicleParams fields; "" = Table 4.2)."""
-    tail = as_bool(param(node, "tail", False), "tail")
-    text = as_str(param(node, "vehicle_json", ""), "vehicle_json")
+    tail = param(node, "tail", False, as_bool, "true: the vehicle with the torque-actuated tail (thesis Table 4.2)")
+    text = param(node, "vehicle_json", "", as_str,
+                 "JSON object of VehicleParams fields overriding Table 4.2; \"\" = as specified")
     if not text.strip():
         return VehicleParams.for_tail(tail)
     try:
@@ -125,28 +126,40 @@ def config_from_parameters(node: Node) -> SimNodeConfig:
     d = SimNodeConfig()
     vehicle = vehicle_from_parameters(node)
     sim = SimConfig(
-        dt=as_float(param(node, "dt", d.sim.dt), "dt"),
-        substeps=as_int(param(node, "substeps", d.sim.substeps), "substeps"),
-        iterations=as_int(param(node, "iterations", d.sim.iterations), "iterations"),
+        dt=param(node, "dt", d.sim.dt, as_float, "s, the control and physics step"),
+        substeps=param(node, "substeps", d.sim.substeps, as_int, "pymunk sub-steps per control step"),
+        iterations=param(node, "iterations", d.sim.iterations, as_int, "pymunk solver iterations"),
     )
     return SimNodeConfig(
         vehicle=vehicle,
         sim=sim,
-        start=as_floats(param(node, "start", list(d.start)), "start"),
-        goal=as_floats(param(node, "goal", list(d.goal)), "goal"),  # type: ignore[arg-type]
-        mode=as_str(param(node, "mode", d.mode), "mode"),
-        duration=as_float(param(node, "duration", d.duration), "duration"),
-        lockstep_timeout=as_float(param(node, "lockstep_timeout", d.lockstep_timeout), "lockstep_timeout"),
-        command_timeout=as_float(param(node, "command_timeout", d.command_timeout), "command_timeout"),
-        wait_for_subscribers=as_int(param(node, "wait_for_subscribers", d.wait_for_subscribers),
-                                    "wait_for_subscribers"),
-        wait_for_recorder=as_bool(param(node, "wait_for_recorder", d.wait_for_recorder), "wait_for_recorder"),
-        settle_time=as_float(param(node, "settle_time", d.settle_time), "settle_time"),
-        realtime_priority=as_int(param(node, "realtime_priority", d.realtime_priority), "realtime_priority"),
-        exit_when_done=as_bool(param(node, "exit_when_done", d.exit_when_done), "exit_when_done"),
-        stop_on_exit=as_bool(param(node, "stop_on_exit", d.stop_on_exit), "stop_on_exit"),
-        diagnostics_period=as_float(param(node, "diagnostics_period", d.diagnostics_period), "diagnostics_period"),
-        recorder_max_lag=as_float(param(node, "recorder_max_lag", d.recorder_max_lag), "recorder_max_lag"),
+        start=param(node, "start", list(d.start), as_floats,
+                    "the start state: [p_x, p_y] in m, or the full state vector"),
+        goal=param(node, "goal", list(d.goal), as_floats,  # type: ignore[arg-type]  # __post_init__ checks its length
+                   "[g_x, g_y] in m, the goal (terminated 5 m away, Eq. 4.20)"),
+        mode=param(node, "mode", d.mode, as_str,
+                   "lockstep (wait for each step's answer) | realtime (a wall-clock loop at 1/dt)"),
+        duration=param(node, "duration", d.duration, as_float, "sim seconds of the run; 0 = forever"),
+        lockstep_timeout=param(node, "lockstep_timeout", d.lockstep_timeout, as_float,
+                               "wall s to wait for a step's answer in lockstep (then: hold, late step)"),
+        command_timeout=param(node, "command_timeout", d.command_timeout, as_float,
+                              "sim seconds: a command older than this cuts the motors (ESC signal loss)"),
+        wait_for_subscribers=param(node, "wait_for_subscribers", d.wait_for_subscribers, as_int,
+                                   "state subscribers to wait for before step 0 (controllers + recorder)"),
+        wait_for_recorder=param(node, "wait_for_recorder", d.wait_for_recorder, as_bool,
+                                "also wait for readers of rotor_thrust, odom, /clock, /diagnostics"),
+        settle_time=param(node, "settle_time", d.settle_time, as_float,
+                          "wall seconds the graph must stay matched before the first step"),
+        realtime_priority=param(node, "realtime_priority", d.realtime_priority, as_int,
+                                "1..99: SCHED_FIFO for every thread (needs CAP_SYS_NICE); 0 = normal"),
+        exit_when_done=param(node, "exit_when_done", d.exit_when_done, as_bool,
+                             "exit once the run is over (after duration)"),
+        stop_on_exit=param(node, "stop_on_exit", d.stop_on_exit, as_bool,
+                           "end the run when the vehicle leaves the 10 m box (Eq. 4.20)"),
+        diagnostics_period=param(node, "diagnostics_period", d.diagnostics_period, as_float,
+                                 "sim seconds between /diagnostics reports"),
+        recorder_max_lag=param(node, "recorder_max_lag", d.recorder_max_lag, as_float,
+                               "lockstep: sim seconds the sim may run ahead of recorder/progress; 0 = never wait"),
     )
 
 

@@ -213,6 +213,27 @@ def test_help_prints_the_parameters_without_starting_ros(which: str, names: list
         assert "(parameter out (the run file) is required)" in proc.stdout
 
 
+@pytest.mark.parametrize("module", ["sim_node.node", "controller_nodes.node", "controller_nodes.mux",
+                                    "runlog.recorder_node"])
+def test_every_parameter_has_a_description(module: str) -> None:
+    """What ``ros2 param describe`` shows (ParameterDescriptor.description), and --help beside each default."""
+    import importlib
+
+    from birotor.ros_util import DeclaredParameters, node_usage
+
+    declared = DeclaredParameters()
+    try:
+        importlib.import_module(module).config_from_parameters(declared)
+    except ValueError:  # the recorder's out is required: declared all the same
+        pass
+    empty = [name for name, text in declared.descriptions.items() if not text.strip()]
+    assert not empty and len(declared.descriptions) == len(declared.declared) > 5, (empty, declared.descriptions)
+    usage = node_usage(module, "x")
+    for name, text in declared.descriptions.items():
+        (line,) = [line for line in usage.splitlines() if line.split()[:1] == [name]]
+        assert line.endswith(text), line
+
+
 def test_help_of_an_installed_executable_and_after_ros_args() -> None:
     """ros_pkgs' executables call main() with sys.argv (ros2 run birotor_sim sim_node --help); after
     --ros-args a --help is rcl's, not ours."""

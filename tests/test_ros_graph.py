@@ -581,7 +581,7 @@ def _call(probe: _Probe, client, request, attempts: int = 3):
     """A service call that is sent again when its answer does not come within 5 s: wait_for_service sees the
     server's request reader only, and an answer sent before the server's response writer matched the
     client's reader is lost (rclpy's known start-up race; failed once in a fresh clone beside another job).
-    Both calls here are idempotent (a get, a refused set)."""
+    The calls here are idempotent (a get, a describe, a refused set)."""
     for _ in range(attempts):
         future = client.call_async(request)
         if probe.spin_until(future.done, 5):
@@ -596,7 +596,7 @@ def test_parameters_are_readable_and_read_only_and_sim_time_needs_no_clock_subsc
     is dropped (birotor.ros_util.SimClock: the node sets its clock from its own stamps)."""
     from rcl_interfaces.msg import Parameter as ParameterMsg
     from rcl_interfaces.msg import ParameterType, ParameterValue
-    from rcl_interfaces.srv import GetParameters, SetParameters
+    from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
 
     graph.start_node("sim", "sim", {"use_sim_time": True, "mode": "realtime", "duration": 0.0,
                                     "wait_for_subscribers": 0, "wait_for_recorder": False})
@@ -612,6 +612,11 @@ def test_parameters_are_readable_and_read_only_and_sim_time_needs_no_clock_subsc
         future = _call(probe, put, SetParameters.Request(parameters=[ParameterMsg(name="mode", value=value)]))
         (result,) = future.result().results
         assert not result.successful and "read-only" in result.reason, result
+        describe = probe.node.create_client(DescribeParameters, "sim/describe_parameters")
+        assert describe.wait_for_service(timeout_sec=10)
+        future = _call(probe, describe, DescribeParameters.Request(names=["command_timeout"]))
+        (descriptor,) = future.result().descriptors  # ros2 param describe
+        assert descriptor.read_only and "cuts the motors" in descriptor.description, descriptor
         # The graph cache learns a node's endpoints a moment after its services answer (seen once in a
         # fresh clone: NodeNameNonExistentError): wait until it lists the sim's command subscription.
         subs: dict[str, list[str]] = {}
