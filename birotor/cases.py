@@ -24,9 +24,11 @@ The cases:
   ``InitialStateDistribution.vanilla(3.0)`` with the fixed seed :data:`CASE2_SEED`; the same
   start positions for every vehicle and controller. Policies preferably vanilla-trained.
 * **Case 3** (thesis 6.4, Figs. 6.20, 6.22): the vanilla and the curriculum policy (no tail)
-  from (2, 0) for 5 s; both kinds must exist. Every vanilla policy without tail flies (the
-  shipped ones: Case 2's, and one trained with the curriculum's recipe, so that only the
-  strategy differs), each compared with the curriculum one; the table names each recipe.
+  from (2, 0) for 5 s; both kinds must exist. Every vanilla and every curriculum policy without
+  tail flies (the shipped vanilla ones: Case 2's, and one trained with the curriculum's recipe,
+  so that only the strategy differs), each curriculum one compared with each vanilla one; the
+  table names each recipe. Where a strategy has several, the first by name flies under the
+  strategy's label, the others under their file names.
 
 Decisions where the thesis is silent (documented in the report too):
 
@@ -38,7 +40,7 @@ Decisions where the thesis is silent (documented in the report too):
   episodes (an escaped episode keeps counting as far away, not as vanished).
 * Policies are found by their description (``vehicle.tail``, ``training.config.strategy``),
   not by their file names; among several of the same kind the first by name is used (except
-  for Case 3's vanilla policies, above).
+  in Case 3, above).
 """
 
 from __future__ import annotations
@@ -493,6 +495,11 @@ def plan_case(options: CaseOptions, runs_dir: Path) -> Plan:
         for strategy, pfs in chosen.items():
             for k, pf in enumerate(pfs):
                 choice = ControllerChoice("policy", False, pf.path, strategy, pf.path.stem if k else None, pf.config)
+                # A second one is named by its file, which may be the first one's label (a_vanilla and
+                # vanilla_no_tail): refused, not one run silently replacing the other.
+                if choice.label in plan.choices:
+                    raise ValueError(f"case 3: {pf.path} and {plan.choices[choice.label].policy_path} would both fly "
+                                     f"as {choice.label}; rename one of them")
                 path = runs_dir / f"{choice.label}.mcap"
                 plan.choices[choice.label] = choice
                 plan.groups[choice.label] = [

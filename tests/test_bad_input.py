@@ -386,6 +386,10 @@ def test_fly_takes_its_start_as_rollout_does() -> None:
         assert fly_cmd.plan_from_args(fly_args(**overrides)).start == rollout_start(**overrides), overrides
     assert fly_cmd.plan_from_args(fly_args()).start[:2] == (2.0, 0.0)
     assert fly_cmd.plan_from_args(fly_args(seed=5)).start[:2] != (2.0, 0.0)
+    # The drawn positions are errors (SPEC 2: a goal is a shift of coordinates): around --goal, the rest the same.
+    shifted = fly_cmd.plan_from_args(fly_args(seed=5, goal=(4.0, -1.0))).start
+    assert shifted == rollout_start(seed=5, goal=(4.0, -1.0))
+    np.testing.assert_allclose(np.subtract(shifted, rollout_start(seed=5)), [4.0, -1.0, 0, 0, 0, 0], atol=1e-12)
 
 
 def _cli(*argv: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:

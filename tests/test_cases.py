@@ -137,6 +137,16 @@ def test_case3_flies_every_vanilla_policy_against_the_curriculum(tmp_path, capsy
     assert "Gaussian noise, constant step size" in report  # the training column (the description's config)
 
 
+def test_case3_refuses_two_policies_that_would_fly_under_one_label(tmp_path, capsys):
+    _policy(tmp_path, "a_vanilla", False, "vanilla", seed=1)  # first by name: policy_vanilla_no_tail
+    _policy(tmp_path, "vanilla_no_tail", False, "vanilla", seed=4)  # named by its file: the same label
+    _policy(tmp_path, "c", False, "curriculum", seed=2)
+    assert main(["cases", "3", "--out", str(tmp_path / "c3"), "--policy-dir", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "would both fly as policy_vanilla_no_tail" in err and "a_vanilla" in err, err
+    assert not (tmp_path / "c3").exists()
+
+
 def test_case3_pairs_the_policies_trained_with_the_same_recipe(tmp_path, capsys):
     """Every curriculum policy against every vanilla one; a pair whose configs differ in the strategy
     only (its own budget and steps aside) is marked and counted: the strategies' own comparison."""

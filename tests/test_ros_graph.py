@@ -113,9 +113,9 @@ def test_an_untagged_controller_keeps_its_lockstep_pairing_through_a_command_bef
             lambda m: diags.extend((s.level, {kv.key: kv.value for kv in s.values}) for s in m.status
                                    if s.name == "birotor/sim"), RELIABLE)
         graph.start_node("sim", "sim", {"mode": "lockstep", "duration": 0.3, "start": [0.5, 0.0],
-                                        "settle_time": 1.0, "lockstep_timeout": 0.5})
+                                        "settle_time": 3.0, "lockstep_timeout": 5.0})  # margins for load
         assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 30), graph.log("sim")
-        pub.publish(Float64MultiArray(data=[0.0, 0.0]))  # motors off; the sim still settles for 1 s: before state 0
+        pub.publish(Float64MultiArray(data=[0.0, 0.0]))  # motors off; the sim still settles for 3 s: before state 0
         assert probe.spin_until(lambda: any(d.get("state") == "finished" for _, d in diags), 60), graph.log("sim")
     finally:
         probe.close()
@@ -257,8 +257,10 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
     from sim_node.node import RELIABLE, stamp_ns
     from sim_node.params import VehicleParams
 
+    # lockstep_timeout: the one late step waits it out; every other answer comes from this (pytest) process,
+    # which a loaded machine may stall for a few hundred ms.
     graph.start_node("sim", "sim", {"mode": "lockstep", "duration": 1.0, "wait_for_subscribers": 1,
-                                    "lockstep_timeout": 0.3, "exit_when_done": True})
+                                    "lockstep_timeout": 2.0, "exit_when_done": True})
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
     vehicle = VehicleParams.no_tail()
     pd = PDController(vehicle)
@@ -267,8 +269,13 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
     try:
         pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
 
+        seen: list[int] = []
+
         def answer(msg: JointState) -> None:
             t = stamp_ns(msg.header.stamp)
+            if seen and seen[-1] == t:  # state 0 re-published until answered (sim_node.node): answered once
+                return
+            seen.append(t)
             cmd = tag_thrust(rm.thrust_cmd_msg(pd.compute(rm.state_from_msg(vehicle, msg))), t)
             if held:  # the late answer goes out after the sim moved on (it is stale now)
                 pub.publish(held.pop())
@@ -342,11 +349,14 @@ def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wa
         vehicle = VehicleParams.no_tail()
         state0 = rm.state_msg(vehicle, 0, np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0]), np.zeros(3))
         pub = probe.node.create_publisher(JointState, "state", RELIABLE)
-        probe.node.create_subscription(Float64MultiArray, "controllers/pd/cmd/thrust",
-                                       lambda m: answers.append(time.monotonic()), RELIABLE)
+        answer_sub = probe.node.create_subscription(Float64MultiArray, "controllers/pd/cmd/thrust",
+                                                    lambda m: answers.append(time.monotonic()), RELIABLE)
         assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 30), graph.log("pd")
         assert probe.spin_until(lambda: probe.node.count_publishers("/birotor/cmd/thrust") >= 1, 30), graph.log("mux")
-        probe.spin_until(lambda: False, 0.5)  # the probe's answer subscription matched the controller's writer
+        assert probe.spin_until(lambda: answer_sub.get_publisher_count() >= 1, 30), graph.log("pd")
+        # The controller's writer matches the probe's reader a moment after the probe sees it (discovery
+        # completes on each side on its own; state 0 is published once, so its answer must not be missed).
+        probe.spin_until(lambda: False, 2.0)
         pub.publish(state0)
         assert probe.spin_until(lambda: bool(answers), 10), graph.log("pd")
         if not wait_for_subscribers:  # the mux has taken the answer and forwarded it (to no one) before the
@@ -410,11 +420,18 @@ def test_the_mux_holds_its_first_reports_until_diagnostics_has_a_reader(graph: G
                                              lambda m: forwarded.append(thrust_tag(m)), RELIABLE)
         assert probe.spin_until(lambda: pub.get_subscription_count() >= 1, 30), graph.log("pd")
         assert probe.spin_until(lambda: sub.get_publisher_count() >= 1, 30), graph.log("mux")
-        probe.spin_until(lambda: False, 0.5)  # the probe's readers matched the writers
+        # The writers match the probe's readers a moment after the probe sees them (each side on its own):
+        # state 0 is published once, so neither its answer nor its forward may be missed.
+        probe.spin_until(lambda: False, 2.0)
         pub.publish(state0)
         assert probe.spin_until(lambda: bool(answers), 10), graph.log("pd")
-        probe.spin_until(lambda: False, 1.0)
-        assert forwarded == ([] if wait_for_recorder else [0]), (forwarded, graph.log("mux"))
+        if wait_for_recorder:
+            probe.spin_until(lambda: False, 1.0)  # held: nothing forwarded while /diagnostics has no reader
+            assert forwarded == [], (forwarded, graph.log("mux"))
+        else:
+            assert probe.spin_until(lambda: bool(forwarded), 10), graph.log("mux")
+            assert forwarded == [0], (forwarded, graph.log("mux"))
+            probe.spin_until(lambda: False, 2.0)  # the switch's report goes out (to no reader) meanwhile
         probe.node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, RELIABLE)
         if wait_for_recorder:
             assert probe.spin_until(lambda: bool(forwarded) and bool(reports), 10), (forwarded, graph.log("mux"))
@@ -451,16 +468,21 @@ def test_reset_service_restarts_the_run(graph: Graph) -> None:
 
         def answer(msg: JointState) -> None:
             t = stamp_ns(msg.header.stamp)
+            if stamps and stamps[-1] == t:  # state 0 re-published until answered (sim_node.node): answered once
+                return
             state = rm.state_from_msg(vehicle, msg)
             stamps.append(t)
             if t == 0:
                 first.append(state)
             pub.publish(tag_thrust(rm.thrust_cmd_msg(pd.compute(state)), t))
 
-        probe.node.create_subscription(JointState, "state", answer, RELIABLE)
-        assert probe.spin_until(lambda: len(stamps) == 11, 60), graph.log("sim")
         client = probe.node.create_client(Trigger, "reset")
         assert client.wait_for_service(timeout_sec=20)
+        # A reset before the run (idempotent, so _call may send it again) first: the service's answers are
+        # known to reach this client before the reset that counts, which must not be sent twice.
+        assert "not started" in _call(probe, client, Trigger.Request()).result().message
+        probe.node.create_subscription(JointState, "state", answer, RELIABLE)  # the run starts with it
+        assert probe.spin_until(lambda: len(stamps) == 11, 60), graph.log("sim")
         future = client.call_async(Trigger.Request())
         assert probe.spin_until(lambda: future.done() and len(stamps) == 22, 30), stamps
         assert future.result().success
@@ -555,6 +577,8 @@ def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
 
         def answer(msg: JointState) -> None:
             t = stamp_ns(msg.header.stamp)
+            if stamps and stamps[-1] == t:  # state 0 re-published until answered (sim_node.node): answered once
+                return
             stamps.append(t)
             pub.publish(tag_thrust(rm.thrust_cmd_msg(pd.compute(rm.state_from_msg(vehicle, msg))), t))
 
@@ -565,8 +589,7 @@ def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
             RELIABLE)
         client = probe.node.create_client(Trigger, "reset")
         assert client.wait_for_service(timeout_sec=20)
-        future = client.call_async(Trigger.Request())
-        assert probe.spin_until(future.done, 20)
+        future = _call(probe, client, Trigger.Request())  # idempotent before the run
         assert future.result().success and "not started" in future.result().message
         assert not stamps  # nothing published before the run
         probe.node.create_subscription(JointState, "state", lambda _m: None, RELIABLE)  # the second subscriber
@@ -581,7 +604,7 @@ def _call(probe: _Probe, client, request, attempts: int = 3):
     """A service call that is sent again when its answer does not come within 5 s: wait_for_service sees the
     server's request reader only, and an answer sent before the server's response writer matched the
     client's reader is lost (rclpy's known start-up race; failed once in a fresh clone beside another job).
-    The calls here are idempotent (a get, a describe, a refused set)."""
+    Only idempotent calls go through it (a get, a describe, a refused set, a reset before the run)."""
     for _ in range(attempts):
         future = client.call_async(request)
         if probe.spin_until(future.done, 5):

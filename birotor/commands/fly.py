@@ -143,7 +143,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--network", action="store_true",
                         help="open discovery to the subnet (default: this host only)")
     parser.add_argument("--seed", type=int,
-                        help="recorded in the run; without --start it draws the start state (as birotor rollout)")
+                        help="recorded in the run; without --start it draws the start around --goal (as rollout)")
     parser.add_argument("--json", action="store_true", help="print the evaluation as one JSON object")
     parser.add_argument("--logs", type=Path, metavar="DIR", help="keep the nodes' parameter files and logs here")
 

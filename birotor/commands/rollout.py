@@ -46,7 +46,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="run file to write (default runs/<controller>_<tail|no_tail>.mcap)")
     parser.add_argument("--gains", type=Path, metavar="YAML", help="PD gains file (default: the shipped gains)")
     parser.add_argument("--policy", metavar="FILE", help="policy file (.npz/.json) or the name of a shipped policy")
-    parser.add_argument("--seed", type=int, help="recorded in the run; without --start it draws the start state")
+    parser.add_argument("--seed", type=int,
+                        help="recorded in the run; without --start it draws the start state around --goal")
 
 
 def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimConfig):  # -> Controller
@@ -70,12 +71,14 @@ def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimCon
 
 def start_state(args: argparse.Namespace, vehicle: VehicleParams) -> np.ndarray:
     """The start state of ``--start`` (the rest zero), else one ``--seed`` draws (Case 2's distribution,
-    p_max 3), else (2, 0); ``birotor fly`` takes it so too."""
+    p_max 3, around ``--goal``: the distribution's positions are errors, SPEC 2), else (2, 0);
+    ``birotor fly`` takes it so too."""
     start = np.zeros(vehicle.state_dim)
     if args.start is not None:
         start[:2] = args.start
     elif args.seed is not None:
         start = InitialStateDistribution.vanilla(3.0).sample(np.random.default_rng(args.seed), vehicle)
+        start[:2] += np.asarray(args.goal, dtype=float)
     else:
         start[:2] = DEFAULT_START
     return start
