@@ -2,43 +2,29 @@
 
 Subscribes (``raw=True``: the CDR bytes are written as they came, nothing is decoded but a
 stamp) to ``/clock``, ``state``, ``rotor_thrust``, ``odom``, ``cmd/thrust``, ``cmd/tail_torque``
-(tail) and ``/diagnostics``, and writes them with :class:`runlog.writer.RunWriter`: the same
-format as ``birotor rollout`` (log and publish time = sim time, ns; see :mod:`runlog.rollout`):
-
-* ``/clock``, ``state``, ``odom``, ``/diagnostics``: their own stamp (read from the CDR bytes:
-  the stamp is the first field);
-* ``rotor_thrust``: the step it carries in its layout label (the simulator tags it like a
-  lockstep command, :func:`sim_node.ros_messages.rotor_thrust_msg`); an untagged one: the
-  stamp of the latest state or ``/clock`` served;
-* ``cmd/thrust``: the stamp of the state it answers (its lockstep tag, :mod:`sim_node.node`;
-  an untagged command: the latest state's stamp);
-* ``cmd/tail_torque``: held in a FIFO until a thrust comes and logged with that thrust's time
-  (controllers publish the tail torque first, but the thrust may arrive after the next torque:
-  :class:`sim_node.lockstep.TailPairing`); never dated by the latest state.
+(tail) and ``/diagnostics``, and hands each message to :class:`runlog.recording.RecordingCore`
+(rclpy-free), which dates it, marks sim time jumping back and writes it with
+:class:`runlog.writer.RunWriter`: the same format as ``birotor rollout`` (log and publish time =
+sim time, ns; the rules per topic, the ``time_jump`` marks and when channels are written are in
+:mod:`runlog.recording`).
 
 Memory stays flat: the writer closes a chunk every second of sim time, nothing else is kept.
+A file left by a killed recorder (``RUN.mcap.part``) has no channel for a topic that was still
+silent (channels are written with their first message), and neither has its recovered copy
+(``birotor recover``).
 
-Channels: each is written with its topic's first message, carrying the QoS its publishers offer
-(as rosbag2 records them; by then they are matched); topics that never had a message are listed
-at close. So a file left by a killed recorder (``RUN.mcap.part``) has no channel for a topic
-that was still silent, and neither has its recovered copy (``birotor recover``).
+Progress: every ``PROGRESS_EVERY`` states written (:mod:`runlog.recording`), the recorder publishes
+the latest one's stamp on ``recorder/progress`` (rosgraph_msgs/Clock, not recorded). In lockstep
+the simulator does not run more than ``recorder_max_lag`` of sim time ahead of it
+(:class:`sim_node.lockstep.RecorderPacer`): on a loaded machine the loop waits for the recorder
+instead of overflowing the DDS queues.
 
-Progress: every ``PROGRESS_EVERY`` states written, the recorder publishes the latest one's stamp on
-``recorder/progress`` (rosgraph_msgs/Clock, not recorded). In lockstep the simulator does not run
-more than ``recorder_max_lag`` of sim time ahead of it (:class:`sim_node.lockstep.RecorderPacer`):
-on a loaded machine the loop waits for the recorder instead of overflowing the DDS queues.
+Sim time jumping back (the simulator restarted, or its ``reset`` service was called): the run goes
+on in the same file, marked (``time_jump`` records, :mod:`runlog.recording`). One file per run of
+the simulator would be the alternative; one file keeps ``birotor fly --out RUN.mcap`` the one file
+it names, and a reader that wants the segments splits at the marks (states are written in arrival
+order, ``log_time_order=False``).
 
-Sim time jumping backwards (the simulator restarted, or its ``reset`` service was called): the
-run goes on in the same file, marked. On a /clock, state or odom stamped earlier than the
-previous one of its topic (or a /diagnostics stamp well behind the latest step) the
-recorder closes the current chunk (so the writer's chunk timing starts again from the new time
-and chunks keep closing every second) and writes a metadata record ``time_jump`` (the n-th
-jump after the first: ``time_jump.<n>``) with ``from_ns`` (the last state's stamp), ``to_ns``
-(the new one), ``jump`` (n) and ``message_index`` (messages written before it). One file per run
-of the simulator would be the alternative; one file keeps ``birotor fly --out RUN.mcap`` the one
-file it names, and a reader that wants the segments splits at the marks (states are written in
-arrival order, ``log_time_order=False``). Each topic is compared with itself: ``/clock`` (another
-writer) may arrive a step behind the state without any restart.
 Every parameter is checked before the file is created: a refused start (a bad value, a misspelled
 parameter name) touches nothing.
 SIGINT or SIGTERM: serve what is already queued (until the graph has been quiet for 0.5 s,
@@ -77,6 +63,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -100,15 +87,13 @@ from birotor.ros_util import (
     param,
     process_threads,
 )
-from runlog.writer import GRAPH_WRITER_QOS, RunWriter, create_exclusive, existing_run, offered_qos
+from runlog.recording import RecordingCore
+from runlog.writer import RunWriter, create_exclusive, existing_run, offered_qos
 from sim_node import cdr
 from sim_node import ros_messages as rm
-from sim_node.lockstep import TailPairing, thrust_tag_raw
 from sim_node.params import VehicleParams
 
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
-JUMP_SLACK_NS = 500_000_000  # a /diagnostics stamp this far behind the latest step: sim time jumped back
-PROGRESS_EVERY = 10  # states written between two recorder/progress reports (the sim's RecorderPacer)
 DEFAULT_NICE = 0  # the recorder's scheduling niceness: unchanged (module doc, "Priority")
 DRAIN_QUIET_S = 0.5  # at SIGINT/SIGTERM: serve until nothing arrived for this long (at most 2 s)
 
@@ -213,34 +198,27 @@ class RecorderNode(Node):
         # is created: a refused start must not touch out (module doc). The file is created last.
         check_parameters(self)
         lower_priority(self.cfg.nice)
-        self.last_state_ns = 0
-        self.last_step_ns = 0  # the latest state or /clock stamp
-        self.tails = TailPairing()
-        self._last_state: bytes | None = None
-        self.jumps = 0
-        self._last_by_topic: dict[str, int] = {}
-        self._tail_topic = ""
-        self.counts: dict[str, int] = {}
-        self._unregistered: dict[str, str] = {}  # topic -> type of a channel not written yet
         self.sim_clock = SimClock(self)  # use_sim_time: the clock follows the stamps recorded
         self.executor_ = LeanExecutor(self)
-        self._topics: dict[str, str] = {}
+        self._types: dict[str, str] = {}  # topic -> message type, of every subscription
         v = self.cfg.vehicle
+        C = RecordingCore
         self.other_subs = [
-            self._subscribe(rm.CLOCK_TOPIC, rm.Clock, rm.CLOCK_TYPE, self._on_clock),
-            self._subscribe("rotor_thrust", Float64MultiArray, rm.RELATIVE_TOPICS["rotor_thrust"], self._at_state),
-            self._subscribe("odom", rm.Odometry, rm.RELATIVE_TOPICS["odom"], self._stamped),
-            self._subscribe(DIAGNOSTICS_TOPIC, _diag_type(), DIAGNOSTICS_TYPE, self._stamped),
+            self._subscribe(rm.CLOCK_TOPIC, rm.Clock, rm.CLOCK_TYPE, C.clock),
+            self._subscribe("rotor_thrust", Float64MultiArray, rm.RELATIVE_TOPICS["rotor_thrust"], C.rotor_thrust),
+            self._subscribe("odom", rm.Odometry, rm.RELATIVE_TOPICS["odom"], C.stamped),
+            self._subscribe(DIAGNOSTICS_TOPIC, _diag_type(), DIAGNOSTICS_TYPE, C.diagnostics),
         ]
         if v.tail:
-            self.other_subs.append(
-                self._subscribe("cmd/tail_torque", rm.Float64, rm.RELATIVE_TOPICS["cmd/tail_torque"], self._tail))
-        self.other_subs.append(
-            self._subscribe("cmd/thrust", Float64MultiArray, rm.RELATIVE_TOPICS["cmd/thrust"], self._command))
+            self.other_subs.append(self._subscribe("cmd/tail_torque", rm.Float64, rm.RELATIVE_TOPICS["cmd/tail_torque"],
+                                                   C.tail))
+        self.other_subs.append(self._subscribe("cmd/thrust", Float64MultiArray, rm.RELATIVE_TOPICS["cmd/thrust"],
+                                               C.command))
         self.state_sub: Any = None
         self.pub_progress = self.create_publisher(rm.Clock, "recorder/progress", RELIABLE)
-        self._states = 0
-        self.writer = self._open_writer()  # last: whatever failed above left no file behind
+        self.core = RecordingCore(self._open_writer(), self._offered, self.get_logger().warning)  # the file: last
+        for topic, type_name in self._types.items():
+            self.core.add_topic(topic, type_name)
 
     def _open_writer(self) -> RunWriter:
         """The run file, created exclusively (:func:`create_out`). A recording into RUN.mcap.part
@@ -255,102 +233,30 @@ class RecorderNode(Node):
                 out.unlink(missing_ok=True)
             raise
 
-    def _subscribe(self, name: str, msg_type: Any, type_name: str, handler: Any) -> Any:
-        holder: dict[str, str] = {}
-        sub = self.create_subscription(msg_type, name, lambda data: handler(holder["topic"], data), RECORDING,
-                                       raw=True)
+    def _subscribe(self, name: str, msg_type: Any, type_name: str,
+                   handler: Callable[[RecordingCore, str, bytes], Any]) -> Any:
+        """A raw subscription whose messages go to ``handler(self.core, topic, data)`` (the core exists
+        once ``__init__`` is done, before anything is served); its topic and type in ``_types``."""
+        topic = ""
+
+        def serve(data: Any) -> None:  # raw=True: the CDR bytes (rclpy's type says the message class)
+            handler(self.core, topic, data)
+
+        sub = self.create_subscription(msg_type, name, serve, RECORDING, raw=True)
         topic = sub.topic_name
-        holder["topic"] = topic
-        self._unregistered[topic] = type_name  # registered with its first message (_register)
-        self.counts[topic] = 0
+        self._types[topic] = type_name
         return sub
 
-    def _register(self, topic: str) -> None:
-        """Write the topic's channel, with the QoS its publishers offer (as rosbag2 records them);
-        at the first message the publishers are matched. None found (gone by then): the profile
-        of the graph's writers (runlog.writer.GRAPH_WRITER_QOS)."""
-        type_name = self._unregistered.pop(topic)
+    def _offered(self, topic: str) -> list[Any]:
+        """The QoS its publishers offer (as rosbag2 records them; at the first message they are matched)."""
         try:
-            profiles = [offered_qos(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)]
+            return [offered_qos(info.qos_profile) for info in self.get_publishers_info_by_topic(topic)]
         except Exception:  # the context already shut down (close() after a signal): the file comes first
-            profiles = []
-        self.writer.add_channel(topic, type_name, profiles or [GRAPH_WRITER_QOS])
+            return []
 
-    # --- handlers (raw CDR bytes) ---------------------------------------------------------
-    def _write(self, topic: str, data: bytes, t_ns: int) -> None:
-        if topic in self._unregistered:
-            self._register(topic)
-        self.writer.write(topic, data, t_ns)
-        self.counts[topic] += 1
-
-    def _stamped(self, topic: str, data: bytes) -> None:
-        t = cdr.stamp_ns(data)
-        self._watch_time(topic, t)
-        self._write(topic, data, t)
-
-    def _on_clock(self, topic: str, data: bytes) -> None:
-        t = cdr.stamp_ns(data)
-        self._watch_time(topic, t)
-        self.last_step_ns = t
-        self._write(topic, data, t)
-
-    def _state(self, topic: str, data: bytes) -> None:
-        if data == self._last_state:  # state 0 re-published while the sim awaits its answer (sim_node.node)
-            return
-        self._last_state = bytes(data)
-        t = cdr.stamp_ns(data)
-        self._watch_time(topic, t)
-        self.last_state_ns = self.last_step_ns = t
-        self._write(topic, data, t)
-        self._states += 1
-        if self._states % PROGRESS_EVERY == 0:
-            self.pub_progress.publish(cdr.clock(t))
-
-    def _watch_time(self, topic: str, t: int) -> None:
-        """Mark a jump back of sim time (module doc) by whichever message shows it first: a stamp
-        earlier than the previous one of the same topic (/clock, state, odom: one writer each, in
-        order), or for /diagnostics (several writers, the mux's stamp lags a step) one more than
-        ``JUMP_SLACK_NS`` before the latest step."""
-        last = self._last_by_topic.get(topic)
-        if topic == DIAGNOSTICS_TOPIC:
-            jumped = t < self.last_step_ns - JUMP_SLACK_NS
-        else:
-            jumped = last is not None and t < last
-        if jumped:
-            self._time_jump(max(self.last_step_ns, last or 0), t)
-            for name in self._last_by_topic:  # a new epoch: the other topics' first stamps are no jump
-                self._last_by_topic[name] = t
-            self.last_state_ns = self.last_step_ns = t
-        self._last_by_topic[topic] = t
-
-    def _time_jump(self, from_ns: int, to_ns: int) -> None:
-        """Sim time went backwards: mark it and restart the writer's chunk timing (module doc)."""
-        self.jumps += 1
-        self.writer.flush()
-        name = "time_jump" if self.jumps == 1 else f"time_jump.{self.jumps}"
-        self.writer.add_metadata_record(name, {
-            "from_ns": str(from_ns), "to_ns": str(to_ns), "jump": str(self.jumps),
-            "message_index": str(self.writer.messages_written)})
-        self.get_logger().warning(f"sim time jumped back from {from_ns / 1e9:.3f} s to {to_ns / 1e9:.3f} s "
-                                  f"(simulator restarted): marked in the run file as {name}")
-
-    def _at_state(self, topic: str, data: bytes) -> None:
-        # Tagged rotor thrust carries its step; an untagged one (another simulator) is dated
-        # by the latest state or /clock.
-        tag = thrust_tag_raw(data)
-        self._write(topic, data, self.last_step_ns if tag is None else tag)
-
-    def _tail(self, topic: str, data: bytes) -> None:
-        self._tail_topic = topic
-        for payload, t in self.tails.on_tail(data, self.last_state_ns):
-            self._write(topic, payload, t)
-
-    def _command(self, topic: str, data: bytes) -> None:
-        tag = thrust_tag_raw(data)
-        t = self.last_state_ns if tag is None else tag
-        for payload, t_tail in self.tails.on_thrust(t):
-            self._write(self._tail_topic, payload, t_tail)
-        self._write(topic, data, t)
+    def _on_state(self, topic: str, data: bytes) -> None:
+        if self.core.state(topic, data):
+            self.pub_progress.publish(cdr.clock(self.core.last_state_ns))
 
     # --- loop -----------------------------------------------------------------------------
     def run(self) -> int:
@@ -359,10 +265,12 @@ class RecorderNode(Node):
             while not Stop.requested and not all(s.get_publisher_count() >= 1 for s in self.other_subs):
                 spin(0.02)
         if not Stop.requested:
-            self.state_sub = self._subscribe("state", rm.JointState, rm.RELATIVE_TOPICS["state"], self._state)
+            self.state_sub = self._subscribe("state", rm.JointState, rm.RELATIVE_TOPICS["state"],
+                                             lambda _core, topic, data: self._on_state(topic, data))
+            self.core.add_topic(self.state_sub.topic_name, rm.RELATIVE_TOPICS["state"])
         while not Stop.requested:
             spin(0.1)
-            self.sim_clock.set(self.last_step_ns)
+            self.sim_clock.set(self.core.last_step_ns)
         # Drain what is already on its way, then close the file. Quiet for DRAIN_QUIET_S: longer than
         # a repair takes (a sample lost to a full shared-memory port is resent after the writer's
         # next heartbeat, at most 100 ms, once its 50 ms NACK suppression is over:
@@ -376,13 +284,10 @@ class RecorderNode(Node):
 
     def close(self) -> None:
         try:
-            for payload, t in self.tails.flush(self.last_state_ns):  # torques whose thrust never came
-                self._write(self._tail_topic, payload, t)
-            for topic in list(self._unregistered):  # topics without a message: listed all the same
-                self._register(topic)
+            self.core.finish()
         finally:
-            self.writer.close()  # whatever happened above, the file gets its summary
-        summary = ", ".join(f"{t} {n}" for t, n in self.counts.items())
+            self.core.writer.close()  # whatever happened above, the file gets its summary
+        summary = ", ".join(f"{t} {n}" for t, n in self.core.counts.items())
         print(f"recorder: wrote {self.cfg.out}: {summary}", file=sys.stderr, flush=True)
 
 
