@@ -199,6 +199,16 @@ def test_robot_state_publisher_gets_the_urdf_and_the_sims_joint_states(graph: An
     assert not [s for s in graph.full_graph(graph.LaunchOptions()) if s.package == "robot_state_publisher"]
 
 
+@pytest.mark.parametrize(("mode", "nice"), [("lockstep", 10), ("realtime", 0)])
+def test_the_launched_recorder_yields_the_cpu_as_fly_s_does(graph: Any, mode: str, nice: int) -> None:
+    """The launch graph's recorder parameters come from birotor fly's own plan (FlyPlan.recorder_params):
+    niceness 10 in lockstep (runlog.recorder_node, "Priority"); before, the launched one ran at 0."""
+    (recorder,) = [s for s in graph.full_graph(graph.LaunchOptions.from_strings({"mode": mode}))
+                   if s.name == "recorder"]
+    assert recorder.parameters["nice"] == nice and recorder.parameters["use_sim_time"] is True
+    assert set(recorder.parameters) == {"use_sim_time", "out", "tail", "metadata_json", "nice"}
+
+
 @pytest.mark.parametrize(("values", "message"), [
     ({"tail": "maybe"}, "tail must be true or false"),
     ({"start": "[1.0, nan]"}, "start must be a non-empty list of finite numbers"),

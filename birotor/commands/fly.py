@@ -104,6 +104,14 @@ class FlyPlan:
     def controller_params(self, spec: ControllerSpec) -> dict[str, Any]:
         return {**spec.params(self.vehicle, self.goal, self.config), "realtime_priority": self.realtime_priority}
 
+    def recorder_params(self, out: Path, metadata: dict[str, str]) -> dict[str, Any]:
+        """``metadata``: ``{"metadata_file": PATH}`` or ``{"metadata_json": TEXT}`` (the run description)."""
+        return {
+            "use_sim_time": True, "out": str(out), "tail": self.vehicle.tail, **metadata,
+            # lockstep: the recorder yields the CPU to the loop (runlog.recorder_node, "Priority")
+            "nice": 10 if self.mode == "lockstep" else 0,
+        }
+
     def mux_params(self, recorded: bool = True) -> dict[str, Any]:
         # use_sim_time as every node (INTERFACES.md); no /clock subscription (birotor.ros_util.SimClock).
         # wait_for_subscribers: the mux forwards once its outputs have matched the sim's command reader
@@ -314,11 +322,7 @@ def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, de
                     spec = replace(spec, gains_file=str(gains_file))
                 graph.start_node("controller", spec.name, plan.controller_params(spec))
             graph.start_node("mux", "mux", plan.mux_params())
-            graph.start_node("recorder", "recorder", {
-                "use_sim_time": True, "out": str(part), "metadata_file": str(meta_file), "tail": plan.vehicle.tail,
-                # lockstep: the recorder yields the CPU to the loop (runlog.recorder_node, "Priority")
-                "nice": 10 if plan.mode == "lockstep" else 0,
-            })
+            graph.start_node("recorder", "recorder", plan.recorder_params(part, {"metadata_file": str(meta_file)}))
             graph.start_node("sim", "sim", plan.sim_params())
             others = [n for n in graph.procs if n != "sim"]
             # Sim time runs at least 10x slower than the loop can in lockstep on a loaded machine;

@@ -360,9 +360,8 @@ def _sim(opts: LaunchOptions, plan: Any, controllers: int) -> NodeSpec:
 
 
 def _recorder(opts: LaunchOptions, plan: Any) -> NodeSpec:
-    return NodeSpec("birotor_recorder", "recorder", "recorder", opts.namespace, {
-        "use_sim_time": True, "out": str(plan.out), "tail": opts.tail, "metadata_json": json.dumps(run_metadata(opts)),
-    })
+    params = plan.recorder_params(plan.out, {"metadata_json": json.dumps(run_metadata(opts))})
+    return NodeSpec("birotor_recorder", "recorder", "recorder", opts.namespace, params)
 
 
 def full_graph(opts: LaunchOptions) -> list[NodeSpec]:
