@@ -9,8 +9,12 @@ serializing them (``birotor cases 2`` spent most of its flying time there). No r
 Timing: step k is at ``t_k = k * dt_ns`` (integer nanoseconds, no float drift). At every
 ``t_k`` the simulator's messages (clock, state with the generalized forces of the step that
 ended there, actual rotor thrust, odometry); then the command the controller computed from
-state k, logged at ``t_k``, which acts on the step ``t_k -> t_{k+1}`` (Trajectory row k+1).
-The last state has no command after it.
+state k, logged at ``t_k`` and tagged with it (``answers_ns=<t_k>`` in its layout label, as the
+graph's controllers tag their answers, :mod:`sim_node.lockstep`), which acts on the step
+``t_k -> t_{k+1}`` (Trajectory row k+1). The last state has no command after it (a recorded
+graph run also holds the controller's answer to it, which nothing flies). Tested byte for byte
+against a lockstep ``birotor fly`` of the same controller and start (tests/test_determinism.py),
+``/diagnostics`` aside (wall-time figures).
 """
 
 from __future__ import annotations
@@ -95,7 +99,7 @@ def write_trajectory(
             write(t_odom, msgs.odom(t, x), t)
             if k + 1 < n:
                 command = commands[k + 1]
-                write(t_cmd, cdr.float64_array2(command[0], command[1]), t)
+                write(t_cmd, cdr.float64_array2(command[0], command[1], t), t)  # tagged as the graph's answers
                 if tail:
                     write(t_tail, cdr.float64(command[2]), t)
         count = writer.messages_written

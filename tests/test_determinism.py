@@ -139,3 +139,25 @@ def test_rotor_thrust_carries_its_step(two_flights: list) -> None:
     with open(two_flights[0][0].out, "rb") as f:
         for _schema, _channel, message in make_reader(f).iter_messages(topics=["/birotor/rotor_thrust"]):
             assert thrust_tag_raw(message.data) == message.log_time
+
+
+def test_a_rollout_writes_the_messages_the_graph_recorded(two_flights: list, tmp_path: Path) -> None:
+    """runlog.rollout: the same topics and bytes as the ROS graph records (its commands tagged as the
+    controllers' answers are), for the same controller and start; /diagnostics aside (wall-time figures)."""
+    from birotor.cli import main
+
+    (flight, _), _ = two_flights
+    out = tmp_path / "rollout.mcap"
+    assert main(["rollout", "--controller", "pd", "--start", "1.5", "-1.0", "--duration", str(DURATION),
+                 "--seed", "7", "--out", str(out)]) == 0
+    graph, rollout = _messages(flight.out), _messages(out)
+    assert set(rollout) == set(graph)
+    # The graph's controller also answers the last state, which nothing flies; a rollout has no such command.
+    assert len(graph["/birotor/cmd/thrust"]) == len(rollout["/birotor/cmd/thrust"]) + 1
+    graph["/birotor/cmd/thrust"].pop()
+    for topic in set(rollout) - {"/diagnostics"}:  # the reports: the sim's and the mux's wall-time figures
+        assert len(rollout[topic]) == len(graph[topic]), topic
+        times = [(t, p) for t, p, _ in graph[topic]]
+        assert [(t, p) for t, p, _ in rollout[topic]] == times, topic
+        same = sum(a[2] == b[2] for a, b in zip(rollout[topic], graph[topic], strict=True))
+        assert same == len(graph[topic]), (topic, same, len(graph[topic]))

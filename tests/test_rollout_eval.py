@@ -77,6 +77,7 @@ def test_every_message_decodes_as_rclpys_serialization_of_the_builders(rollout):
     from rclpy.serialization import deserialize_message, serialize_message
 
     from sim_node import ros_messages as rm
+    from sim_node.lockstep import tag_thrust
 
     path, traj = rollout
     v = traj.vehicle
@@ -89,7 +90,7 @@ def test_every_message_decodes_as_rclpys_serialization_of_the_builders(rollout):
         expected[("/birotor/rotor_thrust", t)] = rm.rotor_thrust_msg(traj.rotor_thrust[k], t)
         expected[("/birotor/odom", t)] = rm.odom_msg(v, t, traj.states[k])
         if k + 1 < len(traj.times):
-            expected[("/birotor/cmd/thrust", t)] = rm.thrust_cmd_msg(traj.commands[k + 1])
+            expected[("/birotor/cmd/thrust", t)] = tag_thrust(rm.thrust_cmd_msg(traj.commands[k + 1]), t)  # as answered
             if v.tail:
                 expected[("/birotor/cmd/tail_torque", t)] = rm.tail_cmd_msg(traj.commands[k + 1][2])
     seen = 0
