@@ -1304,7 +1304,7 @@ def _answer_case3(data: dict[str, dict[str, Any]]) -> str:
 def _report(options: CaseOptions, plan: Plan, ev: Evaluated, produced: dict[str, Any],
             comparison: list[dict[str, Any]] | None, tables: str, plots: list[Path], out: Path,
             sw: dict[str, str], modes: list[str], total: float) -> str:
-    titles = {1: "Case 1: horizontal step from (2, 0)", 2: "Case 2: 100 randomly started episodes",
+    titles = {1: "Case 1: horizontal step from (2, 0)", 2: f"Case 2: {options.episodes} randomly started episodes",
               3: "Case 3: curriculum vs vanilla training"}
     path_text = {"rollout": "in process (controller_nodes.runner + runlog.rollout.write_trajectory), no ROS graph",
                  "ros_graph": "the ROS 2 graph of `birotor fly` (sim node, controller node, command mux, recorder)"}

@@ -3,8 +3,9 @@
 A :class:`Controller` sees the *error* state (thesis ch. 3.1: "the state fed to the
 controller is itself the error"), in SPEC section 1 order, and returns the command in
 SI units: rotor thrusts ``[f_l, f_r]`` in N, plus the tail joint torque in N m for the
-tailed vehicle. The simulator node, the in-process runner and the evaluator depend
-only on this protocol (cf. stable-baselines3's ``PolicyPredictor``).
+tailed vehicle. The controller node, the in-process runner and ``birotor cases`` (which
+flies and evaluates every controller) depend only on this protocol (cf. stable-baselines3's
+``PolicyPredictor``); the simulator node never sees a controller, only its commands.
 
 A goal point other than the origin is a shift of coordinates: :func:`error_state`.
 """

@@ -89,13 +89,6 @@ def vehicle_from_metadata(metadata: Mapping[str, Any]) -> VehicleParams:
     return VehicleParams.from_dict(values)
 
 
-def sim_config_from_metadata(metadata: Mapping[str, Any]) -> SimConfig:
-    values = metadata.get("sim_config")
-    if not isinstance(values, dict):
-        return SimConfig()
-    return SimConfig(**values)
-
-
 def controller_type(desc: Any) -> str | None:
     """The ``type`` of a run record's controller description (``controller``, ``swap.controller``):
     ``pd``, ``policy``, ...; ``None`` where it is no description (``runlog.reader`` reports the value)."""

@@ -1469,6 +1469,3 @@ def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, r
               "complete", file=sys.stderr, flush=True)
     return TrainResult(out_dir, policy_path, best.best_return, model.num_timesteps, model)
 
-
-def config_with(config: TrainConfig, **changes: Any) -> TrainConfig:
-    return replace(config, **changes)
