@@ -19,6 +19,7 @@ from __future__ import annotations
 import faulthandler
 import gc
 import importlib
+import json
 import os
 import re
 import signal
@@ -47,6 +48,7 @@ from rclpy.validate_topic_name import validate_topic_name
 
 from birotor import stacks_on_sigusr1
 from sim_node import ros_messages as rm
+from sim_node.params import VehicleParams
 
 
 # --- QoS ------------------------------------------------------------------------------------
@@ -319,6 +321,26 @@ def param(node: Node, name: str, default: Any, check: Callable[[Any, str], Any] 
         name=name, description=description, dynamic_typing=True, read_only=read_only))
     value = node.get_parameter(name).value
     return value if check is None else check(value, name)
+
+
+def vehicle_from_parameters(node: Node) -> VehicleParams:
+    """The vehicle of the sim and the controller nodes: ``tail`` (bool) and ``vehicle_json`` (a JSON
+    object of VehicleParams fields; "" = Table 4.2)."""
+    tail = param(node, "tail", False, as_bool, "true: the vehicle with the torque-actuated tail (thesis Table 4.2)")
+    text = param(node, "vehicle_json", "", as_str,
+                 "JSON object of VehicleParams fields overriding Table 4.2; \"\" = as specified")
+    if not text.strip():
+        return VehicleParams.for_tail(tail)
+    try:
+        values = json.loads(text)
+    except ValueError as exc:
+        raise ValueError(f"parameter vehicle_json is not valid JSON: {exc}") from exc
+    if not isinstance(values, dict):
+        raise ValueError("parameter vehicle_json must be a JSON object of vehicle parameters")
+    values.setdefault("tail", tail)
+    if bool(values["tail"]) != tail:
+        raise ValueError(f"parameter tail={tail} contradicts vehicle_json tail={values['tail']}")
+    return VehicleParams.from_dict(values)
 
 
 def parameter_overrides(node: Node) -> list[str]:

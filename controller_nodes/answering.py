@@ -16,8 +16,8 @@ import numpy as np
 from controller_nodes.base import Controller, error_state
 from sim_node import cdr
 from sim_node import ros_messages as rm
-from sim_node.lockstep import ANSWER_KEY
 from sim_node.params import VehicleParams
+from sim_node.protocol import ANSWER_KEY
 
 # wall s after which a re-published state 0 is answered again (Answerer.repeat). An answer written
 # before the writer has matched a reader is lost (discovery completes on each side at its own

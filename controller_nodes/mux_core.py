@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from sim_node.lockstep import check_output_prefix, check_realtime_priority, check_subscriber_count, thrust_tag_raw
+from sim_node.protocol import check_output_prefix, check_realtime_priority, check_subscriber_count, thrust_tag_raw
 
 REPORT_PERIOD_NS = 1_000_000_000  # the mux's periodic /diagnostics report, sim time
 

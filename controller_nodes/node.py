@@ -50,13 +50,13 @@ from birotor.ros_util import (
     param,
     realtime_scheduling,
     short_of_readers,
+    vehicle_from_parameters,
     wait_while_missing,
 )
 from controller_nodes.answering import Answerer, BadState, UnusableCommand
 from controller_nodes.base import Controller
-from sim_node.lockstep import check_output_prefix, check_realtime_priority, check_subscriber_count
-from sim_node.node import vehicle_from_parameters
 from sim_node.params import SimConfig, VehicleParams
+from sim_node.protocol import check_output_prefix, check_realtime_priority, check_subscriber_count
 
 KINDS = ("pd", "policy")
 

@@ -18,7 +18,7 @@ time, ns; the same as ``birotor rollout``'s files, :mod:`runlog.rollout`):
 * ``cmd/thrust``: the stamp of the state it answers (its lockstep tag, :mod:`sim_node.node`; an
   untagged command: the latest state's stamp);
 * ``cmd/tail_torque``: held in a FIFO until a thrust comes and logged with that thrust's time
-  (:class:`sim_node.lockstep.TailPairing`); never dated by the latest state.
+  (:class:`sim_node.protocol.TailPairing`); never dated by the latest state.
 
 A state byte-identical to the previous one is state 0 re-published while the simulator awaits its
 answer (:mod:`sim_node.node`) and is not written again.
@@ -42,7 +42,7 @@ from typing import Any
 
 from runlog.writer import GRAPH_WRITER_QOS, RunWriter
 from sim_node import cdr
-from sim_node.lockstep import TailPairing, thrust_tag_raw
+from sim_node.protocol import TailPairing, thrust_tag_raw
 
 JUMP_SLACK_NS = 500_000_000  # a /diagnostics stamp this far behind the latest step is not its time
 PROGRESS_EVERY = 10  # states written between two recorder/progress reports (the sim's RecorderPacer)

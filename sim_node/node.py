@@ -44,7 +44,6 @@ re-exported here (``RELIABLE``, ``LeanExecutor``, ``node_main``, ``param``, ``ta
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -76,6 +75,7 @@ from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
     realtime_scheduling,
     stamp_ns,
     status_identity,
+    vehicle_from_parameters,
 )
 from sim_node import cdr
 from sim_node import ros_messages as rm
@@ -94,31 +94,12 @@ from sim_node.lockstep import (  # noqa: F401  (re-exports)
     thrust_tag,
     thrust_tag_raw,
 )
-from sim_node.params import SimConfig, VehicleParams
+from sim_node.params import SimConfig
 
 REPUBLISH_S = 0.05  # wall s between re-publications of an unanswered state 0
 START_WAIT_S = 10.0  # wall s the sim waits for state 0's answer before it goes ahead
 IDLE_REPORT_S = 1.0  # wall s between /diagnostics reports of a finished run waiting for a reset (the usual 1 Hz)
 END_SLACK_STEPS = 20  # lockstep: the recorder may be this many steps behind at the end (2x its report interval)
-
-
-def vehicle_from_parameters(node: Node) -> VehicleParams:
-    """``tail`` (bool) and ``vehicle_json`` (a JSON object of VehicleParams fields; "" = Table 4.2)."""
-    tail = param(node, "tail", False, as_bool, "true: the vehicle with the torque-actuated tail (thesis Table 4.2)")
-    text = param(node, "vehicle_json", "", as_str,
-                 "JSON object of VehicleParams fields overriding Table 4.2; \"\" = as specified")
-    if not text.strip():
-        return VehicleParams.for_tail(tail)
-    try:
-        values = json.loads(text)
-    except ValueError as exc:
-        raise ValueError(f"parameter vehicle_json is not valid JSON: {exc}") from exc
-    if not isinstance(values, dict):
-        raise ValueError("parameter vehicle_json must be a JSON object of vehicle parameters")
-    values.setdefault("tail", tail)
-    if bool(values["tail"]) != tail:
-        raise ValueError(f"parameter tail={tail} contradicts vehicle_json tail={values['tail']}")
-    return VehicleParams.from_dict(values)
 
 
 def config_from_parameters(node: Node) -> SimNodeConfig:

@@ -312,9 +312,9 @@ def _declared(tree: ast.AST) -> list[str]:
 def declared_parameters(module: str) -> list[str]:
     tree = ast.parse((ROOT / module).read_text())
     names = ["use_sim_time", *_declared(tree)]
-    if module != "sim_node/node.py" and "vehicle_from_parameters(" in (ROOT / module).read_text():
-        sim = ast.parse((ROOT / "sim_node/node.py").read_text())
-        (fn,) = [n for n in sim.body if isinstance(n, ast.FunctionDef) and n.name == "vehicle_from_parameters"]
+    if "vehicle_from_parameters(" in (ROOT / module).read_text():  # the sim's and the controller's
+        util = ast.parse((ROOT / "birotor/ros_util.py").read_text())
+        (fn,) = [n for n in util.body if isinstance(n, ast.FunctionDef) and n.name == "vehicle_from_parameters"]
         names += _declared(fn)
     return names
 

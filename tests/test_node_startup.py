@@ -570,3 +570,13 @@ def test_the_controller_node_documents_every_parameter() -> None:
     doc = module.__doc__ or ""
     undocumented = [name for name in _declared("controller") if f"``{name}``" not in doc]
     assert undocumented == [], undocumented
+
+
+def test_the_mux_controller_and_recorder_nodes_do_not_load_the_physics() -> None:
+    """They speak the graph's protocol (sim_node.protocol), not the world's: no pymunk in their processes."""
+    proc = subprocess.run([sys.executable, "-c", "import sys, controller_nodes.node, controller_nodes.mux, "
+                           "runlog.recorder_node; print(sorted(m for m in sys.modules if m.startswith(('pymunk', "
+                           "'sim_node.world', 'sim_node.lockstep'))))"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]", proc.stdout
