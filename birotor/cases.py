@@ -66,13 +66,13 @@ from typing import Any
 
 import numpy as np
 
+from controller_nodes.base import CONTROLLER_KINDS, Controller, build_controller
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import InitialStateDistribution
 from training.export import FORMAT as POLICY_FORMAT
 from training.export import json_safe
 
 CASES = (1, 2, 3)
-CONTROLLER_KINDS = ("pd", "policy")
 VIAS = ("rollout", "fly")
 CASE1_START = (2.0, 0.0)
 CASE3_START = (2.0, 0.0)
@@ -144,17 +144,9 @@ class ControllerChoice:
             name = f"PPO ({self.strategy or 'unknown training'}, {self.name})"
         return f"{name}, {'tail' if self.tail else 'no tail'}"
 
-    def build(self, config: SimConfig):  # -> Controller
-        vehicle = self.vehicle
-        if self.kind == "pd":
-            from controller_nodes.pd import PDController, PDGains
-
-            return PDController(vehicle, PDGains.default(self.tail))
-        from controller_nodes.policy import load_policy_controller
-
-        if self.policy_path is None:
-            raise ValueError(f"{self.label}: a policy controller needs a policy file")
-        return load_policy_controller(self.policy_path, vehicle, config)
+    def build(self, config: SimConfig) -> Controller:
+        """PD with the shipped gains, or the policy of its file (controller_nodes.base.build_controller)."""
+        return build_controller(self.kind, self.vehicle, config, policy_file=self.policy_path)
 
 
 @dataclass(frozen=True)

@@ -12,11 +12,12 @@ A goal point other than the origin is a shift of coordinates: :func:`error_state
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from sim_node.params import VehicleParams
+from sim_node.params import SimConfig, VehicleParams
 
 
 @runtime_checkable
@@ -43,3 +44,29 @@ def error_state(state: np.ndarray, goal: tuple[float, float] | np.ndarray = (0.0
     err[0] -= goal[0]
     err[1] -= goal[1]
     return err
+
+
+CONTROLLER_KINDS = ("pd", "policy")
+
+
+def build_controller(kind: str, vehicle: VehicleParams, config: SimConfig | None = None,
+                     gains_file: str | Path | None = None, policy_file: str | Path | None = None) -> Controller:
+    """The one construction of a control law, for the controller node, ``birotor rollout``, ``fly`` and
+    ``cases``: ``pd`` with ``gains_file`` (None / "" = the vehicle's shipped gains; a file may give some
+    gains only), ``policy`` with ``policy_file`` (a file, a ``birotor train`` folder or a shipped
+    policy's name; ``config``: the sim's SimConfig, for the rotor-speed estimate). Which options go
+    with which kind is each caller's check (their messages name their own options); a bad file is a
+    ValueError naming it."""
+    if kind == "pd":
+        from controller_nodes.pd import PDController, PDGains
+
+        return PDController(vehicle, PDGains.load(gains_file or None, vehicle.tail))
+    if kind != "policy":
+        raise ValueError(f"controller must be one of {CONTROLLER_KINDS}, got {kind!r}")
+    if not policy_file:
+        raise ValueError("a policy controller needs a policy file")
+    try:
+        from controller_nodes import policy
+    except ImportError as exc:
+        raise ValueError(f"the policy controller is not available: {exc}") from exc
+    return policy.load_policy_controller(policy.resolve_policy(str(policy_file)), vehicle, config or SimConfig())

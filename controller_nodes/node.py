@@ -54,11 +54,11 @@ from birotor.ros_util import (
     wait_while_missing,
 )
 from controller_nodes.answering import Answerer, BadState, UnusableCommand
-from controller_nodes.base import Controller
+from controller_nodes.base import CONTROLLER_KINDS, Controller, build_controller
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.protocol import check_output_prefix, check_realtime_priority, check_subscriber_count
 
-KINDS = ("pd", "policy")
+KINDS = CONTROLLER_KINDS  # (the old name)
 
 
 @dataclass(frozen=True)
@@ -116,18 +116,9 @@ def config_from_parameters(node: Node) -> ControllerNodeConfig:
     return cfg
 
 
-def build_controller(cfg: ControllerNodeConfig) -> Controller:
+def controller_of(cfg: ControllerNodeConfig) -> Controller:
     """The control law the configuration names; a bad gains or policy file is a ValueError."""
-    if cfg.controller == "pd":
-        from controller_nodes.pd import PDController, PDGains
-
-        gains = PDGains.load(cfg.gains_file, cfg.vehicle.tail)
-        return PDController(cfg.vehicle, gains)
-    try:
-        from controller_nodes import policy
-    except ImportError as exc:
-        raise ValueError(f"the policy controller is not available: {exc}") from exc
-    return policy.load_policy_controller(policy.resolve_policy(cfg.policy_file), cfg.vehicle, cfg.sim)
+    return build_controller(cfg.controller, cfg.vehicle, cfg.sim, cfg.gains_file, cfg.policy_file)
 
 
 class ControllerNode(Node):
@@ -135,7 +126,7 @@ class ControllerNode(Node):
         super().__init__("controller", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
         self.vehicle = self.cfg.vehicle
-        self.controller = build_controller(self.cfg)
+        self.controller = controller_of(self.cfg)
         out = self.cfg.output
         self.pub_tail = (
             self.create_publisher(Float64, f"{out}/tail_torque", RELIABLE) if self.vehicle.tail else None

@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from controller_nodes.base import build_controller
 from sim_node.lockstep import MAX_DURATION_S, SimCounters, check_start_in_box
 from sim_node.params import SimConfig, VehicleParams
 
@@ -228,14 +229,7 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
 def describe_controller(spec: ControllerSpec, vehicle: VehicleParams, config: SimConfig) -> dict[str, Any]:
     """Build the control law here too: a bad gains/policy file fails before any process starts,
     and its description (gains, or policy file and hash) goes into the run metadata."""
-    if spec.kind == "pd":
-        from controller_nodes.pd import PDController, PDGains
-
-        gains = PDGains.load(spec.gains_file, vehicle.tail)
-        return PDController(vehicle, gains).describe()
-    from controller_nodes import policy
-
-    return policy.load_policy_controller(policy.resolve_policy(spec.policy_file), vehicle, config).describe()
+    return build_controller(spec.kind, vehicle, config, spec.gains_file, spec.policy_file).describe()
 
 
 @dataclass

@@ -16,13 +16,13 @@ neither the run starts at (2, 0), the thesis's Case 1.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from controller_nodes.base import Controller, build_controller
 from sim_node.lockstep import check_start_in_box
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import InitialStateDistribution
@@ -50,23 +50,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="recorded in the run; without --start it draws the start state around --goal")
 
 
-def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimConfig):  # -> Controller
-    if args.controller == "pd":
-        if args.policy is not None:
-            raise ValueError("--policy applies to --controller policy")
-        from controller_nodes.pd import PDController, PDGains
-
-        gains = PDGains.load(args.gains, vehicle.tail)
-        return PDController(vehicle, gains)
-    if args.gains is not None:
+def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimConfig) -> Controller:
+    if args.controller == "pd" and args.policy is not None:
+        raise ValueError("--policy applies to --controller policy")
+    if args.controller == "policy" and args.gains is not None:
         raise ValueError("--gains applies to --controller pd")
-    if args.policy is None:
+    if args.controller == "policy" and args.policy is None:
         raise ValueError("--controller policy needs --policy FILE")
-    if importlib.util.find_spec("controller_nodes.policy") is None:
-        raise ValueError("the policy controller is not available (controller_nodes/policy.py is missing)")
-    from controller_nodes import policy as policy_module
-
-    return policy_module.load_policy_controller(policy_module.resolve_policy(args.policy), vehicle, config)
+    return build_controller(args.controller, vehicle, config, args.gains, args.policy)
 
 
 def start_state(args: argparse.Namespace, vehicle: VehicleParams) -> np.ndarray:
