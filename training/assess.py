@@ -5,9 +5,13 @@
 * Case 2: ``n`` seeded random starts from the vanilla distribution (p_max 3), 4 s each:
   2 % settling time of the normalized position error |p(t)| / |p(0)|.
 
-The settling time is the offline evaluator's (:func:`runlog.metrics.settling_time`):
-the first time after which the signal stays inside the band (None if it is outside at
-the end). This module works on in-process trajectories, without writing run files.
+The settling times and the steady state are the offline evaluator's (:mod:`runlog.metrics`:
+``settling_time_x``, ``settling_time_normalized``, ``steady_state_error``): the first time after
+which the signal stays inside the band (None if it is outside at the end, or if the run starts at
+the goal). This module works on in-process trajectories, without writing run files. Its Case 2
+starts come from ``seed`` (default 0: the policies README's validation starts), not from the
+report's test seed (``birotor.cases.CASE2_SEED``), so that choosing among trained policies never
+looks at the test starts.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import numpy as np
 
 from controller_nodes.base import Controller
 from controller_nodes.runner import run
-from runlog.metrics import settling_time, steady_state_error
+from runlog.metrics import settling_time_normalized, settling_time_x, steady_state_error
 from sim_node.task import InitialStateDistribution
 
 
@@ -30,7 +34,7 @@ def case1(controller: Controller, duration: float = 4.0) -> dict[str, Any]:
     traj = run(controller, start, duration)
     e = traj.errors
     return {
-        "settling_time_x": settling_time(traj.times, e[:, 0], 0.02 * 2.0),
+        "settling_time_x": settling_time_x(traj.times, e[:, 0]),
         # runlog.metrics' window (the last 0.5 s, both ends in: 51 samples), as `birotor eval` and the cases
         "steady_state_error": steady_state_error(traj.times, e, v.state_names),
         "total_reward": float(np.sum(traj.rewards)),
@@ -46,8 +50,7 @@ def case2(controller: Controller, n: int = 100, seed: int = 0, p_max: float = 3.
     for _ in range(n):
         start = dist.sample(rng, v)
         traj = run(controller, start, 4.0)
-        p = np.linalg.norm(traj.errors[:, :2], axis=1)
-        ts = settling_time(traj.times, p / max(p[0], 1e-9), 0.02)
+        ts = settling_time_normalized(traj.times, traj.errors[:, :2])  # the errors: positions around the goal
         terminated += int(traj.terminated)
         if ts is None:
             unsettled += 1
