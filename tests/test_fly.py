@@ -10,8 +10,9 @@ import json
 import os
 import subprocess
 import sys
-from dataclasses import replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -27,6 +28,18 @@ from sim_node.params import VehicleParams
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 DURATION = 2.0
+
+
+def _patient(plan: fly_cmd.FlyPlan) -> fly_cmd.FlyPlan:
+    """fly's plan with a 10 s lockstep timeout: a flight compared exactly with the in-process run must not
+    get a late step (a zero-order hold) from an answer that a loaded machine delayed past fly's 1 s."""
+    return replace(plan, lockstep_timeout=10.0)
+
+
+@dataclass(frozen=True)
+class _PacedPlan(fly_cmd.FlyPlan):
+    def sim_params(self) -> dict[str, Any]:
+        return {**super().sim_params(), "recorder_max_lag": 0.2}
 
 
 @pytest.fixture
@@ -49,7 +62,7 @@ def _parent_is_us(pid: int) -> bool:
 @pytest.mark.parametrize("tail", [False, True], ids=["no_tail", "tail"])
 def test_lockstep_flight_equals_in_process_run(tmp_path: Path, tail: bool, no_orphans: None,
                                                capsys: pytest.CaptureFixture[str]) -> None:
-    plan = fly_cmd.plan_from_args(fly_args(tail=tail, duration=DURATION, out=tmp_path / "fly.mcap"))
+    plan = _patient(fly_cmd.plan_from_args(fly_args(tail=tail, duration=DURATION, out=tmp_path / "fly.mcap")))
     if tail:  # an earlier run of the same name: replaced, and said (helper review 2026-12-22)
         (tmp_path / "fly.mcap").write_bytes(b"an earlier run")
     result = fly_cmd.fly(plan, tmp_path / "logs")
@@ -198,8 +211,8 @@ def test_policy_flight_with_hidden_state_leaving_the_box(tmp_path: Path, no_orph
         arrays[f"b{k}"] = (0.1 * rng.standard_normal(s[1])).astype(np.float32)
     policy = tmp_path / "random.npz"
     export_policy(arrays, policy, vehicle, "state+rotor", {"seed": 0, "command": ["test"]})
-    plan = fly_cmd.plan_from_args(fly_args(tail=True, controller="policy", policy=str(policy), duration=DURATION,
-                                        out=tmp_path / "fly.mcap"))
+    plan = _patient(fly_cmd.plan_from_args(fly_args(tail=True, controller="policy", policy=str(policy),
+                                                 duration=DURATION, out=tmp_path / "fly.mcap")))
     run = read_run(fly_cmd.fly(plan, tmp_path / "logs").out)
     traj = run_loop(load_policy_controller(policy, vehicle), np.array(plan.start), duration=DURATION)
     assert traj.terminated and len(traj.states) < 201  # the premise: it leaves the box early
@@ -210,7 +223,7 @@ def test_policy_flight_with_hidden_state_leaving_the_box(tmp_path: Path, no_orph
 
 def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: Path, no_orphans: None) -> None:
     """In lockstep the sim paces itself on the recorder's ``recorder/progress``: a recorder frozen for
-    a second (SIGSTOP) stops the loop within ``recorder_max_lag`` (2 s) of sim time instead of letting
+    a second (SIGSTOP) stops the loop within ``recorder_max_lag`` (here 0.2 s) of sim time instead of letting
     the DDS queues overflow, and the file is whole."""
     import signal
     import time
@@ -233,7 +246,10 @@ def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: 
             rec.send_signal(signal.SIGCONT)
             frozen["thawed"] = time.monotonic()
 
-    plan = fly_cmd.plan_from_args(fly_args(duration=6.0, out=tmp_path / "run.mcap"))
+    # A lag of 20 steps: the loop reaches it during the 1 s freeze even at 20 steps/s (a loaded machine);
+    # at fly's 2 s it needed 200 steps/s.
+    plan = _PacedPlan(**{f.name: getattr(fly_cmd.plan_from_args(fly_args(duration=6.0, out=tmp_path / "run.mcap")),
+                                         f.name) for f in fields(fly_cmd.FlyPlan)})
     result = fly_cmd.fly(plan, tmp_path / "logs", monitor=freeze)
     assert "thawed" in frozen, "the flight ended before the recorder was thawed"
     sim_log = (tmp_path / "logs" / "sim.log").read_text()

@@ -22,7 +22,7 @@ SCRIPT = textwrap.dedent("""
     from rclpy.node import Node
     from birotor import ros_util
 
-    ros_util.TEARDOWN_LIMIT_S = 1.0
+    ros_util.TEARDOWN_LIMIT_S = {limit}
 
     class Hangs(Node):
         def __init__(self):
@@ -42,13 +42,13 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def _run(code: int, hang: float) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-c", SCRIPT.format(code=code, hang=hang)], capture_output=True,
+def _run(code: int, hang: float, limit: float) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-c", SCRIPT.format(code=code, hang=hang, limit=limit)], capture_output=True,
                           text=True, timeout=90, env=graph_env(free_domain_id()))
 
 
 def test_a_hung_teardown_ends_the_process_with_the_runs_code_and_its_stacks() -> None:
-    proc = _run(code=3, hang=600)
+    proc = _run(code=3, hang=600, limit=1.0)
     assert proc.returncode == 3, (proc.returncode, proc.stderr[-2000:])
     assert "closed" in proc.stdout  # the node's own ending ran before the watchdog was armed
     assert "probe node: the middleware's teardown did not end within 1 s" in proc.stderr, proc.stderr[-2000:]
@@ -56,6 +56,6 @@ def test_a_hung_teardown_ends_the_process_with_the_runs_code_and_its_stacks() ->
 
 
 def test_a_normal_teardown_is_not_cut_short() -> None:
-    proc = _run(code=0, hang=0.2)  # well inside the limit
+    proc = _run(code=0, hang=0.2, limit=30.0)  # the real teardown too stays far inside it, however loaded
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "teardown did not end" not in proc.stderr

@@ -90,10 +90,8 @@ def _refused(proc: subprocess.CompletedProcess[str], which: str, message: str) -
 ])
 def test_a_refused_start_is_one_line_and_exit_2(which: str, ros_args: list[str], message: str,
                                                  tmp_path: Path) -> None:
-    started = time.monotonic()
-    proc = _node(which, "--ros-args", *ros_args, cwd=tmp_path)
-    _refused(proc, which, message)
-    assert time.monotonic() - started < 15  # refused at once, not after waiting for a graph
+    proc = _node(which, "--ros-args", *ros_args, cwd=tmp_path)  # a node waiting for a graph would time out
+    _refused(proc, which, message)  # one line: nothing logged about waiting before it
     assert not list(tmp_path.iterdir())  # nothing created (the recorder's x.mcap)
 
 

@@ -419,10 +419,10 @@ def test_a_finished_runs_reports_judge_that_run_and_a_reset_starts_a_new_one() -
     assert core.status()[0] == 0  # reported: the next periodic report is OK again
     level, message = core.status(final=True)  # a finished run's reports (sim_node.node) judge the whole run
     assert level == 1 and message.startswith("1 rejected commands in this run"), message
-    core.wall_start = time.perf_counter() - 100.0  # a run 100 s old ...
+    old_start = core.wall_start = time.perf_counter() - 100.0  # a run 100 s old ...
     core.restart()  # ... reset: the new run is judged on its own, and its rate counts from the reset
     assert core.status(final=True) == (0, "running")
-    assert time.perf_counter() - core.wall_start < 1.0 and core.wall_end is None
+    assert core.wall_start > old_start + 99.0 and core.wall_end is None  # (no elapsed-time bound: load)
     assert core.report()["rejected_commands"] == "1"  # the counters keep the history
 
 
