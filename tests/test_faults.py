@@ -230,7 +230,11 @@ def test_recorder_killed_recovery_loses_at_most_the_last_second(tmp_path: Path) 
         probe = _ClockProbe(int(g.env["ROS_DOMAIN_ID"]))
         try:
             _wait_log(g, "sim", "running realtime")
-            probe.spin_for(2.7)
+            # Killed once 2.5 s of sim time were flown (its realtime clock starts at the first accepted
+            # command, up to a second after the log line on a loaded machine): by the probe's /clock.
+            deadline = time.monotonic() + 60
+            while probe.latest < 2_500_000_000 and time.monotonic() < deadline:
+                probe.spin_for(0.05)
             g.procs["recorder"].send_signal(signal.SIGKILL)
             probe.spin_for(0.02)  # what was in flight at the kill
             t_kill = probe.latest
