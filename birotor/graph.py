@@ -32,7 +32,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,8 @@ _SEGMENT_LOCK = re.compile(r"^fastrtps_[0-9a-z]{16}_el$")
 ZOMBIE_MIN_AGE_S = 5.0  # a lock file younger than this may belong to a participant still starting up
 
 
-def clean_zombie_shm(directory: Path = SHM_DIR, min_age_s: float = ZOMBIE_MIN_AGE_S) -> int:
+def clean_zombie_shm(directory: Path = SHM_DIR, min_age_s: float = ZOMBIE_MIN_AGE_S,
+                     only: Collection[str] | None = None) -> int:
     """Remove the Fast DDS shared-memory segments of dead processes; returns how many.
 
     A live participant holds a lock (``flock``) on its segment's ``_el`` file as long as it
@@ -60,7 +61,7 @@ def clean_zombie_shm(directory: Path = SHM_DIR, min_age_s: float = ZOMBIE_MIN_AG
     and then locks it), is a zombie: the segment and its lock file are removed while the
     lock is held. Port files (``fastrtps_port<N>``, one set per domain and participant index,
     reused by the next graph on that domain) are left to Fast DDS. Never raises: a file that
-    vanishes or cannot be opened is skipped.
+    vanishes or cannot be opened is skipped. ``only``: look at these lock files' names alone.
     """
     try:
         names = os.listdir(directory)
@@ -69,7 +70,7 @@ def clean_zombie_shm(directory: Path = SHM_DIR, min_age_s: float = ZOMBIE_MIN_AG
     now = time.time()
     removed = 0
     for name in names:
-        if not _SEGMENT_LOCK.match(name):
+        if not _SEGMENT_LOCK.match(name) or (only is not None and name not in only):
             continue
         lock_path = Path(directory) / name
         try:

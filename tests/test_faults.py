@@ -404,19 +404,33 @@ def test_a_killed_nodes_shared_memory_segment_is_removed_and_a_live_ones_kept(tm
     def locks() -> set[str]:
         return {n for n in os.listdir(SHM_DIR) if re.fullmatch(r"fastrtps_[0-9a-z]{16}_el", n)}
 
-    before = locks()
+    def locks_held_by(pid: int) -> set[str]:  # the lock files the process has open (it flocks them)
+        held = set()
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            try:
+                target = Path(os.readlink(f"/proc/{pid}/fd/{fd}"))
+            except OSError:
+                continue
+            if target.parent == SHM_DIR and re.fullmatch(r"fastrtps_[0-9a-z]{16}_el", target.name):
+                held.add(target.name)
+        return held
+
+    # Only pong's own segments are looked at and cleaned: other DDS processes on this machine (another
+    # test run, a graph someone flies) may be creating theirs meanwhile (min_age_s 0 would take those).
     with _new_graph(tmp_path / "logs") as g:
         g.start_node("pong", "pong", {})
+        pid = g.procs["pong"].pid
         deadline = time.monotonic() + 20.0
-        while not (locks() - before) and time.monotonic() < deadline:
+        while not locks_held_by(pid) and time.monotonic() < deadline:
             time.sleep(0.1)
-        mine = locks() - before
+        time.sleep(0.5)  # (its participant's segments come together; one more look)
+        mine = locks_held_by(pid)
         assert mine, "the node created no shared-memory segment"
-        clean_zombie_shm(min_age_s=0.0)
+        clean_zombie_shm(min_age_s=0.0, only=mine)
         assert mine <= locks(), "a live participant's segment was removed"
         g.procs["pong"].send_signal(signal.SIGKILL)
         assert g.procs["pong"].wait(timeout=10) == -signal.SIGKILL
         assert mine <= locks()  # nothing removes it by itself
-        clean_zombie_shm(min_age_s=0.0)
+        clean_zombie_shm(min_age_s=0.0, only=mine)
         assert not (mine & locks())
         assert not any((SHM_DIR / n[: -len("_el")]).exists() for n in mine)
