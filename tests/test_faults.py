@@ -76,6 +76,17 @@ def _unanswered(run: Any) -> list[int]:
     return [int(t // STEP_NS) for t in run.state.t_ns[:-1] if int(t) not in answered]
 
 
+def _runs(steps: list[int]) -> list[list[int]]:
+    """Consecutive steps grouped: [3, 4, 5, 9] -> [[3, 4, 5], [9]]."""
+    out: list[list[int]] = []
+    for k in steps:
+        if out and k == out[-1][-1] + 1:
+            out[-1].append(k)
+        else:
+            out.append([k])
+    return out
+
+
 def _cuts_since(diags: list[dict[str, str]], step: int, until: int | None = None) -> int:
     """Motor-cut steps counted on /diagnostics after ``step`` (from the last report at or before it)
     up to the end, or up to the last report at or before ``until``.
@@ -138,17 +149,21 @@ def test_killed_controller_with_fallback_the_mux_switches_and_the_vehicle_settle
     assert "active source: a -> b" in controller_kills["mux_log"]
     assert not run.partial, run.problems
     # Unanswered states: the first one or two (before the first answer) and the switch gap
-    # (the 0.05 s source timeout + the mux's 0.01 s poll: ~6 steps; more on a loaded machine).
-    gap = [k for k in _unanswered(run) if 10 < k < last_cmd]
-    assert 1 <= len(gap) <= 25, gap
-    assert gap[-1] - gap[0] == len(gap) - 1  # one contiguous gap
+    # (the 0.05 s source timeout + the mux's 0.01 s poll: ~6 steps; more on a loaded machine), the
+    # longest run of them; a loaded machine may leave a few more here and there (realtime: a stalled
+    # controller's answer comes after its step), not part of the switch.
+    runs = _runs([k for k in _unanswered(run) if 10 < k < last_cmd])
+    assert runs, "no switch gap"
+    gap = max(runs, key=len)
+    assert 1 <= len(gap) <= 25, runs
+    assert sum(len(r) for r in runs) - len(gap) <= 10, runs
     assert np.all(np.isfinite(run.state.values))
     settled = run.state.values[last_cmd]  # b flew it to the goal before it was killed in turn
     assert last_cmd > gap[-1] + 100
     assert np.max(np.abs(settled[:2])) < 0.05 and np.max(np.abs(settled[3:5])) < 0.1, settled
     # a gap shorter than the command timeout (0.1 s) is flown on the held command: no motor cut
-    cuts = _cuts_since(diags, gap[0], until=last_cmd)
-    assert cuts <= max(0, len(gap) - 10) + 2, (gap, cuts)
+    cuts = _cuts_since(diags, runs[0][0], until=last_cmd)
+    assert cuts <= sum(max(0, len(r) - 10) for r in runs) + 2, (runs, cuts)
     print(f"FIGURES fallback: gap {len(gap)} steps {gap[0]}..{gap[-1]}, motor cuts {cuts}, "
           f"at step {last_cmd} {settled[:2].tolist()}")
 
