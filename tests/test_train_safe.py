@@ -143,7 +143,7 @@ def test_overwrite_refuses_before_deleting_anything(run, monkeypatch):
 # --- 4: SIGTERM is a Ctrl-C; the refusal names a resumable best_model.zip ----------------------------
 def test_sigterm_saves_a_checkpoint_and_exits_143(tmp_path):
     out = tmp_path / "run"
-    returncode, err = interrupted_training(out, signal.SIGTERM, timeout=60)
+    returncode, err = interrupted_training(out, signal.SIGTERM)
     assert returncode == 143, err
     steps = json.loads((out / "config.json").read_text())["interrupted_at_timesteps"]
     assert (out / "checkpoints" / f"ppo_{steps}_steps.zip").is_file() and "SIGTERM: stopping" in err

@@ -20,7 +20,14 @@ def interrupted_training(out: Path, sig: int, timeout: float = 120.0) -> tuple[i
     try:
         deadline = time.monotonic() + timeout
         while not list((out / "checkpoints").glob("ppo_*_steps.zip")) and time.monotonic() < deadline:
+            if proc.poll() is not None:
+                break
             time.sleep(0.1)
+        if not list((out / "checkpoints").glob("ppo_*_steps.zip")):  # never under way: say so, not a wrong code
+            proc.kill()
+            _, err = proc.communicate(timeout=30)
+            raise AssertionError(f"no periodic checkpoint within {timeout:.0f} s (exit {proc.returncode}): "
+                                 f"{err[-3000:]}")
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=timeout)
     finally:
