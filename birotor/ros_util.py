@@ -488,7 +488,8 @@ class DeclaredParameters:
 
     def __init__(self) -> None:
         self.declared: dict[str, Any] = {"use_sim_time": False}  # rclpy's own, declared by every node
-        self.descriptions: dict[str, str] = {"use_sim_time": "run on the simulator's /clock (rclpy's own)"}
+        self.descriptions: dict[str, str] = {  # (rclpy's own parameter; SimClock sets the clock)
+            "use_sim_time": "sim time, set from the stamps the node handles (no /clock subscription)"}
 
     def declare_parameter(self, name: str, value: Any = None, descriptor: Any = None,
                           ignore_override: bool = False) -> Any:

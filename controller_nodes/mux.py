@@ -137,7 +137,7 @@ def config_from_parameters(node: Node) -> MuxConfig:
             topic=param(node, f"{prefix}{name}.topic", f"controllers/{name}/cmd", as_str,
                         "topic prefix of this source's commands: <topic>/thrust, <topic>/tail_torque"),
             priority=param(node, f"{prefix}{name}.priority", len(names) - i, as_int,
-                           "the higher, the earlier chosen when the selected source is dead"),
+                           "the higher, the more preferred: the selected source if alive, else the highest alive"),
             timeout=param(node, f"{prefix}{name}.timeout", 0.5, as_float,
                           "wall seconds without a message after which this source is dead (fallback)"),
         )

@@ -53,8 +53,9 @@ from birotor.ros_util import (
     vehicle_from_parameters,
     wait_while_missing,
 )
+from controller_nodes import base
 from controller_nodes.answering import Answerer, BadState, UnusableCommand
-from controller_nodes.base import CONTROLLER_KINDS, Controller, build_controller
+from controller_nodes.base import CONTROLLER_KINDS, Controller
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.protocol import check_output_prefix, check_realtime_priority, check_subscriber_count
 
@@ -118,7 +119,10 @@ def config_from_parameters(node: Node) -> ControllerNodeConfig:
 
 def controller_of(cfg: ControllerNodeConfig) -> Controller:
     """The control law the configuration names; a bad gains or policy file is a ValueError."""
-    return build_controller(cfg.controller, cfg.vehicle, cfg.sim, cfg.gains_file, cfg.policy_file)
+    return base.build_controller(cfg.controller, cfg.vehicle, cfg.sim, cfg.gains_file, cfg.policy_file)
+
+
+build_controller = controller_of  # this module's old name for it (controller_nodes.base's takes the parts)
 
 
 class ControllerNode(Node):

@@ -580,6 +580,3 @@ class SimCore:
             "rss_mb": f"{rss_mb():.1f}",
             "last_problem": c.last_problem,
         }
-
-
-# --- the recorder's tail-torque pairing -----------------------------------------------------

@@ -38,8 +38,9 @@ The state goes out first each step (what the controllers wait for); ``/clock``, 
 ``odom`` and diagnostics follow while they compute. All parameters map onto
 :class:`~sim_node.lockstep.SimNodeConfig` in :func:`config_from_parameters`.
 
-The graph's shared plumbing lives in :mod:`birotor.ros_util` and :mod:`sim_node.lockstep`; it is
-re-exported here (``RELIABLE``, ``LeanExecutor``, ``node_main``, ``param``, ``tag_thrust`` ...).
+The graph's shared plumbing lives in :mod:`birotor.ros_util`, :mod:`sim_node.protocol` and
+:mod:`sim_node.lockstep`; it is re-exported here (``RELIABLE``, ``LeanExecutor``, ``node_main``,
+``param``, ``tag_thrust`` ...).
 """
 
 from __future__ import annotations
@@ -134,7 +135,7 @@ def config_from_parameters(node: Node) -> SimNodeConfig:
         realtime_priority=param(node, "realtime_priority", d.realtime_priority, as_int,
                                 "1..99: SCHED_FIFO for every thread (needs CAP_SYS_NICE); 0 = normal"),
         exit_when_done=param(node, "exit_when_done", d.exit_when_done, as_bool,
-                             "exit once the run is over (after duration)"),
+                             "exit once the run is over (duration reached, or the box left with stop_on_exit)"),
         stop_on_exit=param(node, "stop_on_exit", d.stop_on_exit, as_bool,
                            "end the run when the vehicle leaves the 10 m box (Eq. 4.20)"),
         diagnostics_period=param(node, "diagnostics_period", d.diagnostics_period, as_float,

@@ -19,21 +19,3 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 _prefix = sys.prefix
 if _prefix not in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
     os.environ["AMENT_PREFIX_PATH"] = os.pathsep.join(p for p in (_prefix, os.environ.get("AMENT_PREFIX_PATH")) if p)
-
-import faulthandler  # noqa: E402
-
-import pytest  # noqa: E402
-
-HANG_MARGIN_S = 60  # beyond the test's pytest-timeout
-
-
-@pytest.fixture(autouse=True)
-def _hang_watchdog(request: pytest.FixtureRequest):
-    """A last resort beyond pytest-timeout: its signal cannot interrupt a C call that holds the GIL (a
-    Fast DDS teardown once livelocked so, tests/graph_helpers.close_probe). faulthandler's timer is a C
-    thread: it prints every thread's stack and ends the run, so CI fails at once, saying where."""
-    marker = request.node.get_closest_marker("timeout")
-    limit = float(marker.args[0]) if marker and marker.args else float(request.config.getini("timeout") or 600)
-    faulthandler.dump_traceback_later(limit + HANG_MARGIN_S, exit=True)
-    yield
-    faulthandler.cancel_dump_traceback_later()

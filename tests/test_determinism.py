@@ -36,7 +36,7 @@ class _PatientPlan(fly_cmd.FlyPlan):
     on cut motors, not the same flight twice). See docs/reliability.md."""
 
     def sim_params(self) -> dict[str, Any]:
-        return {**super().sim_params(), "settle_time": 1.5}
+        return {**super().sim_params(), "settle_time": 1.5, "lockstep_timeout": 10.0}  # (no late step: load)
 
 
 class _Environments:

@@ -76,6 +76,19 @@ def _unanswered(run: Any) -> list[int]:
     return [int(t // STEP_NS) for t in run.state.t_ns[:-1] if int(t) not in answered]
 
 
+def _switch_steps(path: Path, reason: str) -> list[int]:
+    """The steps (log time / dt) of the mux's switch reports with ``reason`` in a run file."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [int(message.log_time // STEP_NS)
+                for _s, _c, message, msg in reader.iter_decoded_messages(topics=["/diagnostics"])
+                for status in msg.status if status.name.endswith("/mux")
+                and any(kv.key == "reason" and kv.value == reason for kv in status.values)]
+
+
 def _runs(steps: list[int]) -> list[list[int]]:
     """Consecutive steps grouped: [3, 4, 5, 9] -> [[3, 4, 5], [9]]."""
     out: list[list[int]] = []
@@ -157,6 +170,9 @@ def test_killed_controller_with_fallback_the_mux_switches_and_the_vehicle_settle
     gap = max(runs, key=len)
     assert 1 <= len(gap) <= 25, runs
     assert sum(len(r) for r in runs) - len(gap) <= 10, runs
+    # ... and it is the switch's: the mux's a -> b report carries the newest tag it had (a's last answer)
+    (switch,) = _switch_steps(controller_kills["out"], "timeout fallback")
+    assert abs(switch - (gap[0] - 1)) <= 2, (switch, gap)
     assert np.all(np.isfinite(run.state.values))
     settled = run.state.values[last_cmd]  # b flew it to the goal before it was killed in turn
     assert last_cmd > gap[-1] + 100

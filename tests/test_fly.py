@@ -30,6 +30,12 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 DURATION = 2.0
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) the process has used so far."""
+    fields_ = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields_[11]) + int(fields_[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _patient(plan: fly_cmd.FlyPlan) -> fly_cmd.FlyPlan:
     """fly's plan with a 10 s lockstep timeout: a flight compared exactly with the in-process run must not
     get a late step (a zero-order hold) from an answer that a loaded machine delayed past fly's 1 s."""
@@ -242,7 +248,10 @@ def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: 
         elif "at" not in frozen and "start_size" in frozen and part.stat().st_size > frozen["start_size"]:
             rec.send_signal(signal.SIGSTOP)
             frozen["at"] = time.monotonic()
-        elif "at" in frozen and "thawed" not in frozen and time.monotonic() - frozen["at"] > 1.0:
+        elif "at" in frozen and "half" not in frozen and time.monotonic() - frozen["at"] > 0.5:
+            frozen["half"] = _cpu_s(graph.procs["sim"].pid)
+        elif "half" in frozen and "thawed" not in frozen and time.monotonic() - frozen["at"] > 1.0:
+            frozen["cpu"] = _cpu_s(graph.procs["sim"].pid) - frozen["half"]  # the sim's, in the freeze's 2nd half
             rec.send_signal(signal.SIGCONT)
             frozen["thawed"] = time.monotonic()
 
@@ -255,6 +264,9 @@ def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: 
     sim_log = (tmp_path / "logs" / "sim.log").read_text()
     waits = [line for line in sim_log.splitlines() if "waits for the recorder" in line]
     assert waits and " 0 waits" not in waits[-1], sim_log[-2000:]
+    # ... and it was the freeze that held it: flying flat out the sim uses most of a CPU, held it waits
+    print(f"FIGURES stalled recorder: the sim's CPU in the freeze's second half {frozen['cpu']:.2f} s")
+    assert frozen["cpu"] < 0.2, frozen
     run = read_run(result.out)
     assert not run.partial, run.problems
     steps = len(run.state.t_ns)

@@ -56,6 +56,6 @@ def test_a_hung_teardown_ends_the_process_with_the_runs_code_and_its_stacks() ->
 
 
 def test_a_normal_teardown_is_not_cut_short() -> None:
-    proc = _run(code=0, hang=0.2, limit=30.0)  # the real teardown too stays far inside it, however loaded
+    proc = _run(code=0, hang=0.2, limit=3.0)  # the production limit (ros_util.TEARDOWN_LIMIT_S)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "teardown did not end" not in proc.stderr

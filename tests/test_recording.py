@@ -120,3 +120,31 @@ def test_repeated_state_progress_tail_pairing_and_silent_channels(tmp_path: Path
     assert [t for topic, t in messages if topic == TAIL] == [100 * MS, 110 * MS, (3 * PROGRESS_EVERY - 1) * 10 * MS]
     assert [t for topic, t in messages if topic == THRUST] == [50 * MS]
     assert {CLOCK, DIAG} <= channels  # never a message: listed all the same
+
+
+def test_odom_untagged_rotor_thrust_and_a_restarted_sims_first_report(tmp_path: Path) -> None:
+    """odom at its stamp; an untagged rotor_thrust (another simulator) at the latest step; a restarted
+    simulator's first report, before its first state: logged at the old run's last step, and the state
+    that follows marks the one jump (closing the chunk: the writer's chunk timing starts again)."""
+    v = VehicleParams.no_tail()
+    odom = "/birotor/odom"
+    core = _core(tmp_path / "run.mcap", [])
+    core.add_topic(odom, rm.RELATIVE_TOPICS["odom"])
+    for k in range(101):
+        _step(core, k * 10 * MS)
+        core.stamped(odom, serialize_message(rm.odom_msg(v, k * 10 * MS, np.zeros(v.state_dim))))
+    core.rotor_thrust(THRUST, cdr.float64_array2(2.0, 2.0))  # untagged
+    flushes = []
+    flush = core.writer.flush
+    core.writer.flush = lambda: (flushes.append(core.writer.messages_written), flush())[1]  # type: ignore[method-assign]
+    core.diagnostics(DIAG, _diagnostics(0))  # the restarted sim's first report
+    assert core.jumps == 0
+    _step(core, 0)  # its state 0
+    core.finish()
+    core.writer.close()
+    messages, marks, _ = _read(tmp_path / "run.mcap")
+    assert [t for topic, t in messages if topic == odom] == [k * 10 * MS for k in range(101)]
+    assert [t for topic, t in messages if topic == THRUST] == [1000 * MS]
+    assert [t for topic, t in messages if topic == DIAG] == [1000 * MS]
+    assert core.jumps == 1 and marks["time_jump"]["to_ns"] == "0" and "time_jump.2" not in marks
+    assert flushes == [int(marks["time_jump"]["message_index"])]  # the chunk closed at the jump

@@ -260,7 +260,7 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
     # lockstep_timeout: the one late step waits it out; every other answer comes from this (pytest) process,
     # which a loaded machine may stall for a few hundred ms.
     graph.start_node("sim", "sim", {"mode": "lockstep", "duration": 1.0, "wait_for_subscribers": 1,
-                                    "lockstep_timeout": 2.0, "exit_when_done": True})
+                                    "lockstep_timeout": 2.0, "exit_when_done": True, "settle_time": 1.5})
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
     vehicle = VehicleParams.no_tail()
     pd = PDController(vehicle)
@@ -269,13 +269,12 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
     try:
         pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
 
-        seen: list[int] = []
+        answers = _Answering()
 
         def answer(msg: JointState) -> None:
             t = stamp_ns(msg.header.stamp)
-            if seen and seen[-1] == t:  # state 0 re-published until answered (sim_node.node): answered once
+            if not answers(t):  # state 0 re-published until answered (sim_node.node)
                 return
-            seen.append(t)
             cmd = tag_thrust(rm.thrust_cmd_msg(pd.compute(rm.state_from_msg(vehicle, msg))), t)
             if held:  # the late answer goes out after the sim moved on (it is stale now)
                 pub.publish(held.pop())
@@ -457,7 +456,8 @@ def test_reset_service_restarts_the_run(graph: Graph) -> None:
     from sim_node.node import RELIABLE, stamp_ns
     from sim_node.params import VehicleParams
 
-    graph.start_node("sim", "sim", {"duration": 0.1, "wait_for_subscribers": 1, "start": [1.0, 0.5]})
+    graph.start_node("sim", "sim", {"duration": 0.1, "wait_for_subscribers": 1, "start": [1.0, 0.5],
+                                    "settle_time": 1.5})  # the probe's writer matched the sim's reader
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
     vehicle = VehicleParams.no_tail()
     pd = PDController(vehicle)
@@ -466,14 +466,17 @@ def test_reset_service_restarts_the_run(graph: Graph) -> None:
     try:
         pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
 
+        answers = _Answering()
+
         def answer(msg: JointState) -> None:
             t = stamp_ns(msg.header.stamp)
-            if stamps and stamps[-1] == t:  # state 0 re-published until answered (sim_node.node): answered once
+            if not answers(t):  # state 0 re-published until answered (sim_node.node)
                 return
             state = rm.state_from_msg(vehicle, msg)
-            stamps.append(t)
-            if t == 0:
-                first.append(state)
+            if not stamps or stamps[-1] != t:  # (a retried answer: the same state)
+                stamps.append(t)
+                if t == 0:
+                    first.append(state)
             pub.publish(tag_thrust(rm.thrust_cmd_msg(pd.compute(state)), t))
 
         client = probe.node.create_client(Trigger, "reset")
@@ -566,7 +569,8 @@ def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
     from sim_node.node import RELIABLE, stamp_ns
     from sim_node.params import VehicleParams
 
-    graph.start_node("sim", "sim", {"duration": 0.1, "wait_for_subscribers": 2, "start": [1.0, 0.5]})
+    graph.start_node("sim", "sim", {"duration": 0.1, "wait_for_subscribers": 2, "start": [1.0, 0.5],
+                                    "settle_time": 1.5})
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
     vehicle = VehicleParams.no_tail()
     pd = PDController(vehicle)
@@ -575,11 +579,14 @@ def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
     try:
         pub = probe.node.create_publisher(Float64MultiArray, "cmd/thrust", RELIABLE)
 
+        answers = _Answering()
+
         def answer(msg: JointState) -> None:
             t = stamp_ns(msg.header.stamp)
-            if stamps and stamps[-1] == t:  # state 0 re-published until answered (sim_node.node): answered once
+            if not answers(t):  # state 0 re-published until answered (sim_node.node)
                 return
-            stamps.append(t)
+            if not stamps or stamps[-1] != t:  # (a retried answer: the same state)
+                stamps.append(t)
             pub.publish(tag_thrust(rm.thrust_cmd_msg(pd.compute(rm.state_from_msg(vehicle, msg))), t))
 
         probe.node.create_subscription(JointState, "state", answer, RELIABLE)
@@ -598,6 +605,25 @@ def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
         probe.close()
     assert stamps[:11] == [k * 10_000_000 for k in range(11)], stamps
     assert (diags[-1]["late_steps"], diags[-1]["motor_cut_steps"]) == ("0", "0"), diags[-1]
+
+
+class _Answering:
+    """Which states a probe answers, as the graph's controllers do (controller_nodes.answering): each state
+    once, and a state 0 the sim still re-publishes again only START_RETRY_S after the last answer (that one
+    may have been lost: the sim starts as soon as it sees the probe, before the probe's writer may reach it)."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.at = 0.0
+
+    def __call__(self, t: int) -> bool:
+        from controller_nodes.answering import START_RETRY_S
+
+        now = time.monotonic()
+        if t == self.last and now - self.at < START_RETRY_S:
+            return False
+        self.last, self.at = t, now
+        return True
 
 
 def _call(probe: _Probe, client, request, attempts: int = 3):

@@ -9,7 +9,7 @@ other file is written or removed (the new one is made under a temporary name of 
 cannot be written is refused before the simulation starts.
 
 Start state: ``--start PX PY`` (the rest of the state zero); without it, a ``--seed`` draws
-the start from the vanilla initial-state distribution (4.18/4.19, p_max = 3), and with
+the start from the vanilla initial-state distribution (4.18/4.19, p_max = 3) around ``--goal``, and with
 neither the run starts at (2, 0), the thesis's Case 1.
 """
 
