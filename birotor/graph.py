@@ -48,6 +48,9 @@ MAX_DOMAIN_ID = 101  # the range ROS 2 recommends on Linux (ephemeral ports abov
 SHM_DIR = Path("/dev/shm")
 DDS_PROFILE = Path(__file__).with_name("config") / "fastdds_profile.xml"  # graph_env: Fast DDS writer timings
 _SEGMENT_LOCK = re.compile(r"^fastrtps_[0-9a-z]{16}_el$")
+# Domains chosen by free_domain_id in the last DOMAIN_CLAIM_S seconds, one file each (claim_domain).
+DOMAIN_CLAIMS = Path(os.environ.get("TMPDIR", "/tmp")) / "birotor-domain-claims"
+DOMAIN_CLAIM_S = 15.0
 ZOMBIE_MIN_AGE_S = 5.0  # a lock file younger than this may belong to a participant still starting up
 
 
@@ -102,14 +105,45 @@ def domain_ports_free(domain_id: int, participants: int = 6) -> bool:
     return True
 
 
+def claim_domain(domain_id: int, claims: Path | None = None, hold_s: float | None = None) -> bool:
+    """Claim ``domain_id`` for ``hold_s`` seconds (default ``DOMAIN_CLAIM_S``; files in ``claims``, default
+    ``DOMAIN_CLAIMS``) among the processes of this host that choose domains with :func:`free_domain_id`:
+    False if another one claimed it less than ``hold_s`` ago. Between the port check and its nodes
+    binding their ports (a second or more), a graph's domain looks free to everyone; the claim covers
+    that window (a file created exclusively; an expired one is taken over). Where the claims folder
+    cannot be written, every claim succeeds (ports alone)."""
+    claims = DOMAIN_CLAIMS if claims is None else claims
+    hold_s = DOMAIN_CLAIM_S if hold_s is None else hold_s
+    path = claims / str(domain_id)
+    try:
+        claims.mkdir(mode=0o1777, parents=True, exist_ok=True)
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666)
+        except FileExistsError:
+            if time.time() - path.stat().st_mtime < hold_s:
+                return False
+            os.utime(path)  # expired: taken over (its owner's nodes hold their ports by now)
+            return True
+        os.close(fd)
+    except OSError:
+        return True
+    return True
+
+
 def free_domain_id(rng: random.Random | None = None, avoid: Sequence[int] = ()) -> int:
-    """A random ROS_DOMAIN_ID in 1..101 that no DDS participant on this host is using."""
+    """A random ROS_DOMAIN_ID in 1..101 that no DDS participant on this host is using, and that no
+    other process on it chose in the last ``DOMAIN_CLAIM_S`` (:func:`claim_domain`)."""
     rng = rng or random.Random()
     candidates = [d for d in range(1, MAX_DOMAIN_ID + 1) if d not in avoid]
     rng.shuffle(candidates)
+    fallback = None
     for d in candidates:
         if domain_ports_free(d):
-            return d
+            if claim_domain(d):
+                return d
+            fallback = d if fallback is None else fallback
+    if fallback is not None:  # every free one claimed in the last seconds (a burst of graphs): ports alone
+        return fallback
     raise OSError("no free ROS_DOMAIN_ID in 1..101 on this host")
 
 

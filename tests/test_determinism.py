@@ -161,3 +161,26 @@ def test_a_rollout_writes_the_messages_the_graph_recorded(two_flights: list, tmp
         assert [(t, p) for t, p, _ in rollout[topic]] == times, topic
         same = sum(a[2] == b[2] for a, b in zip(rollout[topic], graph[topic], strict=True))
         assert same == len(graph[topic]), (topic, same, len(graph[topic]))
+
+
+def test_a_domain_chosen_moments_ago_by_another_process_is_not_chosen_again(tmp_path: Path,
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Between free_domain_id's port check and its nodes binding their ports a graph's domain looks free:
+    a claim (a file per domain, DOMAIN_CLAIM_S) keeps a second run on this host from taking it meanwhile;
+    an expired claim is taken over, and with every free domain claimed the ports decide alone."""
+    import os
+    import random
+    import time
+
+    from birotor import graph
+
+    monkeypatch.setattr(graph, "DOMAIN_CLAIMS", tmp_path / "claims")
+    monkeypatch.setattr(graph, "domain_ports_free", lambda d, participants=6: d in (5, 9))
+    first = graph.free_domain_id(random.Random(1))
+    second = graph.free_domain_id(random.Random(1))  # the same shuffle: without the claim, the same domain
+    assert {first, second} == {5, 9}
+    again = graph.free_domain_id(random.Random(1))  # both claimed: the ports alone decide
+    assert again in (5, 9)
+    old = time.time() - graph.DOMAIN_CLAIM_S - 1
+    os.utime(tmp_path / "claims" / str(first), (old, old))  # expired
+    assert graph.claim_domain(first, tmp_path / "claims") and not graph.claim_domain(first, tmp_path / "claims")
