@@ -588,8 +588,10 @@ def produce_via_fly(episodes: Sequence[Episode]) -> list[Produced]:
                               "" if choice.policy_path is None else str(Path(choice.policy_path).resolve()))
         # fly itself records into RUN.mcap.part (claimed exclusively: never one a cut-short flight
         # left) and renames it once complete; its rosbag2 record names RUN.mcap.
+        # lockstep_timeout: an experiment's flight must be the in-process one step by step; a machine busy
+        # enough to delay an answer past fly's 1 s would fly that step on the held command instead.
         fly_plan = FlyPlan(vehicle=choice.vehicle, start=ep.start, controllers=(spec,), out=ep.path, goal=GOAL,
-                           duration=ep.duration, mode="lockstep", seed=ep.seed)
+                           duration=ep.duration, mode="lockstep", seed=ep.seed, lockstep_timeout=5.0)
         started = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="birotor-cases-") as tmp:
             fly(fly_plan, Path(tmp))
