@@ -59,8 +59,6 @@ from controller_nodes.base import CONTROLLER_KINDS, Controller
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.protocol import check_output_prefix, check_realtime_priority, check_subscriber_count
 
-KINDS = CONTROLLER_KINDS  # (the old name)
-
 
 @dataclass(frozen=True)
 class ControllerNodeConfig:
@@ -79,8 +77,8 @@ class ControllerNodeConfig:
     def __post_init__(self) -> None:
         check_realtime_priority(self.realtime_priority)
         check_subscriber_count(self.wait_for_subscribers)
-        if self.controller not in KINDS:
-            raise ValueError(f"controller must be one of {KINDS}, got {self.controller!r}")
+        if self.controller not in CONTROLLER_KINDS:
+            raise ValueError(f"controller must be one of {CONTROLLER_KINDS}, got {self.controller!r}")
         if self.controller == "policy" and not self.policy_file:
             raise ValueError("controller 'policy' needs the parameter policy_file")
         if self.controller == "pd" and self.policy_file:
@@ -117,12 +115,10 @@ def config_from_parameters(node: Node) -> ControllerNodeConfig:
     return cfg
 
 
-def controller_of(cfg: ControllerNodeConfig) -> Controller:
-    """The control law the configuration names; a bad gains or policy file is a ValueError."""
+def build_controller(cfg: ControllerNodeConfig) -> Controller:
+    """The control law the configuration names (:func:`controller_nodes.base.build_controller`); a bad
+    gains or policy file is a ValueError."""
     return base.build_controller(cfg.controller, cfg.vehicle, cfg.sim, cfg.gains_file, cfg.policy_file)
-
-
-build_controller = controller_of  # this module's old name for it (controller_nodes.base's takes the parts)
 
 
 class ControllerNode(Node):
@@ -130,7 +126,7 @@ class ControllerNode(Node):
         super().__init__("controller", namespace=DEFAULT_NAMESPACE)
         self.cfg = config_from_parameters(self)
         self.vehicle = self.cfg.vehicle
-        self.controller = controller_of(self.cfg)
+        self.controller = build_controller(self.cfg)
         out = self.cfg.output
         self.pub_tail = (
             self.create_publisher(Float64, f"{out}/tail_torque", RELIABLE) if self.vehicle.tail else None
