@@ -54,7 +54,11 @@ for one timeout before its own first one: a slow starter is not skipped for a fa
 the simulator's status on ``/diagnostics`` (``<namespace>/sim``) says its run is ``finished``, the
 sources' silence is expected and no timeout is judged until a new run's answers come
 (:meth:`controller_nodes.mux_core.MuxCore.run_finished`): before, every run file ended with a
-``no source alive`` WARN, recorded while the recorder drained. Messages are
+``no source alive`` WARN, recorded while the recorder drained. Likewise while it says its lockstep run
+is ``paused`` (held back by a lagging recorder): no timeout is judged until an answer to a later state
+comes, and from that answer every source has one timeout again
+(:meth:`~controller_nodes.mux_core.MuxCore.sim_paused`); before, a recorder stalled past the
+timeout recorded a ``no source alive`` switch and a ``recovered`` one. Messages are
 forwarded serialized, as they came (``raw=True``: no decoding on the loop's critical path).
 The selection and forwarding logic is :class:`controller_nodes.mux_core.MuxCore` (no rclpy).
 """
@@ -224,16 +228,21 @@ class MuxNode(Node):
             "active": new or "", "previous": old or "", "reason": reason, "switches": str(self.core.switches)})
 
     def _on_diagnostics(self, data: bytes) -> None:
-        if b"finished" not in data:  # (the sim's value "state": "finished"; most reports lack it)
+        # The sim's value "state": "finished" or "paused"; most reports carry neither.
+        if b"finished" not in data and b"paused" not in data:
             return
         try:
             msg = deserialize_message(data, DiagnosticArray)
         except Exception:  # not a report to act on (DDS hands well-formed CDR; best effort here)
             return
         for status in msg.status:
-            if status.name == self._sim_status and any(kv.key == "state" and kv.value == "finished"
-                                                       for kv in status.values):
+            if status.name != self._sim_status:
+                continue
+            state = next((kv.value for kv in status.values if kv.key == "state"), "")
+            if state == "finished":
                 self.core.run_finished(stamp_ns(msg.header.stamp))
+            elif state == "paused":
+                self.core.sim_paused(stamp_ns(msg.header.stamp))
 
     def _on_report(self) -> None:
         self._publish_status(*self.core.status())

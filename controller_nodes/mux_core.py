@@ -8,7 +8,8 @@ thrust)``; ``on_switch(old, new)`` hears every change of the active source (afte
 (:meth:`MuxCore.switch_reason`: ``selected``, ``timeout fallback``, ``recovered``, ``no source
 alive``) is then in :attr:`MuxCore.last_reason`; ``on_report()`` is called once a second of sim
 time (by the answers' tags). A timeout is judged only by :meth:`MuxCore.update` called on its own
-(the node drains its queues first when a switch is due), never while a message is served. An answer whose
+(the node drains its queues first when a switch is due), never while a message is served, nor
+while the simulator says its run is finished or paused. An answer whose
 tag was already forwarded is dropped, except a source's repeated answer to state 0 while that is
 the newest forwarded (the controllers' start-up retry: the first may have been lost); a tag-0
 answer starts a new run (forwarded-tag memory, selection and schedule start again; every source
@@ -113,6 +114,8 @@ class MuxCore:
         self.latest_tag: int | None = None  # the newest tag any source answered (sim time, ns)
         self._selecting = False
         self.finished_at: int | None = None  # the sim's run finished at this sim time (run_finished)
+        self.paused_at: int | None = None  # the sim's run is paused at this sim time (sim_paused)
+        self._paused_wall = 0.0  # ... since this steady-clock time (its report came)
 
     def start(self) -> None:
         """Open the outputs (the node's are matched): from now on answers are forwarded, first the
@@ -129,8 +132,8 @@ class MuxCore:
         behind the one being served; only :meth:`update` after the queues are drained may
         declare it dead (a host stall of one timeout made the mux fall back for a step)."""
         now = self._clock()
-        if self.finished_at is not None:
-            judge_timeouts = False  # the run is over: silent sources are not dead (run_finished)
+        if self.finished_at is not None or self.paused_at is not None:
+            judge_timeouts = False  # no states come: silent sources are not dead (run_finished, sim_paused)
         for name in ([self.selected] if self.selected else []) + self.priority_order:
             if self.sources[name].alive(now) or (not judge_timeouts and name == self.active):
                 return name
@@ -143,6 +146,18 @@ class MuxCore:
         (tag 0: a reset) or answers a state after ``stamp_ns``; a slower source's answer to an
         earlier state, arriving after the report, changes nothing."""
         self.finished_at = stamp_ns
+
+    def sim_paused(self, stamp_ns: int) -> None:
+        """The simulator reported its lockstep run paused at sim time ``stamp_ns`` (held back by a
+        lagging recorder, :class:`sim_node.lockstep.RecorderPacer`): no states come meanwhile, so no
+        answers. Timeouts are not judged until an answer to a later state (or a new run's, or an
+        untagged one) comes; then every source's last answer is moved later by the pause's length
+        (from this report to that answer), so that the pause's silence is not counted against a
+        source that answers right after it, and one that died before it or meanwhile still times
+        out before one that answered last."""
+        if self.paused_at is None:
+            self._paused_wall = self._clock()
+        self.paused_at = stamp_ns
 
     def update(self, judge_timeouts: bool = True) -> bool:
         """Re-evaluate the active source; on a switch forward its latest answer (before telling
@@ -228,6 +243,14 @@ class MuxCore:
         src.seen = self._clock()
         if self.finished_at is not None and (tag is None or tag == 0 or tag > self.finished_at):
             self.finished_at = None  # a new run, or a state after the end: a run goes on (run_finished)
+        if self.paused_at is not None and (tag is None or tag == 0 or tag > self.paused_at):
+            # The sim goes on (sim_paused): the pause's wall time is not counted as any source's silence
+            # (shifted, not reset: a source that died before it still times out before the others).
+            pause = src.seen - self._paused_wall
+            for other in self.sources.values():
+                if other.seen is not None:
+                    other.seen = min(other.seen + pause, src.seen)
+            self.paused_at = None
         # The newest answer's tag dates the reports. Only the active (or selected) source moves it:
         # after a reset another source's answer to a state of the previous run can still arrive
         # after the new run's first answer (one source's answers arrive in order, two sources' not).

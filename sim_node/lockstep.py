@@ -327,6 +327,7 @@ class SimCore:
         self.untagged_answers = False  # lockstep: a thrust without the tag came (module doc)
         self.done = False
         self.terminated = False
+        self.paused = False  # lockstep: held back by the recorder (RecorderPacer) past PAUSE_REPORT_S
         self.problem_this_step = False
         self._reported_counts = (0, 0, 0, 0, 0)  # the problem counters at the previous report (status)
         self._run_counts = (0, 0, 0, 0, 0)  # ... at the start of the run (a reset's; start-up's for the first)
@@ -523,7 +524,13 @@ class SimCore:
 
     @property
     def run_state(self) -> str:
-        return "finished" if self.done else ("running" if self.wall_start is not None else "waiting")
+        """``waiting`` (for the graph, before the run), ``running``, ``paused`` (lockstep, held back by
+        the recorder: the sources' silence is no sign of their death, controller_nodes.mux), ``finished``."""
+        if self.done:
+            return "finished"
+        if self.wall_start is None:
+            return "waiting"
+        return "paused" if self.paused else "running"
 
     def status(self, final: bool = False) -> tuple[int, str]:
         """Level (0 OK, 1 WARN, 2 ERROR, as diagnostic_msgs/DiagnosticStatus) and message of a report.

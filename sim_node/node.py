@@ -3,8 +3,9 @@
 Topics (INTERFACES.md; names relative to the node namespace, default ``/birotor``):
 publishes ``/clock``, ``state``, ``rotor_thrust``, ``odom`` once per step and ``/diagnostics``
 (diagnostic_msgs/DiagnosticArray, every ``diagnostics_period`` of sim time, at once after a
-rejected or clamped command, at the end of a run, and once a wall second while a finished run
-waits for a reset; status name ``<namespace>/sim``, hardware_id the namespace; level and
+rejected or clamped command, at the end of a run, once a wall second while a finished run
+waits for a reset, and in lockstep once a wait for the recorder has lasted ``PAUSE_REPORT_S``: state
+``paused``; status name ``<namespace>/sim``, hardware_id the namespace; level and
 message from :meth:`sim_node.lockstep.SimCore.status`: how things stand now, the counters
 keep the history); subscribes ``cmd/thrust`` and, with
 tail, ``cmd/tail_torque``; serves ``reset`` (std_srvs/Trigger: back to the start state).
@@ -100,6 +101,9 @@ from sim_node.params import SimConfig
 REPUBLISH_S = 0.05  # wall s between re-publications of an unanswered state 0
 START_WAIT_S = 10.0  # wall s the sim waits for state 0's answer before it goes ahead
 IDLE_REPORT_S = 1.0  # wall s between /diagnostics reports of a finished run waiting for a reset (the usual 1 Hz)
+# Lockstep: a wait for the recorder this long (wall s) is reported (state paused): well within the mux's
+# 0.5 s source timeout in birotor fly, and the mux serves /diagnostics every 0.05 s and before any switch.
+PAUSE_REPORT_S = 0.1
 END_SLACK_STEPS = 20  # lockstep: the recorder may be this many steps behind at the end (2x its report interval)
 
 
@@ -212,13 +216,21 @@ class SimNode(Node):
         a step that waits is counted."""
         if self.pacer.behind(self.core.now_ns, time.perf_counter()):
             self.pacer.waits += 1
-            self._wait_for_recorder()
+            self._wait_for_recorder(report=True)
 
-    def _wait_for_recorder(self, max_lag_ns: int | None = None) -> None:
-        """Spin while the recorder is more than ``max_lag_ns`` (default ``recorder_max_lag``) behind."""
+    def _wait_for_recorder(self, max_lag_ns: int | None = None, report: bool = False) -> None:
+        """Spin while the recorder is more than ``max_lag_ns`` (default ``recorder_max_lag``) behind.
+        ``report`` (a wait within the run): once it has lasted ``PAUSE_REPORT_S``, a ``/diagnostics``
+        report says the run is ``paused``, so that the mux does not take its silent sources for dead
+        ones (its source timeouts are wall time, controller_nodes.mux)."""
         pacer, core = self.pacer, self.core
+        began = time.perf_counter()
         while not Stop.requested and pacer.behind(core.now_ns, time.perf_counter(), max_lag_ns):
+            if report and not core.paused and time.perf_counter() - began >= PAUSE_REPORT_S:
+                core.paused = True
+                self.publish_diagnostics()
             self.executor_.spin_once(0.05)
+        core.paused = False  # (the next periodic report says running)
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success = True

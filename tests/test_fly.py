@@ -184,11 +184,21 @@ def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None
         ({"controller": "policy"}, "--policy"),
         ({"gains": Path("/nonexistent.yaml")}, "no such file"),
         ({"start": (9.0, 0.0)}, "outside the box of"),
+        ({"lockstep_timeout": 0.0}, "--lockstep-timeout must be"),
+        ({"lockstep_timeout": float("nan")}, "--lockstep-timeout must be"),
+        ({"lockstep_timeout": 61.0}, "--lockstep-timeout must be"),
+        ({"lockstep_timeout": 2.0, "mode": "realtime"}, "--lockstep-timeout applies to --mode lockstep"),
     ],
 )
 def test_bad_fly_options_are_one_line_errors(overrides: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         fly_cmd.plan_from_args(fly_args(**overrides))
+
+
+def test_lockstep_timeout_reaches_the_sim() -> None:
+    assert fly_cmd.plan_from_args(fly_args()).sim_params()["lockstep_timeout"] == 1.0
+    plan = fly_cmd.plan_from_args(fly_args(lockstep_timeout=5.0))
+    assert plan.lockstep_timeout == 5.0 and plan.sim_params()["lockstep_timeout"] == 5.0
 
 
 def test_bad_gains_file_fails_before_any_process(tmp_path: Path) -> None:
@@ -269,6 +279,9 @@ def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: 
     assert frozen["cpu"] < 0.2, frozen
     run = read_run(result.out)
     assert not run.partial, run.problems
+    # The sim said it was paused, and the mux took its silent source for neither dead nor recovered.
+    assert any(d.get("state") == "paused" for d in recorded_statuses(result.out, "sim"))
+    assert [d["reason"] for d in recorded_statuses(result.out, "mux") if "reason" in d] == ["selected"]
     steps = len(run.state.t_ns)
     assert steps == 601
     for topic, n in run.message_counts.items():

@@ -107,6 +107,36 @@ def test_after_the_run_finished_silence_is_not_death_until_the_next_run() -> Non
     assert h.switches == [(None, "a"), ("a", "b")]
 
 
+def test_a_paused_sim_makes_no_source_dead_and_the_pause_is_not_counted_after_it() -> None:
+    """The sim's ``paused`` report (MuxCore.sim_paused: a lockstep sim held back by its recorder):
+    no switch while every source is silent; after the pause the silence is not counted, so the
+    backup answering first does not win the step; a source that died meanwhile times out after it."""
+    h = Harness()  # timeouts 0.05 s
+    for k in range(3):
+        h.answer("a", k)
+        h.answer("b", k)
+    h.now = 0.02
+    h.core.sim_paused(2 * STEP)
+    h.now = 1.0  # a pause far longer than the timeouts
+    assert not h.core.update() and h.core.active == "a"
+    h.answer("b", 2)  # a slower source's late answer to the state before the pause: still paused
+    assert h.core.paused_at == 2 * STEP and not h.core.update()
+    h.now = 1.01
+    h.answer("b", 3)  # the sim went on; b answers the next state before a does
+    assert h.core.paused_at is None and not h.core.update() and h.core.active == "a"
+    h.answer("a", 3)
+    assert h.tags()[-1] == 3 * STEP and h.core.active == "a"
+    h.now = 1.02
+    h.core.sim_paused(3 * STEP)
+    h.now = 2.0
+    h.answer("b", 4)  # after a second pause a has died: b's answer is held ...
+    assert h.core.active == "a" and h.tags()[-1] == 3 * STEP and not h.core.update()
+    h.now = 2.045  # ... until a's timeout runs out: 0.01 s before the pause + 0.04 s after it
+    assert h.core.update() and h.core.active == "b" and h.reasons[-1] == "timeout fallback"
+    assert h.tags()[-1] == 4 * STEP  # b's held answer at once: no step lost
+    assert h.switches == [(None, "a"), ("a", "b")]
+
+
 def test_switch_reasons_of_a_live_selection() -> None:
     h = Harness()
     h.answer("a", 0)

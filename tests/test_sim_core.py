@@ -372,6 +372,18 @@ def test_sample_ring_keeps_the_newest_samples_in_fixed_memory() -> None:
         ring[4]
 
 
+def test_run_states() -> None:
+    """waiting, running, paused (held back by the recorder), finished: the report's ``state``."""
+    core = _core(start=(0.5, 0.0))
+    assert core.run_state == "waiting"
+    core.wall_start = 0.0
+    assert core.run_state == "running"
+    core.paused = True
+    assert core.run_state == "paused" and core.report()["state"] == "paused" and core.status() == (0, "paused")
+    core.done = True
+    assert core.run_state == "finished"
+
+
 def test_status_level_says_how_things_stand_now_and_the_counters_keep_the_history() -> None:
     """diagnostic_msgs conventions: a late step makes the next report WARN, not every report after it;
     the final report judges the whole run; leaving the box is ERROR."""

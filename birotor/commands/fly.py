@@ -39,6 +39,8 @@ from .checks import check_duration, check_positions, check_seed
 from .rollout import policy_inputs, start_state
 
 HELP = "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"
+# --lockstep-timeout's bound: a minute per step is already a flight that mostly waits; more is a typo.
+MAX_LOCKSTEP_TIMEOUT_S = 60.0
 STARTUP_TIMEOUT = 90.0  # s of wall time for the processes to start and match (a loaded 2-core machine)
 
 
@@ -148,6 +150,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--swap-to", choices=("pd", "policy"), metavar="KIND", help="the controller swapped to")
     parser.add_argument("--swap-gains", type=Path, metavar="YAML", help="PD gains of the controller swapped to")
     parser.add_argument("--swap-policy", metavar="FILE", help="policy of the controller swapped to")
+    parser.add_argument("--lockstep-timeout", type=float, metavar="S",
+                        help="lockstep: wall seconds the sim waits for each step's answer before it holds the last "
+                             "command and counts a late step (default 1; raise it for a slow controller or "
+                             "a busy machine)")
     parser.add_argument("--domain-id", type=int, metavar="N", help="ROS_DOMAIN_ID (default: a free random one)")
     parser.add_argument("--network", action="store_true",
                         help="open discovery to the subnet (default: this host only)")
@@ -200,6 +206,12 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
         raise ValueError("--swap-policy applies to --swap-to policy")
     if args.swap_to == "policy" and args.swap_gains:
         raise ValueError("--swap-gains applies to --swap-to pd")
+    lockstep_timeout = FlyPlan.lockstep_timeout if args.lockstep_timeout is None else args.lockstep_timeout
+    if args.lockstep_timeout is not None and args.mode != "lockstep":
+        raise ValueError("--lockstep-timeout applies to --mode lockstep")
+    if not (math.isfinite(lockstep_timeout) and 0 < lockstep_timeout <= MAX_LOCKSTEP_TIMEOUT_S):
+        raise ValueError(f"--lockstep-timeout must be a number of seconds in (0, {MAX_LOCKSTEP_TIMEOUT_S:g}], "
+                         f"got {lockstep_timeout}")
     if args.domain_id is not None and not 0 <= args.domain_id <= 232:
         raise ValueError(f"--domain-id must be in 0..232, got {args.domain_id}")
     first = ControllerSpec(args.controller, args.controller, _check_file(args.gains, "--gains"),
@@ -223,6 +235,7 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
         goal=(float(args.goal[0]), float(args.goal[1])), duration=float(args.duration), mode=args.mode,
         swap_at=-1.0 if args.swap_at is None else float(args.swap_at), swap_to=swap_to,
         domain_id=args.domain_id, network=args.network, seed=args.seed,
+        lockstep_timeout=float(lockstep_timeout),
     )
 
 
