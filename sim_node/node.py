@@ -39,9 +39,8 @@ The state goes out first each step (what the controllers wait for); ``/clock``, 
 ``odom`` and diagnostics follow while they compute. All parameters map onto
 :class:`~sim_node.lockstep.SimNodeConfig` in :func:`config_from_parameters`.
 
-The graph's shared plumbing lives in :mod:`birotor.ros_util`, :mod:`sim_node.protocol` and
-:mod:`sim_node.lockstep`; it is re-exported here (``RELIABLE``, ``LeanExecutor``, ``node_main``,
-``param``, ``tag_thrust`` ...).
+The graph's shared plumbing lives in :mod:`birotor.ros_util` (QoS, executor, parameters),
+:mod:`sim_node.protocol` (the answer tag) and :mod:`sim_node.lockstep` (the core).
 """
 
 from __future__ import annotations
@@ -56,13 +55,11 @@ from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
+from birotor.ros_util import (
     COMMANDS,
     DEFAULT_NAMESPACE,
     DIAGNOSTICS_TOPIC,
-    LATCHED,
     RECORDED,
-    RECORDING,
     RELIABLE,
     LeanExecutor,
     SimClock,
@@ -75,26 +72,17 @@ from birotor.ros_util import (  # noqa: F401  (re-exports: the old import paths)
     node_main,
     param,
     realtime_scheduling,
-    stamp_ns,
     status_identity,
     vehicle_from_parameters,
 )
 from sim_node import cdr
 from sim_node import ros_messages as rm
-from sim_node.lockstep import (  # noqa: F401  (re-exports)
-    ANSWER_KEY,
-    MODES,
+from sim_node.lockstep import (
     RecorderPacer,
     SimCore,
-    SimCounters,
     SimNodeConfig,
     StepMessages,
-    percentile_ms,
-    rss_mb,
     tag_from_label,
-    tag_thrust,
-    thrust_tag,
-    thrust_tag_raw,
 )
 from sim_node.params import SimConfig
 

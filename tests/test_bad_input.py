@@ -48,7 +48,7 @@ class _Hostile:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64, Float64MultiArray, String
 
-        from sim_node.node import RELIABLE
+        from birotor.ros_util import RELIABLE
 
         self.rclpy, self.context = rclpy, Context()
         rclpy.init(context=self.context, domain_id=domain)

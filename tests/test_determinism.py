@@ -134,7 +134,7 @@ def test_graph_env_defaults() -> None:
 def test_rotor_thrust_carries_its_step(two_flights: list) -> None:
     from mcap.reader import make_reader
 
-    from sim_node.node import thrust_tag_raw
+    from sim_node.protocol import thrust_tag_raw
 
     with open(two_flights[0][0].out, "rb") as f:
         for _schema, _channel, message in make_reader(f).iter_messages(topics=["/birotor/rotor_thrust"]):

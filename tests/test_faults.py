@@ -223,8 +223,8 @@ class _ClockProbe:
         from rosgraph_msgs.msg import Clock
         from std_msgs.msg import Float64MultiArray
 
+        from birotor.ros_util import RELIABLE
         from sim_node.lockstep import thrust_tag
-        from sim_node.node import RELIABLE
 
         self.rclpy, self.context = rclpy, Context()
         rclpy.init(context=self.context, domain_id=domain)

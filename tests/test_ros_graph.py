@@ -20,7 +20,7 @@ from graph_helpers import close_probe, processes_mentioning
 
 from birotor.graph import Graph, free_domain_id, graph_env, recorded_statuses, sim_diagnostics
 from runlog.reader import read_run
-from sim_node.node import ANSWER_KEY, tag_thrust, thrust_tag
+from sim_node.protocol import ANSWER_KEY, tag_thrust, thrust_tag
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 
@@ -83,8 +83,8 @@ def test_an_untagged_controller_keeps_its_lockstep_pairing_through_a_command_bef
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
+    from birotor.ros_util import RELIABLE
     from sim_node import ros_messages as rm
-    from sim_node.node import RELIABLE
     from sim_node.params import VehicleParams
     from sim_node.world import World
 
@@ -139,7 +139,7 @@ def test_bad_commands_on_the_live_topic_are_rejected_and_counted(graph: Graph, t
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from sim_node.node import RELIABLE
+    from birotor.ros_util import RELIABLE
 
     graph.start_node("controller", "pd", {"use_sim_time": True})
     # the probe joins before the run starts (a participant joining mid-flight can stall the answers on a
@@ -199,7 +199,7 @@ def test_recorder_finishes_the_file_on_sigterm_and_mux_falls_back(graph: Graph, 
     graph.start_node("recorder", "recorder", {"out": str(out)})
     from std_msgs.msg import String
 
-    from sim_node.node import RELIABLE
+    from birotor.ros_util import RELIABLE
 
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]  # joins before the run (see above)
     try:  # live selection on mux/select: to b and back to a
@@ -252,9 +252,9 @@ def test_lockstep_survives_a_late_reply_and_a_rejected_answer(graph: Graph) -> N
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
+    from birotor.ros_util import RELIABLE, stamp_ns
     from controller_nodes.pd import PDController
     from sim_node import ros_messages as rm
-    from sim_node.node import RELIABLE, stamp_ns
     from sim_node.params import VehicleParams
 
     # lockstep_timeout: the one late step waits it out; every other answer comes from this (pytest) process,
@@ -305,7 +305,7 @@ def test_a_controller_subscribes_to_the_state_only_once_its_answers_have_a_reade
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
-    from sim_node.node import RELIABLE
+    from birotor.ros_util import RELIABLE
 
     graph.start_node("controller", "pd", {"use_sim_time": True, "output": "controllers/pd/cmd"})
     probe = _Probe(graph.domain_id)  # type: ignore[attr-defined]
@@ -333,10 +333,9 @@ def test_a_first_answer_before_the_reader_matched_still_arrives(graph: Graph, wa
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
 
-    from birotor.ros_util import LATCHED
+    from birotor.ros_util import LATCHED, RELIABLE
     from controller_nodes.answering import START_RETRY_S
     from sim_node import ros_messages as rm
-    from sim_node.node import RELIABLE
     from sim_node.params import VehicleParams
 
     graph.start_node("controller", "pd", {"use_sim_time": True, "output": "controllers/pd/cmd"})
@@ -394,8 +393,8 @@ def test_the_mux_holds_its_first_reports_until_diagnostics_has_a_reader(graph: G
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
+    from birotor.ros_util import RELIABLE
     from sim_node import ros_messages as rm
-    from sim_node.node import RELIABLE
     from sim_node.params import VehicleParams
 
     graph.start_node("controller", "pd", {"use_sim_time": True, "output": "controllers/pd/cmd"})
@@ -451,9 +450,9 @@ def test_reset_service_restarts_the_run(graph: Graph) -> None:
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
 
+    from birotor.ros_util import RELIABLE, stamp_ns
     from controller_nodes.pd import PDController
     from sim_node import ros_messages as rm
-    from sim_node.node import RELIABLE, stamp_ns
     from sim_node.params import VehicleParams
 
     graph.start_node("sim", "sim", {"duration": 0.1, "wait_for_subscribers": 1, "start": [1.0, 0.5],
@@ -564,9 +563,9 @@ def test_a_reset_before_the_run_starts_changes_nothing(graph: Graph) -> None:
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
 
+    from birotor.ros_util import RELIABLE, stamp_ns
     from controller_nodes.pd import PDController
     from sim_node import ros_messages as rm
-    from sim_node.node import RELIABLE, stamp_ns
     from sim_node.params import VehicleParams
 
     graph.start_node("sim", "sim", {"duration": 0.1, "wait_for_subscribers": 2, "start": [1.0, 0.5],

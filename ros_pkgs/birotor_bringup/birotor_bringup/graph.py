@@ -296,7 +296,7 @@ def fly_plan(opts: LaunchOptions, record: bool | None = None, sim: bool = True) 
     false: a graph without the simulator (controller.launch.py), whose start is not its to check.
     """
     from birotor.commands.fly import ControllerSpec, FlyPlan
-    from sim_node.node import SimNodeConfig
+    from sim_node.lockstep import SimNodeConfig
     from sim_node.params import VehicleParams
 
     vehicle = VehicleParams.for_tail(opts.tail)
