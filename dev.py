@@ -71,13 +71,13 @@ def main() -> int:
         out.mkdir(exist_ok=True)
         rc = 0
         for tail in ([], ["--tail"]):
-            name = "pd_tail" if tail else "pd_no_tail"
+            name = "fly_pd_tail" if tail else "fly_pd_no_tail"  # (fly's own default names; rollout's lack fly_)
             # The ROS 2 graph (sim, PD controller, mux, recorder: one process each), lockstep,
             # isolated DDS domain on localhost; fly evaluates the recorded run when it lands.
             rc |= run([birotor, "fly", "--controller", "pd", *tail, "--start", "2", "0", "--duration", "4",
                        "--out", str(out / f"{name}.mcap")])
         # Side by side, from the run files alone.
-        rc |= run([birotor, "eval", str(out / "pd_no_tail.mcap"), str(out / "pd_tail.mcap")])
+        rc |= run([birotor, "eval", str(out / "fly_pd_no_tail.mcap"), str(out / "fly_pd_tail.mcap")])
         return rc
     if what == "test":
         rc = run([str(PY), "-m", "ruff", "check", "."])

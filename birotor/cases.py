@@ -1040,6 +1040,7 @@ def _run_staged(options: CaseOptions, plan: Plan, out: Path, staged: StagedOutpu
         comparison = compare_with_rollout(plan, options, stage / "rollout_reference", log)
         for row in comparison:
             row["fly"], row["rollout"] = str(staged.final(row["fly"])), str(staged.final(row["rollout"]))
+        log(graph_verdict(comparison), flush=True)
     titles = {label: c.title for label, c in plan.choices.items()}
     plots: list[Path] = []
     sections: list[str] = []
@@ -1071,6 +1072,15 @@ def _run_staged(options: CaseOptions, plan: Plan, out: Path, staged: StagedOutpu
     log(f"case {options.case}: complete in {total:.1f} s", flush=True)
     runs = [staged.final(e.path) for eps in plan.groups.values() for e in eps]
     return CaseResult(out / "report.md", out / "results.json", final_plots, runs, tables)
+
+
+def graph_verdict(comparison: list[dict[str, Any]]) -> str:
+    """``--via fly``: one sentence on the graph's runs against the in-process ones (report and terminal)."""
+    equal = all(r["equal"] for r in comparison)
+    worst = max((r["max_abs_state_diff"] for r in comparison), default=0.0)
+    return (("The runs through the ROS graph EQUAL the in-process runs: " if equal else
+             "The runs through the ROS graph DIFFER from the in-process runs: ")
+            + f"{len(comparison)} episode(s) compared state by state, largest |difference| {worst:.3g}")
 
 
 def _rel(path: Path, base: Path) -> str:
@@ -1326,13 +1336,8 @@ def _report(options: CaseOptions, plan: Plan, ev: Evaluated, produced: dict[str,
         lines += ["", "Notes:", *(f"- {n}" for n in plan.notes)]
     lines += ["", "## Results beside the thesis", "", tables]
     if comparison is not None:
-        equal = all(r["equal"] for r in comparison)
-        worst = max((r["max_abs_state_diff"] for r in comparison), default=0.0)
         lines += ["", "## ROS graph vs in process", "",
-                  ("The runs through the ROS graph EQUAL the in-process runs: " if equal else
-                   "The runs through the ROS graph DIFFER from the in-process runs: ")
-                  + f"{len(comparison)} episode(s) compared state by state, largest |difference| {worst:.3g}; "
-                  f"in-process copies in `rollout_reference/`.", ""]
+                  graph_verdict(comparison) + "; in-process copies in `rollout_reference/`.", ""]
         lines.append(md_table(["run", "states (graph / in process)", "max abs state diff", "metrics differing"],
                               [[f"`{Path(r['fly']).name}`", f"{r['states_fly']} / {r['states_rollout']}",
                                 f"{r['max_abs_state_diff']:.3g}", ", ".join(r["metrics_differing"]) or "none"]

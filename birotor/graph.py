@@ -206,6 +206,17 @@ class NodeFailed(RuntimeError):
     """A node of the graph exited when it should not have."""
 
 
+def exit_description(code: int) -> str:
+    """How a process ended, in words: "exited with code 1", "was killed by SIGKILL"."""
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"was killed by {name}"
+    return f"exited with code {code}"
+
+
 class Graph:
     """A set of node processes, their logs in ``workdir``; use as a context manager."""
 
@@ -259,7 +270,9 @@ class Graph:
             for other in watch:
                 orc = self.procs[other].poll()
                 if orc is not None:
-                    raise NodeFailed(f"node {other} exited with code {orc}:\n{self.log(other)}")
+                    log = self.log(other).rstrip()
+                    raise NodeFailed(f"node {other} {exit_description(orc)}" + (
+                        f"; the end of its log:\n{log}" if log else " (its log is empty)"))
             time.sleep(0.02)
         return None
 

@@ -173,13 +173,20 @@ def _policy_of(desc: Any) -> dict[str, Any] | None:
 
 def controller_label(metadata: dict[str, Any]) -> str:
     """Which controller flew, for people: ``pd``, ``policy vanilla_no_tail``, or with a live swap
-    ``pd, then policy p2p_no_tail from 1 s`` (the run metadata's ``controller`` and ``swap``)."""
+    ``pd, then policy p2p_no_tail from 1 s``, ``pd, then pd with other gains from 2 s`` (the run
+    metadata's ``controller`` and ``swap``)."""
     label = _describe_one(metadata.get("controller"))
     swap = metadata.get("swap")
     if isinstance(swap, dict):
         at = swap.get("at")
         when = f" from {at:g} s" if is_number(at) and at >= 0 else ""
-        label += f", then {_describe_one(swap.get('controller'))}{when}"
+        to = swap.get("controller")
+        first = metadata.get("controller")
+        other = _describe_one(to)
+        if other == "pd" == _describe_one(first) and isinstance(to, dict) and isinstance(first, dict) \
+                and to.get("gains") != first.get("gains"):
+            other = "pd with other gains"  # (PD to PD: what tells the two apart)
+        label += f", then {other}{when}"
     return label
 
 

@@ -148,6 +148,9 @@ def config_from_parameters(node: Node) -> RecorderConfig:
                                 "wait for a publisher of every recorded topic before subscribing to the state")
     nice = param(node, "nice", DEFAULT_NICE, as_int,
                  "> 0: lower every thread of the recorder to this niceness (birotor fly: 10 in lockstep)")
+    # Every parameter is declared: a misspelled one (output:=x for out) is named before what it leaves
+    # missing, and before the file is created (a refused start must not touch out, module doc).
+    check_parameters(node)
     if not out:  # (Path("") is ".": RecorderConfig could not tell it from the current directory)
         raise ValueError("parameter out (the run file) is required")
     if meta_file and meta_json:
@@ -193,10 +196,7 @@ def lower_priority(nice: int) -> int:
 class RecorderNode(Node):
     def __init__(self) -> None:
         super().__init__("recorder", namespace=DEFAULT_NAMESPACE)
-        self.cfg = config_from_parameters(self)
-        # Every parameter judged (a misspelled one too: node_main checks again, later) before the file
-        # is created: a refused start must not touch out (module doc). The file is created last.
-        check_parameters(self)
+        self.cfg = config_from_parameters(self)  # (every parameter judged there, a misspelled one too)
         lower_priority(self.cfg.nice)
         self.sim_clock = SimClock(self)  # use_sim_time: the clock follows the stamps recorded
         self.executor_ = LeanExecutor(self)

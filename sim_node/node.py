@@ -92,6 +92,7 @@ IDLE_REPORT_S = 1.0  # wall s between /diagnostics reports of a finished run wai
 # Lockstep: a wait for the recorder this long (wall s) is reported (state paused): well within the mux's
 # 0.5 s source timeout in birotor fly, and the mux serves /diagnostics every 0.05 s and before any switch.
 PAUSE_REPORT_S = 0.1
+PROGRESS_LOG_S = 5.0  # wall s between the log's progress lines (birotor fly shows them)
 END_SLACK_STEPS = 20  # lockstep: the recorder may be this many steps behind at the end (2x its report interval)
 
 
@@ -162,6 +163,7 @@ class SimNode(Node):
         self.executor_ = LeanExecutor(self)
         self.msgs = StepMessages(v)
         self._sim_clock = SimClock(self)
+        self._last_progress = 0.0  # wall time of the last progress line (_log_progress)
         self._started = False  # run() has begun the run (a reset before that has nothing to restart)
         self.status_name, self.hardware_id = status_identity(self, "sim")
 
@@ -281,6 +283,18 @@ class SimNode(Node):
         self._publish_state()
         if self.core.diagnostics_due():
             self.publish_diagnostics()
+            self._log_progress()
+
+    def _log_progress(self) -> None:
+        """Every ``PROGRESS_LOG_S`` wall seconds a log line says how far the run is (``birotor fly``
+        shows it): checked at the periodic reports only (once a second of sim time)."""
+        core, now = self.core, time.perf_counter()
+        if core.wall_start is None or now - self._last_progress < PROGRESS_LOG_S or core.done:
+            return
+        self._last_progress = now
+        total = f" of {self.cfg.duration:g} s" if self.cfg.steps is not None else ""
+        rate = core.count.steps / (now - core.wall_start) if now > core.wall_start else 0.0
+        self.get_logger().info(f"progress: sim time {core.now_ns / 1e9:.1f} s{total}, {rate:.0f} steps/s")
 
     def _graph_ready(self) -> bool:
         return not self._graph_missing()
@@ -367,6 +381,7 @@ class SimNode(Node):
                                    if core.commanded else
                                    f"no command after {waited:.3f} s: the realtime clock starts on cut motors")
         core.wall_start = time.perf_counter()
+        self._last_progress = core.wall_start
         self.pacer.start(core.wall_start)
         period = cfg.sim.dt
         next_tick = time.perf_counter() + period

@@ -464,6 +464,8 @@ def test_node_failing_at_start_takes_the_graph_down(tmp_path: Path) -> None:
     assert proc.returncode == 1, err
     assert err.startswith("birotor") or "error" in err.splitlines()[0], err
     assert "recorder" in err and "Traceback" not in err.split("\n", 1)[0], err
+    assert "node recorder was killed by SIGKILL" in err, err
+    assert not (tmp_path / "run.mcap.part").exists() or "birotor recover" in err, err  # (empty: removed)
     assert (logs / "pd.log").exists()  # the graph had started
     time.sleep(0.2)
     assert not processes_mentioning(logs), "processes of the failed graph are still running"

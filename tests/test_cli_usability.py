@@ -75,6 +75,11 @@ def test_the_controller_that_flew_is_named() -> None:
     assert controller_label({"controller": pd, "swap": {"at": 1.5, "to": "policy", "controller": policy}}) == \
         "pd, then policy p2p_no_tail from 1.5 s"
     assert controller_label({}) == "unknown"
+    other = {"type": "pd", "gains": {"k_px": 1.5}}
+    assert controller_label({"controller": pd, "swap": {"at": 2.0, "to": "pd_2", "controller": other}}) == \
+        "pd, then pd with other gains from 2 s"
+    assert controller_label({"controller": pd, "swap": {"at": 2.0, "to": "pd_2", "controller": pd}}) == \
+        "pd, then pd from 2 s"
     # what birotor train writes is policy.npz: named by its run folder, so that two trainings differ
     trained = {"type": "policy", "file": "policy.npz", "path": "/r/runs/train/vanilla_notail_state_s1/policy.npz"}
     assert controller_label({"controller": trained}) == "policy vanilla_notail_state_s1/policy"

@@ -156,7 +156,7 @@ def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None
     graph = result["graph"]
     assert graph["late_steps"] == 0 and graph["steps"] == 200 and graph["rejected_commands"] == 0
     assert result["steps"] == 200 and result["controller"] == "pd"
-    assert result["controller_detail"] == "pd, then pd from 1 s"
+    assert result["controller_detail"] == "pd, then pd with other gains from 1 s"
     assert result["swap"] == {"at": 1.0, "to": "pd_2", "controller": "pd", "policy": None}
     run = read_run(out)
     assert run.metadata["swap"]["at"] == 1.0 and run.metadata["swap"]["controller"]["gains"]["k_px"] == 1.5
@@ -201,6 +201,15 @@ def test_lockstep_timeout_reaches_the_sim() -> None:
     assert plan.lockstep_timeout == 5.0 and plan.sim_params()["lockstep_timeout"] == 5.0
 
 
+def test_a_logs_path_that_is_a_file_is_a_one_line_error(tmp_path: Path) -> None:
+    (tmp_path / "notes.txt").write_text("mine")
+    proc = subprocess.run([sys.executable, "-m", "birotor.cli", "fly", "--logs", str(tmp_path / "notes.txt"),
+                           "--out", str(tmp_path / "x.mcap")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and "--logs" in proc.stderr and "not a directory" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr and (tmp_path / "notes.txt").read_text() == "mine"
+    assert not (tmp_path / "x.mcap.part").exists()
+
+
 def test_bad_gains_file_fails_before_any_process(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("pd_controller:\n  ros__parameters:\n    k_px: .nan\n")
@@ -235,6 +244,32 @@ def test_policy_flight_with_hidden_state_leaving_the_box(tmp_path: Path, no_orph
     assert run.state.values.shape == traj.states.shape
     assert np.max(np.abs(run.state.values - traj.states)) <= 1e-9
     assert run.metadata["controller"]["type"] == "policy"
+
+
+def test_a_recorder_killed_mid_flight_is_named_with_what_it_left(tmp_path: Path, no_orphans: None) -> None:
+    """The recorder SIGKILLed once the recording has grown: the flight fails naming the signal and the
+    ``.part`` it left, with the command that reads it (and that command reads it)."""
+    import signal
+
+    part = tmp_path / "run.mcap.part"
+    seen: dict[str, int] = {}
+
+    def kill(graph) -> None:
+        if "start" not in seen and "running lockstep" in graph.log("sim"):
+            seen["start"] = part.stat().st_size
+        elif "start" in seen and "killed" not in seen and part.stat().st_size > seen["start"]:
+            graph.procs["recorder"].send_signal(signal.SIGKILL)
+            seen["killed"] = 1
+
+    plan = fly_cmd.plan_from_args(fly_args(duration=60.0, out=tmp_path / "run.mcap"))
+    with pytest.raises(ValueError) as failed:
+        fly_cmd.fly(plan, tmp_path / "logs", monitor=kill)
+    message = str(failed.value)
+    assert "node recorder was killed by SIGKILL" in message, message
+    assert f"the recording so far is in {part}" in message and f"`birotor recover {part}`" in message, message
+    proc = subprocess.run([sys.executable, "-m", "birotor.cli", "recover", str(part)], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
 
 
 def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: Path, no_orphans: None) -> None:
@@ -287,3 +322,26 @@ def test_a_stalled_recorder_holds_the_lockstep_loop_and_loses_nothing(tmp_path: 
     for topic, n in run.message_counts.items():
         if topic != "/diagnostics":
             assert n == steps, (topic, n, steps)
+
+
+def test_progress_echo_prints_each_new_progress_line_of_the_sim_once() -> None:
+    """``birotor fly``'s monitor: the sim's log lines ``progress: ...`` on stderr, each once."""
+    import io
+
+    class FakeGraph:
+        text = "[INFO] [1.0] [birotor.sim]: running lockstep\n"
+
+        def log(self, name: str) -> str:
+            assert name == "sim"
+            return self.text
+
+    out, graph = io.StringIO(), FakeGraph()
+    echo = fly_cmd.ProgressEcho(out, every=0.0)
+    echo(graph)
+    graph.text += "[INFO] [6.0] [birotor.sim]: progress: sim time 12.0 s of 100 s, 1800 steps/s\n"
+    echo(graph)
+    echo(graph)
+    graph.text += "[INFO] [11.0] [birotor.sim]: progress: sim time 21.0 s of 100 s, 1800 steps/s\n"
+    echo(graph)
+    assert out.getvalue().splitlines() == ["birotor fly: sim time 12.0 s of 100 s, 1800 steps/s",
+                                           "birotor fly: sim time 21.0 s of 100 s, 1800 steps/s"]

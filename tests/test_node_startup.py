@@ -148,11 +148,16 @@ def test_a_refused_recorder_leaves_an_existing_run_as_it_was(tmp_path: Path) -> 
     keep = tmp_path / "keep.mcap"
     content = b"\x89MCAP0\r\n" + bytes(range(256)) * 180  # ~46 KB of a run
     keep.write_bytes(content)
-    # the typo first (the reviewer's case), then a valid start into the existing file
-    for extra in (["-p", "wait_for_publisher:=false"], []):
+    # the typo first (the reviewer's case: named before anything else), then a valid start into the existing file
+    for extra, message in ((["-p", "wait_for_publisher:=false"], "unknown parameter wait_for_publisher"),
+                           ([], "keep.mcap exists (46088 bytes): the recorder never replaces a file")):
         proc = _node("recorder", "--ros-args", "-p", "out:=keep.mcap", *extra, cwd=tmp_path)
-        _refused(proc, "recorder", "keep.mcap exists (46088 bytes): the recorder never replaces a file")
+        _refused(proc, "recorder", message)
         assert "wrote" not in proc.stderr and keep.read_bytes() == content
+    # a misspelled out (output:=) is named as such, not as a missing out
+    proc = _node("recorder", "--ros-args", "-p", "output:=x.mcap", cwd=tmp_path)
+    _refused(proc, "recorder", "unknown parameter output")
+    assert not (tmp_path / "x.mcap").exists()
     fresh = tmp_path / "fresh.mcap"
     proc = _node("recorder", "--ros-args", "-p", f"out:={fresh}", "-p", "wait_for_publisher:=false", cwd=tmp_path)
     _refused(proc, "recorder", "unknown parameter wait_for_publisher")

@@ -147,7 +147,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gains", type=Path, metavar="YAML", help="PD gains of the first controller")
     parser.add_argument("--policy", metavar="FILE", help="policy file (or shipped name) of the first controller")
     parser.add_argument("--swap-at", type=float, metavar="T", help="swap controllers at sim time T, s")
-    parser.add_argument("--swap-to", choices=("pd", "policy"), metavar="KIND", help="the controller swapped to")
+    parser.add_argument("--swap-to", choices=("pd", "policy"), help="the controller swapped to")
     parser.add_argument("--swap-gains", type=Path, metavar="YAML", help="PD gains of the controller swapped to")
     parser.add_argument("--swap-policy", metavar="FILE", help="policy of the controller swapped to")
     parser.add_argument("--lockstep-timeout", type=float, metavar="S",
@@ -288,6 +288,18 @@ def fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None = No
             part.unlink(missing_ok=True)
 
 
+def _part_hint(part: Path) -> str:
+    """What a failed flight left of its recording, and how to read it."""
+    try:
+        size = part.stat().st_size
+    except OSError:
+        return ""
+    if size == 0:
+        return "; nothing was recorded"
+    return (f"\nthe recording so far is in {part} ({size:,} bytes): `birotor recover {part}` makes it a readable "
+            "run file")
+
+
 def claim_recording(part: Path) -> None:
     """Create the recording's ``RUN.mcap.part`` exclusively (the recorder then writes into it): a
     second flight into the same ``--out`` while one flies, or one that would truncate the
@@ -341,7 +353,7 @@ def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, de
                 try:
                     rc = graph.wait("sim", 0.1, watch=others)
                 except NodeFailed as exc:
-                    raise ValueError(f"the flight failed: {exc}") from None
+                    raise ValueError(f"the flight failed: {exc}{_part_hint(part)}") from None
                 for name, proc in graph.procs.items():
                     value = rss_mb(proc.pid)
                     if value == value:
@@ -357,8 +369,8 @@ def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, de
             codes.update(graph.stop())
             pids = {n: p.pid for n, p in graph.procs.items()}
             if codes.get("recorder") not in (0,):
-                raise ValueError(f"the recorder failed (exit code {codes.get('recorder')}), partial recording "
-                                 f"{part}:\n{graph.log('recorder')}")
+                raise ValueError(f"the recorder failed (exit code {codes.get('recorder')}){_part_hint(part)}:\n"
+                                 f"{graph.log('recorder')}")
     except KeyboardInterrupt:
         # Ctrl-C: the Graph has stopped every node; a recorder that closed its file cleanly
         # leaves a shortened but complete run.
@@ -372,6 +384,26 @@ def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, de
     part.replace(out)
     return FlyResult(out=out, domain_id=domain, wall_time=time.monotonic() - started, exit_codes=codes,
                      rss_mb=peak, pids=pids)
+
+
+class ProgressEcho:
+    """A :func:`fly` monitor for the command line: the sim's progress lines (every 5 wall seconds of a
+    run, ``sim_node.node.PROGRESS_LOG_S``) on stderr, so a long flight is not a silent one."""
+
+    def __init__(self, out: Any = None, every: float = 1.0) -> None:
+        self.out, self.every = out, every
+        self._next = 0.0
+        self._last = ""
+
+    def __call__(self, graph: Any) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            return
+        self._next = now + self.every
+        lines = [line for line in graph.log("sim").splitlines() if "progress: " in line]
+        if lines and lines[-1] != self._last:
+            self._last = lines[-1]
+            print(f"birotor fly: {lines[-1].split('progress: ', 1)[1]}", file=self.out or sys.stderr, flush=True)
 
 
 # The sim's counters (SimCounters' int fields) and the figures its report adds (SimCore.report).
@@ -402,16 +434,19 @@ def run(args: argparse.Namespace) -> int:
     from runlog.reader import read_run
 
     plan = plan_from_args(args)
+    if args.logs is not None and (args.logs.exists() or args.logs.is_symlink()) and not args.logs.is_dir():
+        raise ValueError(f"--logs {args.logs}: not a directory (the nodes' logs and parameter files go there)")
 
     def _terminate(_signum: int, _frame: object) -> None:
         raise KeyboardInterrupt  # the Graph context stops every node on the way out
 
     signal.signal(signal.SIGTERM, _terminate)
+    echo = ProgressEcho()
     if args.logs is not None:
-        result = fly(plan, args.logs)
+        result = fly(plan, args.logs, monitor=echo)
     else:
         with tempfile.TemporaryDirectory(prefix="birotor-fly-") as tmp:
-            result = fly(plan, Path(tmp))
+            result = fly(plan, Path(tmp), monitor=echo)
     diags = sim_diagnostics(result.out)
     final = diags[-1] if diags else {}
     evaluation = evaluate(read_run(result.out))
