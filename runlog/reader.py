@@ -26,6 +26,9 @@ loss. It is set when
   it lost (:attr:`SkippedSpan.lost`, the ``lost`` key of its entry): a damaged chunk loses its
   messages, a damaged message index or metadata record between chunks loses none (a copy
   recovered before spans had a ``lost`` key: any skipped span);
+* a recovered copy of a damaged source holds no state at all (what ``birotor recover`` wrote,
+  before it refused such a source, for a file cut inside its first chunk): whatever the run was
+  meant to last, it was lost;
 * a recovered copy's states span less than the run was meant to last (``duration`` of the run
   record, known and finite) by more than 1.5 control steps (``sim_config.dt``), unless the run
   ended by leaving the 10 m box (:func:`sim_node.task.out_of_box`): then its last state, and
@@ -919,6 +922,8 @@ def read_run(path: str | Path) -> Run:
             first.append(f"recovered from a damaged file ({recovery['damage']})")
         if _lost_messages(recovery):
             run.partial = True  # messages cut out of the middle: a hole in the states
+        if recovery.get("damage") and len(run.state) == 0:
+            run.partial = True  # from a damaged source, and no state kept: the run was lost with the damage
     dt, dt_problem = _control_step(run)
     shortfall = _shortfall(run, dt)
     if shortfall is not None:

@@ -77,7 +77,9 @@ def recover(src: str | Path, dst: str | Path, overwrite: bool = False,
     replaced, whatever the two are called. ValueError (nothing written) when ``src`` is missing,
     not a regular file or not MCAP (the reader's checks and words, :class:`RecordScanner`, as in
     ``birotor eval``), when ``dst`` is ``src`` or a directory (:func:`check_paths`), or exists
-    without ``overwrite`` (``"{dst} exists; {exists_hint}"``: ``birotor recover`` names its ``--force``).
+    without ``overwrite`` (``"{dst} exists; {exists_hint}"``: ``birotor recover`` names its ``--force``),
+    and, after the scan, when ``src`` holds no intact chunk and no message (``"{src}: nothing to
+    recover: ..."``, with the damage): a file with one intact chunk or more is always copied.
     """
     src, dst = Path(src), Path(dst)
     try:
@@ -97,6 +99,11 @@ def recover(src: str | Path, dst: str | Path, overwrite: bool = False,
         if copy.late_channels:
             copy = _copy(RecordScanner(src, resync=True), staged.path, dst.name, copy.schemas, copy.channels)
             passes = 2
+        if copy.messages == 0 and copy.scanner.chunks == 0:
+            # Nothing of the run survived (a file cut inside its first chunk: only the header and the run
+            # record): an empty copy would only look like a recovery. Leaving the block removes the staged file.
+            damage = f" ({copy.scanner.damage})" if copy.scanner.damage else ""
+            raise ValueError(f"{src}: nothing to recover: no intact chunk and no message{damage}; nothing written")
         staged.commit()
     scanner = copy.scanner
     return RecoveryReport(

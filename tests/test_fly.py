@@ -184,6 +184,7 @@ def test_swap_mid_flight_loses_no_step(tmp_path: Path, no_orphans: None) -> None
         ({"controller": "policy"}, "--policy"),
         ({"gains": Path("/nonexistent.yaml")}, "no such file"),
         ({"start": (9.0, 0.0)}, "outside the box of"),
+        ({"duration": 0.005}, "shorter than one step"),  # half a step rounds to none
         ({"lockstep_timeout": 0.0}, "--lockstep-timeout must be"),
         ({"lockstep_timeout": float("nan")}, "--lockstep-timeout must be"),
         ({"lockstep_timeout": 61.0}, "--lockstep-timeout must be"),

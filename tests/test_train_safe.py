@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import errno
 import json
+import re
 import shutil
 import signal
 import zipfile
@@ -173,6 +174,52 @@ def test_absurd_log_std_is_a_one_line_error_and_writes_nothing(tmp_path, capsys)
     assert cli.main(argv) == 1
     err = capsys.readouterr().err
     assert "--log-std-init" in err and err.count("\n") == 1 and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--gamma", "nan"], "--gamma must be a positive finite number, got nan"),
+    (["--gamma", "1"], "--gamma must be below 1, got 1.0"),
+    (["--learning-rate", "-1"], "--learning-rate must be a positive finite number, got -1.0"),
+    (["--learning-rate", "5"], "--learning-rate must be at most 1 (Adam's step size"),
+    (["--log-std-init", "nan"], "--log-std-init must be from -20 to 2 (the std is e^log_std_init,"),
+    (["--target-kl", "-1"], "--target-kl must be a positive number, got -1.0"),
+    (["--sde-sample-freq", "3"], "--sde-sample-freq applies only with --sde (got --sde-sample-freq 3 without --sde)"),
+    (["--sde", "--sde-sample-freq", "0"], "--sde-sample-freq must be -1 (once per rollout) or a positive integer"),
+    (["--stage-std", "first"], "--stage-std applies only to the curriculum (got --stage-std 'first' with "
+                               "--strategy 'vanilla')"),
+    (["--budget", "0.5"], "give one of them (got --budget 0.5 and --timesteps 1024)"),
+])
+def test_bad_hyperparameters_name_the_option(argv, message, tmp_path, capsys):
+    """TrainConfig's messages name its fields (gamma, learning_rate); the command's name the options."""
+    out = tmp_path / "out"
+    assert cli.main(["train", "--strategy", "vanilla", "--timesteps", "1024", "--out", str(out), *argv]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("birotor train: error: ") and message in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err and not out.exists()
+    left = re.search(r"(?<![-^\w])(gamma|learning_rate|log_std_init|target_kl|sde_sample_freq|use_sde|"
+                     r"stage_reset_std|budget|timesteps|strategy)\b", err)
+    assert left is None, err  # no field name is left (but in the formula e^log_std_init)
+
+
+def test_every_config_field_an_option_sets_is_named_by_it():
+    """The field -> option table is read off the parser: every option that sets a TrainConfig field."""
+    from dataclasses import fields
+
+    from birotor.commands import train as command
+
+    names = command._option_names([f.name for f in fields(TrainConfig)])
+    assert names["gamma"] == "--gamma" and names["learning_rate"] == "--learning-rate"
+    assert names["use_sde"] == "--sde" and names["stage_reset_std"] == "--stage-std"
+    assert names["n_envs"] == "--n-envs" and names["checkpoint_every"] == "--checkpoint-every"
+    assert "batch_size" not in names and "p_max" not in names  # set by no option
+    parser = argparse.ArgumentParser()
+    command.configure(parser)
+    dests = {a.dest for a in parser._actions if a.option_strings} - {"help"}
+    # every option is a field (under its name, or _FIELD_DEST's) or one the command handles itself
+    handled = {"out", "overwrite", "resume", "no_progress"}
+    assert dests - handled == {command._FIELD_DEST.get(f, f) for f in names}
+    assert command._name_options("seed must be ..., got 'e^log_std_init' in /x/seed", names) == \
+        "--seed must be ..., got 'e^log_std_init' in /x/seed"
 
 
 # --- 6: an interrupt before training starts leaves the folder as it was ------------------------------

@@ -170,11 +170,36 @@ def test_unwritable_directory_is_refused_before_the_search(no_search: None,
     assert "cannot write --out /proc/x.yaml" in err and ".tmp" not in err and err.count("\n") == 1
 
 
-def test_missing_directory_is_refused_and_not_made(tmp_path: Path, no_search: None,
-                                                   capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["tune-pd", *TINY, "--out", str(tmp_path / "missing" / "g.yaml")]) == 1
-    assert "does not exist" in capsys.readouterr().err
-    assert list(tmp_path.iterdir()) == []
+def test_missing_folders_are_made_as_rollout_and_fly_make_them(tmp_path: Path, stub: list[TunerConfig],
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "missing" / "deeper" / "g.yaml"
+    assert main(["tune-pd", *TINY, "--out", str(out)]) == 0
+    assert PDGains.from_yaml(out, tail=False) == TUNED
+    assert [p.name for p in out.parent.iterdir()] == ["g.yaml"]
+    assert f"wrote {out}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("how", ["error", "interrupt"])
+def test_folders_made_for_gains_not_written_are_removed(how: str, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    def stop(*_: object) -> None:
+        raise ValueError("search failed") if how == "error" else KeyboardInterrupt
+
+    monkeypatch.setattr(tune_pd, "tune", stop)
+    (tmp_path / "there").mkdir()
+    assert main(["tune-pd", *TINY, "--out", str(tmp_path / "there" / "new" / "newer" / "g.yaml")]) == \
+        (1 if how == "error" else 130)
+    assert _listing(tmp_path) == {"there": oct((tmp_path / "there").lstat().st_mode)}
+    assert list((tmp_path / "there").iterdir()) == []  # the folder that was there stays
+
+
+def test_a_folder_that_cannot_be_made_is_refused_before_the_search(tmp_path: Path, no_search: None,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file").write_text("x\n")
+    assert main(["tune-pd", *TINY, "--out", str(tmp_path / "file" / "sub" / "g.yaml")]) == 1
+    err = capsys.readouterr().err
+    assert f"cannot write --out {tmp_path / 'file' / 'sub' / 'g.yaml'}" in err and err.count("\n") == 1
+    assert _listing(tmp_path) == {"file": "x\n"}
 
 
 def test_a_failed_write_still_shows_the_gains(tmp_path: Path, stub: list[TunerConfig],
@@ -236,10 +261,16 @@ def test_interrupt_before_any_candidate_shows_the_start(monkeypatch: pytest.Monk
     ("argv", "message"),
     [
         (["--seed", "-1"], "--seed must be a non-negative integer, got -1"),
-        (["--duration", "0.001"], "--duration 0.001 s is shorter than one control step (0.01 s)"),
-        (["--duration", "0.004"], "--duration 0.004 s is shorter than one control step"),
+        # --duration: rollout's and fly's messages (birotor.commands.checks.check_duration)
+        (["--duration", "0.001"], "--duration 0.001 s is shorter than one step (0.01 s)"),
+        (["--duration", "0.004"], "--duration 0.004 s is shorter than one step (0.01 s)"),
+        (["--duration", "0.005"], "--duration 0.005 s is shorter than one step (0.01 s)"),  # rounds to 0 steps
         (["--duration", "1e9"], "--duration must be at most 3600 s (an episode's trajectory is held in memory"),
-        (["--duration", "inf"], "--duration must be a finite number"),
+        (["--duration", "1e308"], "--duration must be at most 3600 s"),
+        (["--duration", "inf"], "--duration must be a positive number of seconds, got inf"),
+        (["--duration", "nan"], "--duration must be a positive number of seconds, got nan"),
+        (["--duration", "0"], "--duration must be a positive number of seconds, got 0.0"),
+        (["--duration", "-1"], "--duration must be a positive number of seconds, got -1.0"),
         (["--particles", "1000000000"], "--particles must be at most 2000"),
         (["--particles", "1"], "--particles must be >= 2"),
         (["--starts", "1000000000"], "--starts must be at most 200"),
@@ -266,6 +297,7 @@ def test_settling_target_with_penalty_is_accepted_and_recorded(tmp_path: Path, s
 
 def test_seed_zero_and_one_step_duration_are_fine() -> None:
     TunerConfig(seed=0, duration=0.01, particles=2000, starts=200)
+    TunerConfig(duration=0.0051)  # rounds to one step
     TunerConfig(duration=3600.0, settling_penalty=5.0)  # target 0: every second of settling counts
 
 
@@ -275,6 +307,7 @@ def test_seed_zero_and_one_step_duration_are_fine() -> None:
         ({"seed": -1}, "seed must be a non-negative integer"),
         ({"seed": True}, "seed must be a non-negative integer"),
         ({"duration": 0.001}, "shorter than one control step"),
+        ({"duration": 0.005}, "shorter than one control step"),  # round(0.5) steps: none
         ({"duration": 3600.5}, "duration must be at most 3600 s"),
         ({"particles": 2001}, "particles must be at most 2000"),
         ({"starts": 201}, "starts must be at most 200"),

@@ -115,9 +115,10 @@ def test_corner_guard_rejects_gains_that_do_not_come_home() -> None:
 
 
 def test_tune_pd_bad_output_path_fails_before_tuning(tmp_path, capsys) -> None:
-    assert main(["tune-pd", "--out", str(tmp_path / "missing" / "g.yaml")]) == 1
+    (tmp_path / "afile").write_text("mine")  # (a missing folder is made, as rollout's and fly's; a file is no folder)
+    assert main(["tune-pd", "--out", str(tmp_path / "afile" / "sub" / "g.yaml")]) == 1
     err = capsys.readouterr().err
-    assert "does not exist" in err and "Traceback" not in err
+    assert "cannot write --out" in err and "Traceback" not in err
     assert main(["tune-pd", "--particles", "1", "--out", str(tmp_path / "g.yaml")]) == 1
     assert "particles must be >= 2" in capsys.readouterr().err
     assert not (tmp_path / "g.yaml").exists()

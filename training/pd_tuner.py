@@ -143,7 +143,8 @@ class TunerConfig:
         if self.duration <= 0:
             raise ValueError(f"duration must be > 0 s, got {self.duration}")
         dt = SimConfig().dt
-        if self.duration < dt / 2:  # rounds to no control step: every episode would score 0
+        # rounds to no control step (runner.run: round(duration / dt), dt / 2 too): every episode would score 0
+        if self.duration < dt and round(self.duration / dt) < 1:
             raise ValueError(f"duration {self.duration:g} s is shorter than one control step ({dt:g} s)")
         if self.duration > MAX_DURATION:
             raise ValueError(f"duration must be at most {MAX_DURATION:g} s (an episode's trajectory is held in "

@@ -1,4 +1,4 @@
-"""Command-line checks shared by ``birotor rollout`` and ``birotor fly``.
+"""Command-line checks shared by ``birotor rollout`` and ``birotor fly`` (and ``birotor tune-pd``).
 
 Each raises ``ValueError`` with a message naming the option, which ``birotor`` prints as one
 line (``birotor <cmd>: error: ...``): a bad value is refused before any work or process starts.
@@ -25,7 +25,9 @@ def check_duration(duration: float, dt: float, maximum: float, streams: bool = F
             raise ValueError(f"--duration {duration:.15g} s is more than a run's sim time can count ({maximum:g} s)")
         raise ValueError(f"--duration {duration:.15g} s is more than a rollout holds ({maximum:g} s, kept in memory); "
                          "fly longer runs with `birotor fly`, whose recorder streams to the file")
-    if duration < dt / 2:  # rounds to no step at all (compared, not divided: 1e308 / dt overflows round())
+    # Rounds to no step at all, as the runs count them (round(duration / dt): exactly half a step rounds, half
+    # to even, to none); below dt only, so that 1e308 / dt cannot overflow round().
+    if duration < dt and round(duration / dt) < 1:
         raise ValueError(f"--duration {duration} s is shorter than one step ({dt} s)")
 
 

@@ -3,10 +3,12 @@
 Without ``--json``: one table, one column per run. With ``--json``: one JSON object per run
 per line (INTERFACES.md keys plus ``file``, ``controller``, ``vehicle``, ``partial``,
 ``problems``, ...). A partial (truncated) run is evaluated as far as it goes and marked. A
-file that cannot be read at all, a run with nothing to evaluate (no usable state: a header-only
-or foreign file, one cut before its first chunk), and a run whose figures could not be written
-are reported on stderr and the others are still evaluated; the exit status is then 1. A run
-with nothing to evaluate is still listed (its problems say why).
+file that cannot be read at all (one line: ``RUN: no such file``, as ``birotor recover`` says,
+``RUN: is a directory, not a run file``, ``RUN: not an MCAP file ...``), a run with nothing to
+evaluate (no usable state: a header-only or foreign file, one cut before its first chunk), and a
+run whose figures could not be written are reported on stderr and the others are still
+evaluated; the exit status is then 1. A run with nothing to evaluate is still listed (its
+problems say why).
 
 ``--plots DIR`` is checked (created if need be, and written to) once, before any run is read:
 a bad one is one error naming ``--plots``. Figures are named after the run
@@ -145,7 +147,15 @@ def run(args: argparse.Namespace) -> int:
         try:
             run_data = read_run(path)
             result = evaluate(run_data)
-        except (ValueError, OSError) as exc:
+        except (FileNotFoundError, NotADirectoryError):  # in recover's words (a directory: the reader's)
+            _error(path, "no such file")
+            failed += 1
+            continue
+        except OSError as exc:  # unreadable (permissions, an I/O error): one line, not Python's repr
+            _error(path, f"cannot be read ({exc.strerror or exc})")
+            failed += 1
+            continue
+        except ValueError as exc:
             _error(path, exc)
             failed += 1
             continue

@@ -7,6 +7,8 @@ defaults to ``<name>.recovered.mcap`` beside it (``RUN.mcap.part`` gives ``RUN.r
 ``-o DIR`` puts that name in ``DIR``, and an existing output is not overwritten without ``--force``.
 Any output name is safe, ``RUN.mcap`` for ``RUN.mcap.part`` too: the file is written under a
 temporary name that can be no existing file and renamed once complete (:func:`runlog.recover.recover`).
+A file with no intact chunk and no message (cut inside its first chunk: only the header and the run
+record) is refused with one line, exit 1, and nothing is written.
 """
 
 from __future__ import annotations

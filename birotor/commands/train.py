@@ -19,6 +19,8 @@ before training starts (while the model is built or warm-started) they stop it a
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import re
 import signal
 import sys
 import threading
@@ -130,6 +132,30 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="no progress bar (the [train] log lines every 200k steps stay)")
 
 
+# TrainConfig fields set by an option whose destination is named otherwise (the others: the same name).
+_FIELD_DEST = {"use_sde": "sde", "stage_reset_std": "stage_std"}
+
+
+def _option_names(fields: list[str]) -> dict[str, str]:
+    """TrainConfig field -> the option that sets it (``learning_rate`` -> ``--learning-rate``), read off
+    the parser's actions (dest -> option string), so that a new option is named without more code."""
+    parser = argparse.ArgumentParser(add_help=False)
+    configure(parser)
+    by_dest = {a.dest: max(a.option_strings, key=len) for a in parser._actions if a.option_strings}
+    return {f: by_dest[_FIELD_DEST.get(f, f)] for f in fields if _FIELD_DEST.get(f, f) in by_dest}
+
+
+def _name_options(message: str, names: dict[str, str]) -> str:
+    """``message`` (TrainConfig's, naming its fields) naming the command-line options instead: "gamma must
+    be ..." -> "--gamma must be ...", "learning_rate (--learning-rate) must ..." -> "--learning-rate must
+    ...". Whole identifiers only, not inside an option, a path or a formula (``e^log_std_init``)."""
+    if not names:
+        return message
+    fields = "|".join(sorted(map(re.escape, names), key=len, reverse=True))
+    message = re.sub(rf"(?<![\w^/.-])({fields}) \((--[\w-]+)\)", lambda m: m.group(2), message)
+    return re.sub(rf"(?<![\w^/.-])({fields})(?![\w-])", lambda m: names[m.group(1)], message)
+
+
 class _StoppedBeforeStart(Exception):
     def __init__(self, signum: int) -> None:
         super().__init__(signum)
@@ -174,29 +200,34 @@ def run(args: argparse.Namespace) -> int:
         ppo.DEFAULT_SDE_SAMPLE_FREQ, ppo.SELECTION_KEY, ppo.TrainConfig, ppo.train)
 
     # Contradictory options (--budget with --timesteps, --sde-sample-freq without --sde, --init pd with
-    # --resume) are refused by TrainConfig and train, before anything is written: one-line errors.
-    config = TrainConfig(
-        strategy=args.strategy,
-        tail=args.tail,
-        obs=args.obs,
-        seed=args.seed,
-        timesteps=args.timesteps,
-        budget=args.budget if args.budget is not None else 1.0,
-        n_envs=args.n_envs,
-        gamma=args.gamma,
-        init=args.init,
-        log_std_init=args.log_std_init,
-        use_sde=args.sde,
-        sde_sample_freq=args.sde_sample_freq if args.sde_sample_freq is not None else DEFAULT_SDE_SAMPLE_FREQ,
-        learning_rate=args.learning_rate,
-        lr_schedule=args.lr_schedule,
-        stage_reset_std=args.stage_std,
-        target_kl=args.target_kl,
-        select=args.select,
-        checkpoint_every=args.checkpoint_every,
-        batch_size=min(2048, args.n_envs * 256),
-        command=["birotor", "train", *sys.argv[2:]] if sys.argv[1:2] == ["train"] else ["birotor", "train"],
-    )
+    # --resume) are refused by TrainConfig and train, before anything is written: one-line errors, TrainConfig's
+    # reworded to name the options (its messages name its fields).
+    try:
+        config = TrainConfig(
+            strategy=args.strategy,
+            tail=args.tail,
+            obs=args.obs,
+            seed=args.seed,
+            timesteps=args.timesteps,
+            budget=args.budget if args.budget is not None else 1.0,
+            n_envs=args.n_envs,
+            gamma=args.gamma,
+            init=args.init,
+            log_std_init=args.log_std_init,
+            use_sde=args.sde,
+            sde_sample_freq=args.sde_sample_freq if args.sde_sample_freq is not None else DEFAULT_SDE_SAMPLE_FREQ,
+            learning_rate=args.learning_rate,
+            lr_schedule=args.lr_schedule,
+            stage_reset_std=args.stage_std,
+            target_kl=args.target_kl,
+            select=args.select,
+            checkpoint_every=args.checkpoint_every,
+            batch_size=min(2048, args.n_envs * 256),
+            command=["birotor", "train", *sys.argv[2:]] if sys.argv[1:2] == ["train"] else ["birotor", "train"],
+        )
+    except ValueError as exc:
+        names = _option_names([f.name for f in dataclasses.fields(TrainConfig)])
+        raise ValueError(_name_options(str(exc), names)) from None
     out = args.out or Path("runs/train") / (
         f"{args.strategy}_{'tail' if args.tail else 'notail'}_{args.obs.replace('+', '_')}"
         f"{'_pdinit' if args.init == 'pd' else ''}{'_sde' if args.sde else ''}_s{args.seed}"

@@ -7,7 +7,9 @@ costs nothing and an interrupted run leaves no half-written file.
 
 ``--out`` must be a new file or an existing regular file (which it replaces, as regenerating
 the shipped gains does); anything else there (a device such as /dev/null, a FIFO, a socket, a
-dangling symbolic link) is refused, and so is the ``--start`` file. A symbolic link to a
+dangling symbolic link) is refused, and so is the ``--start`` file. Missing folders of ``--out``
+are made, as ``birotor rollout`` and ``birotor fly`` make theirs (and removed again, if still
+empty, when no gains are written). A symbolic link to a
 regular file is written through: its target gets the gains, the link stays. The file is
 staged under a name of its own beside the target (:class:`runlog.writer.StagedFile`, made
 before the search: that is the check that it can be written) and renamed onto it. The tuned
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import math
 import os
 import re
 import shlex
@@ -28,7 +31,10 @@ from pathlib import Path
 
 from controller_nodes.pd import PDGains
 from runlog.writer import StagedFile, same_file
+from sim_node.params import SimConfig
 from training.pd_tuner import TunerConfig, TuneResult, tune
+
+from .checks import check_duration
 
 HELP = "PSO then Nelder-Mead tuning of the PD gains"
 
@@ -86,6 +92,10 @@ _OPTION_FIELDS = ("seed", "particles", "iterations", "nm_evals", "starts", "dura
 
 def _config(args: argparse.Namespace) -> TunerConfig:
     """The validated TunerConfig; its ValueError reworded to name the options (``--nm-evals``)."""
+    # --duration as `birotor rollout` and `birotor fly` check it (same messages); the tuner's own upper
+    # bound (an episode is held in memory) is TunerConfig's.
+    dt = SimConfig().dt
+    check_duration(args.duration, dt, math.inf)
     try:
         return TunerConfig(
             tail=args.tail, seed=args.seed, particles=args.particles, iterations=args.iterations,
@@ -130,6 +140,16 @@ def _destination(out: Path, start: Path | None) -> Path:
     return target
 
 
+def _missing_folders(path: Path) -> list[Path]:
+    """The folders above ``path`` that do not exist yet, deepest first."""
+    missing = []
+    folder = path.parent
+    while not os.path.lexists(folder) and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    return missing
+
+
 def run(args: argparse.Namespace) -> int:
     config = _config(args)
     start = PDGains.from_yaml(args.start, tail=args.tail) if args.start is not None else PDGains.thesis(args.tail)
@@ -138,12 +158,23 @@ def run(args: argparse.Namespace) -> int:
                          "tuner tunes the corrected law: set it false or leave it out")
     out = args.out or Path(f"pd_gains_tuned_{'tail' if args.tail else 'no_tail'}.yaml")
     target = _destination(out, args.start)
-    # The staging directory is made now, beside the target: an --out that cannot be written is
-    # refused here, before the search, not after it. Its directory must exist (not made).
+    # The staging directory is made now, beside the target (and the target's missing folders, as
+    # runlog.writer.prepare_output makes them for rollout and fly): an --out that cannot be written is
+    # refused here, before the search, not after it. Folders made for gains that are not written (the
+    # search failed or was interrupted, the write failed) are removed again if empty.
     what = "--out" if target == out else f"--out {out} ->"
-    with StagedFile(target, what=what, make_parents=False) as staged:
-        result = tune(config, start)
-        _write(args, config, result, out, staged)
+    made = _missing_folders(target)
+    try:
+        with StagedFile(target, what=what) as staged:
+            result = tune(config, start)
+            _write(args, config, result, out, staged)
+    except BaseException:
+        for folder in made:  # deepest first
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
     print(f"wrote {out}" + (f" (-> {target})" if target != out else ""))
     return 0
 
