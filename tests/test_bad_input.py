@@ -95,6 +95,7 @@ CLAMPED_THRUST = [[-1.0, 2.0], [100.0, 2.0], [1e300, 1e300]]
 REJECTED_TAIL = [math.nan, math.inf]
 CLAMPED_TAIL = [50.0, -1e9]
 BURST = 10_000
+RT_PRIORITY = 10  # birotor fly's in realtime
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +104,10 @@ def hostile_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     out = tmp / "run.mcap"
     figures: dict[str, Any] = {"out": out}
     with Graph(graph_env(free_domain_id()), tmp / "logs") as g:
-        g.start_node("controller", "pd", {"use_sim_time": True, "tail": True})
+        # Realtime priority for the loop's nodes, as birotor fly gives them in realtime (FlyPlan.realtime_priority;
+        # without the privilege they warn and fly at normal priority): beside other load (4 busy loops on 2 cores)
+        # a PD at normal priority was starved during the burst for ~1 s and the vehicle fell, not the bad input.
+        g.start_node("controller", "pd", {"use_sim_time": True, "tail": True, "realtime_priority": RT_PRIORITY})
         g.start_node("recorder", "recorder", {"out": str(out), "tail": True})
         # The hostile participants join *before* the run: one joining mid-flight was seen to stall the
         # controller's answers for ~0.23 s (23 motor-cut steps, the vehicle dropped ~1 m) on a loaded
@@ -114,7 +118,7 @@ def hostile_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         # loss has its own tests (tests/test_faults.py). The bad commands come between the PD's answers.
         g.start_node("sim", "sim", {"mode": "realtime", "duration": 0.0, "tail": True, "start": list(START),
                                     "wait_for_subscribers": 3, "wait_for_recorder": True, "settle_time": SETTLE,
-                                    "command_timeout": 0.5})
+                                    "command_timeout": 0.5, "realtime_priority": RT_PRIORITY})
         try:
             Float64MultiArray, Float64, String = h.types
             assert h.spin_until(lambda: len(h.states) > 50 and h.thrust.get_subscription_count() >= 2
@@ -136,6 +140,7 @@ def hostile_flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             h.spin_for(0.3)
             figures["paced"] = {k: h.count(k) - base[k] for k in base}
             # the burst: 10,000 non-finite commands within one second
+            figures["burst_at_state"] = len(h.states)
             before = h.count("rejected_commands")
             steps_before = int(h.diags[-1]["steps"])
             t0 = time.monotonic()
@@ -171,7 +176,8 @@ def test_bad_commands_are_rejected_or_clamped_and_counted_exactly(hostile_flight
     states = np.array(f["states"])
     assert np.all(np.isfinite(states))
     # a clamped command is flown for one step (f_max, tau_max) before the next answer: still hovering
-    assert np.max(np.abs(states[:, :2] - np.array(START))) < 0.5
+    assert np.max(np.abs(states[:, :2] - np.array(START))) < 0.5, (
+        int(np.argmax(np.abs(states[:, 1] - START[1]))), len(states), f["diags"][-1], f.get("burst_at_state"))
 
 
 def test_a_burst_of_10000_messages_in_a_second_changes_nothing(hostile_flight: dict) -> None:
