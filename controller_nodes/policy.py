@@ -334,13 +334,16 @@ class PolicyController:
 def load_policy_controller(
     path: str | Path, vehicle: VehicleParams, config: SimConfig | None = None
 ) -> PolicyController:
-    """Load a policy file (``.npz`` or its ``.json``) for ``vehicle``; ValueError says what is wrong.
+    """Load a policy file (``.npz`` or its ``.json``, or a ``birotor train`` output folder for its
+    ``policy.npz``) for ``vehicle``; ValueError says what is wrong.
 
     The description is the contract: it is checked against the weights and against what this
     controller does (network, observation fed, action clip and scaling), all before flying. A
     training vehicle that differs from ``vehicle`` only in its parameters is flown (a robustness
     run) with a :class:`PolicyVehicleWarning`, and ``describe()`` records the differences.
     """
+    if Path(path).is_dir():  # a birotor train output folder, as --policy takes it (resolve_policy)
+        path = resolve_policy(str(path))
     json_path, npz_path = _paths(Path(path))
     if not json_path.is_file() and not npz_path.is_file():
         raise ValueError(f"policy file {path} not found")

@@ -293,3 +293,18 @@ def test_sb3_evaluate_policy_takes_the_unscaled_episode_returns_without_a_warnin
             warnings.simplefilter("error")  # "not wrapped with a Monitor wrapper" before
             returns[scale], _ = evaluate_policy(model, vec, n_eval_episodes=2, return_episode_rewards=True)
     assert returns[0.01] == pytest.approx(returns[1.0])  # the thesis's return, whatever the learner's scale
+
+
+def test_step_before_reset_and_the_vec_env_edges_are_named() -> None:
+    """As from gymnasium.make: a step before reset is ResetNeeded (not TypeError inside TimeLimit); numpy's
+    integers are a number of worlds (a bool is not); get_images says what to use instead."""
+    from gymnasium.error import ResetNeeded
+
+    with pytest.raises(ResetNeeded):
+        make_env().step(np.zeros(2, dtype=np.float32))
+    assert BirotorVecEnv(np.int64(2)).num_envs == 2
+    for bad in (True, 2.0, 0, np.int64(-1)):
+        with pytest.raises(ValueError, match="num_envs must be an integer >= 1"):
+            BirotorVecEnv(bad)
+    with pytest.raises(NotImplementedError, match="make_env\\(render_mode='rgb_array'\\)"):
+        BirotorVecEnv(1).get_images()

@@ -104,8 +104,16 @@ def test_resume_continues_from_a_checkpoint(tmp_path):
     result = train(second, tmp_path / "b", resume=ckpt, progress=False)
     assert result.timesteps == 2048
     exported = export_checkpoint(ckpt, tmp_path / "ckpt_policy.npz")
-    assert json.loads(exported.read_text())["training"]["timesteps"] == 1024
-    assert load_policy_controller(tmp_path / "ckpt_policy.npz", first.vehicle).obs == "state"
+    record = json.loads(exported.read_text())["training"]
+    assert record["timesteps"] == 1024
+    # the run's configuration stored in the checkpoint: the record a run's own export carries
+    assert record["config"]["strategy"] == "vanilla" and record["seed"] == first.seed
+    assert "command" in record
+    controller = load_policy_controller(tmp_path / "ckpt_policy.npz", first.vehicle)
+    assert controller.obs == "state" and controller.describe()["strategy"] == "vanilla"
+    # a run folder is its policy.npz, as --policy takes it
+    assert load_policy_controller(tmp_path / "a", first.vehicle).describe()["sha256"] == \
+        load_policy_controller(tmp_path / "a" / "policy.npz", first.vehicle).describe()["sha256"]
     with pytest.raises(ValueError, match="does not exist"):
         train(second, tmp_path / "c", resume=tmp_path / "nope.zip", progress=False)
     assert not (tmp_path / "c").exists()  # refused before anything was written

@@ -30,7 +30,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.wrappers import TimeLimit
+from gymnasium.wrappers import OrderEnforcing, TimeLimit
 
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import EPISODE_STEPS, InitialStateDistribution, RewardWeights, hover_action, out_of_box, reward
@@ -200,9 +200,11 @@ def make_env(
     max_episode_steps: int = EPISODE_STEPS,
     render_mode: str | None = None,
 ) -> gym.Env:
-    """:class:`BirotorEnv` inside gymnasium's ``TimeLimit`` (4 s = 400 steps)."""
+    """:class:`BirotorEnv` inside gymnasium's ``OrderEnforcing`` (a ``step`` before ``reset`` is
+    gymnasium's ``ResetNeeded``, as from ``gymnasium.make``) and ``TimeLimit`` (4 s = 400 steps)."""
     steps = check_max_episode_steps(max_episode_steps)
-    return TimeLimit(BirotorEnv(vehicle, distribution, obs, config, render_mode=render_mode), max_episode_steps=steps)
+    env = OrderEnforcing(BirotorEnv(vehicle, distribution, obs, config, render_mode=render_mode))
+    return TimeLimit(env, max_episode_steps=steps)
 
 
 if ENV_ID not in gym.registry:

@@ -155,6 +155,12 @@ def export_checkpoint(zip_path: Path, npz_path: Path, training: dict[str, Any] |
     obs = training.get("obs") or stored_obs or (modes[0] if len(modes) == 1 else None)
     if obs not in modes:
         raise ValueError(f"checkpoint {zip_path}: observation width {width} fits {modes}; say which with obs=")
+    if isinstance(stored, dict):  # birotor train's run configuration: the record a run's own export has
+        training.setdefault("algorithm", "PPO (stable-baselines3)")
+        training.setdefault("config", stored)
+        for key in ("seed", "command"):
+            if key in stored:
+                training.setdefault(key, stored[key])
     training.setdefault("checkpoint", str(zip_path))
     training.setdefault("timesteps", int(model.num_timesteps))
     return export_policy(actor_arrays(model.policy), npz_path, vehicle, obs, training)

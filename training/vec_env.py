@@ -69,8 +69,10 @@ class BirotorVecEnv(InitialStates, VecEnv):
         reward_scale: float = 1.0,
         max_episode_steps: int = EPISODE_STEPS,
     ) -> None:
-        if not isinstance(num_envs, int) or num_envs < 1:
+        # any integer, numpy's too, but not a bool
+        if isinstance(num_envs, (bool, np.bool_)) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        num_envs = int(num_envs)
         if not (np.isfinite(reward_scale) and reward_scale > 0):
             raise ValueError(f"reward_scale must be a positive finite number, got {reward_scale!r}")
         self.vehicle = vehicle or VehicleParams.no_tail()
@@ -218,6 +220,11 @@ class BirotorVecEnv(InitialStates, VecEnv):
         chosen = self._all_worlds(f"env_method({method_name!r})", indices)
         result = getattr(self, method_name)(*method_args, **method_kwargs)
         return [result for _ in chosen]
+
+    def get_images(self) -> list[Any]:
+        raise NotImplementedError(
+            "BirotorVecEnv renders no frames (render_mode None); for videos use "
+            "DummyVecEnv([lambda: make_env(render_mode='rgb_array')]) with VecVideoRecorder (training.env.make_env)")
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices=None) -> list[bool]:
         """No wrappers, except that each world's episode ends carry ``episode`` infos as SB3's ``Monitor``
