@@ -773,30 +773,60 @@ def summary_records(path: str | Path) -> list[McapRecord] | None:
 
 # --- decoding -------------------------------------------------------------------------------
 class _Collector:
-    """Per-topic decoding into lists; failures are counted with the first error kept.
+    """Per-topic decoding into arrays; failures are counted with the first error kept.
 
     ``t`` and ``rows`` stay in step: a message is added (:meth:`add`) only once all of it decoded
-    and validated, never its time first (a skipped message then left a time without a row)."""
+    and validated, never its time first (a skipped message then left a time without a row). Rows
+    are packed into numpy blocks of ``BLOCK`` as they come (a long run's Python lists of small
+    arrays took ~1.4 kB a step: 1.5 GB for a 3-hour flight), so memory is about 8 bytes a value."""
 
-    def __init__(self) -> None:
-        self.t: list[int] = []
-        self.rows: list[Any] = []
+    BLOCK = 4096
+
+    def __init__(self, dtype: Any = float) -> None:
+        self._dtype = dtype
+        self._t: list[int] = []
+        self._rows: list[Any] = []
+        self._t_blocks: list[np.ndarray] = []
+        self._row_blocks: list[np.ndarray] = []
         self.failures = 0
         self.first_error = ""
 
     def add(self, t: int, row: Any) -> None:
-        self.t.append(t)
-        self.rows.append(row)
+        self._t.append(t)
+        self._rows.append(row)
+        if len(self._t) >= self.BLOCK:
+            self._pack()
+
+    def _pack(self) -> None:
+        if self._t:
+            self._t_blocks.append(np.asarray(self._t, dtype=np.int64))
+            self._row_blocks.append(np.asarray(self._rows, dtype=self._dtype))
+            self._t, self._rows = [], []
+
+    def __len__(self) -> int:
+        return sum(len(b) for b in self._t_blocks) + len(self._t)
+
+    @property
+    def t(self) -> np.ndarray:
+        """The stamps in file order (int64 ns)."""
+        self._pack()
+        return np.concatenate(self._t_blocks) if self._t_blocks else np.zeros(0, dtype=np.int64)
+
+    def values(self, width: int | None) -> np.ndarray:
+        """The rows in file order (``width`` columns, or one value a row for None)."""
+        self._pack()
+        if self._row_blocks:
+            return np.concatenate(self._row_blocks)
+        return np.zeros((0,) if width is None else (0, width), dtype=self._dtype)
 
     def fail(self, error: str) -> None:
         self.failures += 1
         self.first_error = self.first_error or error
 
     def series(self, width: int | None) -> Series:
-        if not self.t:
+        if not len(self):
             return Series.empty(width)
-        t = np.asarray(self.t, dtype=np.int64)
-        values = np.asarray(self.rows, dtype=float)
+        t, values = self.t, self.values(width)
         order = np.argsort(t, kind="stable")  # a recorder may log slightly out of order
         return Series(t[order], values[order])
 
@@ -810,8 +840,9 @@ def read_run(path: str | Path) -> Run:
     factory = DecoderFactory()
     decoders: dict[int, Callable[[bytes], Any] | None] = {}
     roles: dict[int, str] = {}
-    collectors = {k: _Collector() for k in ("state", "rotor_thrust", "cmd/thrust", "cmd/tail_torque", "clock")}
-    efforts: list[np.ndarray] = []
+    collectors = {k: _Collector() for k in ("state", "rotor_thrust", "cmd/thrust", "cmd/tail_torque")}
+    collectors["clock"] = _Collector(np.int64)
+    efforts = _Collector()  # beside the states, one row each (their stamps: the states')
     counts: dict[int, int] = {}
     inferred_vehicle = False
     header_read = False
@@ -864,7 +895,7 @@ def read_run(path: str | Path) -> Run:
                     if run.vehicle is None:
                         run.vehicle, inferred_vehicle = used, True
                     coll.add(stamp, state)
-                    efforts.append(effort)
+                    efforts.add(stamp, effort)
                 elif role == "clock":
                     coll.add(record.log_time, rm.time_to_ns(msg.clock))
                 elif role == "cmd/tail_torque":
@@ -883,17 +914,12 @@ def read_run(path: str | Path) -> Run:
     if vehicle is not None:
         run.state = state_coll.series(vehicle.state_dim)
         n_q = len(vehicle.coordinate_names)
-        if efforts:
-            t = np.asarray(state_coll.t, dtype=np.int64)
-            order = np.argsort(t, kind="stable")
-            run.effort = Series(t[order], np.asarray(efforts, dtype=float)[order])
-        else:
-            run.effort = Series.empty(n_q)
+        run.effort = efforts.series(n_q) if len(efforts) else Series.empty(n_q)
     run.rotor_thrust = collectors["rotor_thrust"].series(2)
     run.cmd_thrust = collectors["cmd/thrust"].series(2)
     run.cmd_tail = collectors["cmd/tail_torque"].series(None)
     clock = collectors["clock"]
-    run.clock = Series(np.asarray(clock.t, dtype=np.int64), np.asarray(clock.rows, dtype=np.int64))
+    run.clock = Series(clock.t, clock.values(None))
     run.odom_count = sum(n for c, n in counts.items() if roles.get(c) == "odom")
 
     # --- problems ---------------------------------------------------------------------------
@@ -970,7 +996,7 @@ def read_run(path: str | Path) -> Run:
         if coll.failures:
             run.problems.append(f"{coll.failures} message(s) of '{role}' skipped: {coll.first_error}")
     run.problems += checks.others
-    if vehicle is None and state_coll.t == [] and "state" in present:
+    if vehicle is None and not len(state_coll) and "state" in present:
         run.problems.append("no decodable state message")
     return run
 
@@ -1209,7 +1235,7 @@ def _explained_by_recovery(recoveries: list[dict[str, Any]], a: int, b: int) -> 
     return False
 
 
-def _check_states(run: Run, arrival: list[int], dt: float) -> _StateChecks:
+def _check_states(run: Run, arrival: np.ndarray, dt: float) -> _StateChecks:
     """Duplicates, holes and backward stamps in the state series (``arrival``: stamps in file order).
 
     A stamp earlier than the one before it is a sim-time jump when the recorder marked it

@@ -158,3 +158,17 @@ def test_bench_without_a_name_asks_for_one(capsys) -> None:
     err = capsys.readouterr().err
     assert err.endswith("birotor bench: error: name a benchmark: sim, converge, loop, train, soak\n"), err
     assert "options" not in err
+
+
+def test_a_large_run_file_is_announced_before_it_is_read(tmp_path: Path, capsys, monkeypatch) -> None:
+    """eval of a long flight's file takes a minute or two: it says so first (on stderr, stdout stays the table)."""
+    from birotor.commands import evaluate as evaluate_cmd
+
+    run = _rollout(tmp_path)
+    capsys.readouterr()
+    assert cli.main(["eval", str(run)]) == 0
+    assert "reading" not in capsys.readouterr().err  # small: nothing said
+    monkeypatch.setattr(evaluate_cmd, "LARGE_RUN_BYTES", 1)
+    assert cli.main(["eval", str(run)]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.startswith(f"birotor eval: reading {run} (") and "reading" not in captured.out

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import tempfile
 import traceback
@@ -27,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 HELP = "metrics, tables and plots from run files alone"
+LARGE_RUN_BYTES = 20_000_000  # a run file this large is announced on stderr before it is read (~1,000 s of flight)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -145,6 +147,9 @@ def run(args: argparse.Namespace) -> int:
     failed = 0
     for path, stem in zip(args.runs, plot_stems(args.runs), strict=True):
         try:
+            size = os.stat(path).st_size if os.path.isfile(path) else 0
+            if size >= LARGE_RUN_BYTES:  # a long flight: a minute or two (about 0.6 s a MB here)
+                print(f"birotor eval: reading {path} ({size / 1e6:,.0f} MB) ...", file=sys.stderr, flush=True)
             run_data = read_run(path)
             result = evaluate(run_data)
         except (FileNotFoundError, NotADirectoryError):  # in recover's words (a directory: the reader's)
