@@ -78,6 +78,9 @@ def test_curriculum_advances_through_the_scaled_table_6_4(tmp_path, capsys):
     out = capsys.readouterr().out
     for stage in range(1, 6):  # every stage visited, none skipped
         assert f": stage {stage}, p_max=" in out, out
+    training = _strict_json(tmp_path / "policy.json")["training"]
+    if training["best_mean_return_last_20_episodes"] is None:  # (so short a last stage scores nothing)
+        assert "nothing was scored in curriculum stage 5" in training["selection_note"], training
 
 
 def test_a_curriculum_too_short_to_visit_every_stage_is_refused(capsys):

@@ -589,7 +589,8 @@ class BestModelCallback(BaseCallback):
             "versions": {"torch": torch.__version__, "stable_baselines3": _sb3_version()},
         }
         if score is None:
-            training["selection_note"] = ("nothing was scored in this run (fewer than 20 episodes finished, or no "
+            where = f"curriculum stage {self.stage}" if self.config.strategy == "curriculum" else "this run"
+            training["selection_note"] = (f"nothing was scored in {where} (fewer than 20 episodes finished, or no "
                                           "update): these are the final parameters")
         return training
 
