@@ -56,9 +56,9 @@ sources' silence is expected and no timeout is judged until a new run's answers 
 (:meth:`controller_nodes.mux_core.MuxCore.run_finished`): before, every run file ended with a
 ``no source alive`` WARN, recorded while the recorder drained. Likewise while it says its lockstep run
 is ``paused`` (held back by a lagging recorder): no timeout is judged until an answer to a later state
-comes, and from that answer every source has one timeout again
-(:meth:`~controller_nodes.mux_core.MuxCore.sim_paused`); before, a recorder stalled past the
-timeout recorded a ``no source alive`` switch and a ``recovered`` one. Messages are
+comes or the sim says ``running`` again, and the pause's wall time is then not counted as any source's
+silence (:meth:`~controller_nodes.mux_core.MuxCore.sim_paused`); before, a recorder stalled past the
+timeout recorded a ``no source alive`` switch and a ``selected`` one. Messages are
 forwarded serialized, as they came (``raw=True``: no decoding on the loop's critical path).
 The selection and forwarding logic is :class:`controller_nodes.mux_core.MuxCore` (no rclpy).
 """
@@ -228,8 +228,10 @@ class MuxNode(Node):
             "active": new or "", "previous": old or "", "reason": reason, "switches": str(self.core.switches)})
 
     def _on_diagnostics(self, data: bytes) -> None:
-        # The sim's value "state": "finished" or "paused"; most reports carry neither.
-        if b"finished" not in data and b"paused" not in data:
+        # The sim's value "state": "finished" or "paused", or "running" while a pause is on; most reports
+        # are not read further.
+        if b"finished" not in data and b"paused" not in data and not (
+                self.core.paused_at is not None and b"running" in data):
             return
         try:
             msg = deserialize_message(data, DiagnosticArray)
@@ -243,6 +245,8 @@ class MuxNode(Node):
                 self.core.run_finished(stamp_ns(msg.header.stamp))
             elif state == "paused":
                 self.core.sim_paused(stamp_ns(msg.header.stamp))
+            elif state == "running":
+                self.core.sim_running(stamp_ns(msg.header.stamp))
 
     def _on_report(self) -> None:
         self._publish_status(*self.core.status())

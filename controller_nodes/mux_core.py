@@ -150,14 +150,32 @@ class MuxCore:
     def sim_paused(self, stamp_ns: int) -> None:
         """The simulator reported its lockstep run paused at sim time ``stamp_ns`` (held back by a
         lagging recorder, :class:`sim_node.lockstep.RecorderPacer`): no states come meanwhile, so no
-        answers. Timeouts are not judged until an answer to a later state (or a new run's, or an
-        untagged one) comes; then every source's last answer is moved later by the pause's length
-        (from this report to that answer), so that the pause's silence is not counted against a
+        answers. Timeouts are not judged until the pause ends: an answer to a later state (or a new
+        run's; an untagged one cannot say which state it answers) or the sim's report that it runs
+        again (:meth:`sim_running`); then every source's last answer is moved later by the pause's
+        length (from this report to its end), so that the pause's silence is not counted against a
         source that answers right after it, and one that died before it or meanwhile still times
-        out before one that answered last."""
+        out before one that answered last (the silence before the report, about 0.1 s, counts)."""
         if self.paused_at is None:
             self._paused_wall = self._clock()
         self.paused_at = stamp_ns
+
+    def sim_running(self, stamp_ns: int) -> None:
+        """The simulator reported its run going on at sim time ``stamp_ns``: a pause reported at or
+        before it is over (:meth:`sim_paused`; its end is said, so that it ends also when no source
+        answers again, e.g. all died meanwhile)."""
+        if self.paused_at is not None and stamp_ns >= self.paused_at:
+            self._end_pause(self._clock())
+
+    def _end_pause(self, now: float) -> None:
+        # The pause's wall time (from its report to now) is not counted as any source's silence: each
+        # source's last answer moves later by it (shifted, not reset: one that died before it, or during
+        # it, still times out before one that answered last).
+        pause = now - self._paused_wall
+        for src in self.sources.values():
+            if src.seen is not None:
+                src.seen = min(src.seen + pause, now)
+        self.paused_at = None
 
     def update(self, judge_timeouts: bool = True) -> bool:
         """Re-evaluate the active source; on a switch forward its latest answer (before telling
@@ -243,14 +261,8 @@ class MuxCore:
         src.seen = self._clock()
         if self.finished_at is not None and (tag is None or tag == 0 or tag > self.finished_at):
             self.finished_at = None  # a new run, or a state after the end: a run goes on (run_finished)
-        if self.paused_at is not None and (tag is None or tag == 0 or tag > self.paused_at):
-            # The sim goes on (sim_paused): the pause's wall time is not counted as any source's silence
-            # (shifted, not reset: a source that died before it still times out before the others).
-            pause = src.seen - self._paused_wall
-            for other in self.sources.values():
-                if other.seen is not None:
-                    other.seen = min(other.seen + pause, src.seen)
-            self.paused_at = None
+        if self.paused_at is not None and tag is not None and (tag == 0 or tag > self.paused_at):
+            self._end_pause(src.seen)  # the sim went on (sim_paused); an untagged answer cannot say so
         # The newest answer's tag dates the reports. Only the active (or selected) source moves it:
         # after a reset another source's answer to a state of the previous run can still arrive
         # after the new run's first answer (one source's answers arrive in order, two sources' not).

@@ -799,8 +799,9 @@ class _Collector:
 
     def _pack(self) -> None:
         if self._t:
+            rows = np.asarray(self._rows, dtype=self._dtype)  # first: what could fail leaves both as they were
             self._t_blocks.append(np.asarray(self._t, dtype=np.int64))
-            self._row_blocks.append(np.asarray(self._rows, dtype=self._dtype))
+            self._row_blocks.append(rows)
             self._t, self._rows = [], []
 
     def __len__(self) -> int:

@@ -212,7 +212,8 @@ class SimNode(Node):
         """Spin while the recorder is more than ``max_lag_ns`` (default ``recorder_max_lag``) behind.
         ``report`` (a wait within the run): once it has lasted ``PAUSE_REPORT_S``, a ``/diagnostics``
         report says the run is ``paused``, so that the mux does not take its silent sources for dead
-        ones (its source timeouts are wall time, controller_nodes.mux)."""
+        ones (its source timeouts are wall time, controller_nodes.mux), and another one at its end
+        says ``running`` again (a mux whose sources all died meanwhile hears no answer to end it)."""
         pacer, core = self.pacer, self.core
         began = time.perf_counter()
         while not Stop.requested and pacer.behind(core.now_ns, time.perf_counter(), max_lag_ns):
@@ -220,7 +221,9 @@ class SimNode(Node):
                 core.paused = True
                 self.publish_diagnostics()
             self.executor_.spin_once(0.05)
-        core.paused = False  # (the next periodic report says running)
+        if core.paused:  # the pause is over: said at once (the mux's pause ends with it, if no answer ends it first)
+            core.paused = False
+            self.publish_diagnostics()
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success = True

@@ -200,6 +200,9 @@ def test_lockstep_timeout_reaches_the_sim() -> None:
     assert fly_cmd.plan_from_args(fly_args()).sim_params()["lockstep_timeout"] == 1.0
     plan = fly_cmd.plan_from_args(fly_args(lockstep_timeout=5.0))
     assert plan.lockstep_timeout == 5.0 and plan.sim_params()["lockstep_timeout"] == 5.0
+    # the mux falls back at half the sim's wait: 0.5 s by default, later for a controller given longer
+    assert fly_cmd.plan_from_args(fly_args()).mux_params()["pd.timeout"] == 0.5
+    assert plan.mux_params()["pd.timeout"] == 2.5
 
 
 def test_a_logs_path_that_is_a_file_is_a_one_line_error(tmp_path: Path) -> None:

@@ -244,3 +244,26 @@ def test_answers_before_the_outputs_open_are_held_and_the_latest_goes_out_at_sta
     with pytest.raises(ValueError, match="wait_for_subscribers"):
         MuxConfig(sources=(MuxSource("a", "controllers/a/cmd", 1, 0.5),), wait_for_subscribers=-1)
 
+
+
+def test_a_pause_ends_with_the_sims_running_report_when_no_source_answers_again() -> None:
+    """Every source died during the pause: no answer can end it, the sim's ``running`` report does
+    (MuxCore.sim_running), and their silence is judged from there (a report older than the pause
+    changes nothing; an untagged answer does not end a pause either)."""
+    h = Harness()  # timeouts 0.05 s
+    h.answer("a", 0)
+    h.answer("b", 0)
+    h.now = 0.02
+    h.core.sim_paused(0)
+    h.now = 1.0
+    h.core.on_thrust("b", cdr.float64_array2(1.0, 1.0, None))  # untagged: which state it answers is unknown
+    assert h.core.paused_at == 0 and not h.core.update() and h.core.active == "a"
+    h.core.sim_running(-1)  # (stamped before the pause: not its end)
+    assert h.core.paused_at == 0
+    h.now = 2.0
+    h.core.sim_running(0)
+    assert h.core.paused_at is None and not h.core.update()  # a: 0.02 s of silence counted so far
+    h.now = 2.04  # a: 0.02 before the pause + 0.04 after it; b answered (untagged) during it
+    assert h.core.update() and h.core.active == "b" and h.reasons[-1] == "timeout fallback"
+    h.now = 2.06
+    assert h.core.update() and h.core.active is None and h.reasons[-1] == "no source alive"

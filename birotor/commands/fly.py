@@ -81,8 +81,10 @@ class FlyPlan:
 
     @property
     def source_timeout(self) -> float:
-        # lockstep: generous (a busy machine must not fake a dead controller); realtime: 5 steps.
-        return 0.5 if self.mode == "lockstep" else 5 * self.config.dt
+        # lockstep: generous (a busy machine must not fake a dead controller), half the sim's wait for an
+        # answer (0.5 s by default), so that the mux falls back before the sim counts a late step, and a
+        # controller given a longer --lockstep-timeout is not judged dead sooner; realtime: 5 steps.
+        return 0.5 * self.lockstep_timeout if self.mode == "lockstep" else 5 * self.config.dt
 
     def sim_params(self) -> dict[str, Any]:
         return {
@@ -153,7 +155,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep-timeout", type=float, metavar="S",
                         help="lockstep: wall seconds the sim waits for each step's answer before it holds the last "
                              "command and counts a late step (default 1; raise it for a slow controller or "
-                             "a busy machine)")
+                             "a busy machine; the mux's source timeout is half of it)")
     parser.add_argument("--domain-id", type=int, metavar="N", help="ROS_DOMAIN_ID (default: a free random one)")
     parser.add_argument("--network", action="store_true",
                         help="open discovery to the subnet (default: this host only)")
@@ -295,7 +297,7 @@ def _part_hint(part: Path) -> str:
     except OSError:
         return ""
     if size == 0:
-        return "; nothing was recorded"
+        return "\nnothing was recorded"
     return (f"\nthe recording so far is in {part} ({size:,} bytes): `birotor recover {part}` makes it a readable "
             "run file")
 
@@ -318,7 +320,7 @@ def claim_recording(part: Path) -> None:
 
 def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, descriptions: list[dict[str, Any]],
          metadata: dict[str, Any], out: Path, part: Path) -> FlyResult:
-    from birotor.graph import Graph, NodeFailed, free_domain_id, graph_env, rss_mb
+    from birotor.graph import Graph, NodeFailed, exit_description, free_domain_id, graph_env, rss_mb
 
     domain = plan.domain_id if plan.domain_id is not None else free_domain_id()
     meta_file = workdir / "run_metadata.json"
@@ -346,7 +348,8 @@ def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, de
             others = [n for n in graph.procs if n != "sim"]
             # Sim time runs at least 10x slower than the loop can in lockstep on a loaded machine;
             # realtime takes the duration. Either way the startup budget comes on top.
-            budget = STARTUP_TIMEOUT + plan.duration * (10.0 if plan.mode == "lockstep" else 1.5)
+            budget = STARTUP_TIMEOUT + plan.duration * (10.0 * max(1.0, plan.lockstep_timeout)
+                                                        if plan.mode == "lockstep" else 1.5)
             deadline = time.monotonic() + budget
             rc = None
             while rc is None and time.monotonic() < deadline:
@@ -361,16 +364,17 @@ def _fly(plan: FlyPlan, workdir: Path, monitor: Callable[[Any], None] | None, de
                 if monitor is not None:
                     monitor(graph)
             if rc is None:
-                raise ValueError(f"the flight did not finish within {budget:.0f} s of wall time:\n{graph.log('sim')}")
+                raise ValueError(f"the flight did not finish within {budget:.0f} s of wall time:\n{graph.log('sim')}"
+                                 f"{_part_hint(part)}")
             if rc != 0:
-                raise ValueError(f"the sim node failed (exit code {rc}):\n{graph.log('sim')}")
+                raise ValueError(f"the sim node {exit_description(rc)}:\n{graph.log('sim')}{_part_hint(part)}")
             codes = {"sim": rc}
             codes.update(graph.stop(["recorder"], timeout=10.0))
             codes.update(graph.stop())
             pids = {n: p.pid for n, p in graph.procs.items()}
             if codes.get("recorder") not in (0,):
-                raise ValueError(f"the recorder failed (exit code {codes.get('recorder')}){_part_hint(part)}:\n"
-                                 f"{graph.log('recorder')}")
+                raise ValueError(f"the recorder {exit_description(codes.get('recorder', -9))}:\n"
+                                 f"{graph.log('recorder')}{_part_hint(part)}")
     except KeyboardInterrupt:
         # Ctrl-C: the Graph has stopped every node; a recorder that closed its file cleanly
         # leaves a shortened but complete run.

@@ -172,7 +172,9 @@ def run(args: argparse.Namespace) -> int:
         for folder in made:  # deepest first
             try:
                 folder.rmdir()
-            except OSError:
+            except FileNotFoundError:  # never made (the failure came first): its parents may have been
+                continue
+            except OSError:  # not empty (someone else's files now), or not ours to remove: the rest stays too
                 break
         raise
     print(f"wrote {out}" + (f" (-> {target})" if target != out else ""))
