@@ -296,12 +296,14 @@ def test_sb3_evaluate_policy_takes_the_unscaled_episode_returns_without_a_warnin
 
 
 def test_step_before_reset_and_the_vec_env_edges_are_named() -> None:
-    """As from gymnasium.make: a step before reset is ResetNeeded (not TypeError inside TimeLimit); numpy's
+    """make_env is gymnasium.make: a step before reset is ResetNeeded (not TypeError inside TimeLimit); numpy's
     integers are a number of worlds (a bool is not); get_images says what to use instead."""
     from gymnasium.error import ResetNeeded
 
     with pytest.raises(ResetNeeded):
         make_env().step(np.zeros(2, dtype=np.float32))
+    env = make_env(max_episode_steps=7)  # gymnasium.make's: its spec records the id and the arguments
+    assert env.spec is not None and env.spec.id == "Birotor-v0" and env.spec.max_episode_steps == 7
     assert BirotorVecEnv(np.int64(2)).num_envs == 2
     for bad in (True, 2.0, 0, np.int64(-1)):
         with pytest.raises(ValueError, match="num_envs must be an integer >= 1"):

@@ -30,7 +30,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.wrappers import OrderEnforcing, TimeLimit
 
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import EPISODE_STEPS, InitialStateDistribution, RewardWeights, hover_action, out_of_box, reward
@@ -200,11 +199,12 @@ def make_env(
     max_episode_steps: int = EPISODE_STEPS,
     render_mode: str | None = None,
 ) -> gym.Env:
-    """:class:`BirotorEnv` inside gymnasium's ``OrderEnforcing`` (a ``step`` before ``reset`` is
-    gymnasium's ``ResetNeeded``, as from ``gymnasium.make``) and ``TimeLimit`` (4 s = 400 steps)."""
+    """``gymnasium.make("Birotor-v0", ...)``: :class:`BirotorEnv` inside gymnasium's usual wrappers
+    (the passive env checker, ``OrderEnforcing``: a ``step`` before ``reset`` is ``ResetNeeded``, and
+    ``TimeLimit``, 4 s = 400 steps), with its ``spec`` (id and arguments) as gymnasium records it."""
     steps = check_max_episode_steps(max_episode_steps)
-    env = OrderEnforcing(BirotorEnv(vehicle, distribution, obs, config, render_mode=render_mode))
-    return TimeLimit(env, max_episode_steps=steps)
+    return gym.make(ENV_ID, max_episode_steps=steps, vehicle=vehicle, distribution=distribution, obs=obs,
+                    config=config, render_mode=render_mode)
 
 
 if ENV_ID not in gym.registry:
