@@ -202,22 +202,26 @@ def test_bad_hyperparameters_name_the_option(argv, message, tmp_path, capsys):
 
 
 def test_every_config_field_an_option_sets_is_named_by_it():
-    """The field -> option table is read off the parser: every option that sets a TrainConfig field."""
+    """training.ppo.OPTION_NAMES, the field -> option table, against the parser: every option that sets a
+    TrainConfig field is in it, under the option that sets it."""
     from dataclasses import fields
 
     from birotor.commands import train as command
+    from training.ppo import OPTION_NAMES
 
-    names = command._option_names([f.name for f in fields(TrainConfig)])
+    names = OPTION_NAMES
     assert names["gamma"] == "--gamma" and names["learning_rate"] == "--learning-rate"
     assert names["use_sde"] == "--sde" and names["stage_reset_std"] == "--stage-std"
     assert names["n_envs"] == "--n-envs" and names["checkpoint_every"] == "--checkpoint-every"
     assert "batch_size" not in names and "p_max" not in names  # set by no option
+    assert set(names) <= {f.name for f in fields(TrainConfig)}
     parser = argparse.ArgumentParser()
     command.configure(parser)
-    dests = {a.dest for a in parser._actions if a.option_strings} - {"help"}
-    # every option is a field (under its name, or _FIELD_DEST's) or one the command handles itself
+    by_option = {max(a.option_strings, key=len): a.dest for a in parser._actions if a.option_strings}
+    dests = set(by_option.values()) - {"help"}
+    # every option is a field's (named in the table) or one the command handles itself
     handled = {"out", "overwrite", "resume", "no_progress"}
-    assert dests - handled == {command._FIELD_DEST.get(f, f) for f in names}
+    assert dests - handled == {by_option[o] for o in names.values()}
     assert command._name_options("seed must be ..., got 'e^log_std_init' in /x/seed", names) == \
         "--seed must be ..., got 'e^log_std_init' in /x/seed"
 

@@ -132,11 +132,13 @@ RUN_OUTPUTS = ("config.json", "policy.npz", "policy.json", "best_model.zip", "fi
 RUN_OUTPUT_PATTERNS = ("stage*_policy.npz", "stage*_policy.json")
 # Settings a resumed run must share with its checkpoint's run: the task and the inputs it learned.
 IDENTITY_FIELDS = ("strategy", "tail", "obs", "p_max", "p2p_distance", "reward_scale")
+# TrainConfig field -> the birotor train option that sets it (resume reports, and train's error messages).
 OPTION_NAMES = {"strategy": "--strategy", "tail": "--tail", "obs": "--obs", "log_std_init": "--log-std-init",
                 "use_sde": "--sde", "learning_rate": "--learning-rate", "lr_schedule": "--lr-schedule",
                 "gamma": "--gamma", "target_kl": "--target-kl", "sde_sample_freq": "--sde-sample-freq",
                 "n_envs": "--n-envs", "select": "--select", "budget": "--budget", "timesteps": "--timesteps",
-                "seed": "--seed", "checkpoint_every": "--checkpoint-every"}
+                "seed": "--seed", "checkpoint_every": "--checkpoint-every", "init": "--init",
+                "stage_reset_std": "--stage-std"}
 # The PPO settings a resume applies to the loaded model (PPO.load(custom_objects=...)).
 RESUME_APPLIED = ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range", "ent_coef", "vf_coef",
                   "max_grad_norm", "target_kl", "sde_sample_freq")

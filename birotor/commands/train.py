@@ -19,7 +19,6 @@ before training starts (while the model is built or warm-started) they stop it a
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import re
 import signal
 import sys
@@ -132,25 +131,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="no progress bar (the [train] log lines every 200k steps stay)")
 
 
-# TrainConfig fields set by an option whose destination is named otherwise (the others: the same name).
-_FIELD_DEST = {"use_sde": "sde", "stage_reset_std": "stage_std"}
-
-
-def _option_names(fields: list[str]) -> dict[str, str]:
-    """TrainConfig field -> the option that sets it (``learning_rate`` -> ``--learning-rate``), read off
-    the parser's actions (dest -> option string), so that a new option is named without more code."""
-    parser = argparse.ArgumentParser(add_help=False)
-    configure(parser)
-    by_dest = {a.dest: max(a.option_strings, key=len) for a in parser._actions if a.option_strings}
-    return {f: by_dest[_FIELD_DEST.get(f, f)] for f in fields if _FIELD_DEST.get(f, f) in by_dest}
-
-
 def _name_options(message: str, names: dict[str, str]) -> str:
     """``message`` (TrainConfig's, naming its fields) naming the command-line options instead: "gamma must
     be ..." -> "--gamma must be ...", "learning_rate (--learning-rate) must ..." -> "--learning-rate must
     ...". Whole identifiers only, not inside an option, a path or a formula (``e^log_std_init``)."""
-    if not names:
-        return message
     fields = "|".join(sorted(map(re.escape, names), key=len, reverse=True))
     message = re.sub(rf"(?<![\w^/.-])({fields}) \((--[\w-]+)\)", lambda m: m.group(2), message)
     return re.sub(rf"(?<![\w^/.-])({fields})(?![\w-])", lambda m: names[m.group(1)], message)
@@ -226,8 +210,7 @@ def run(args: argparse.Namespace) -> int:
             command=["birotor", "train", *sys.argv[2:]] if sys.argv[1:2] == ["train"] else ["birotor", "train"],
         )
     except ValueError as exc:
-        names = _option_names([f.name for f in dataclasses.fields(TrainConfig)])
-        raise ValueError(_name_options(str(exc), names)) from None
+        raise ValueError(_name_options(str(exc), ppo.OPTION_NAMES)) from None
     out = args.out or Path("runs/train") / (
         f"{args.strategy}_{'tail' if args.tail else 'notail'}_{args.obs.replace('+', '_')}"
         f"{'_pdinit' if args.init == 'pd' else ''}{'_sde' if args.sde else ''}_s{args.seed}"
