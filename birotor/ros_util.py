@@ -411,7 +411,7 @@ def check_topic(node: Node, name: str, topic: str, suffix: str = "") -> None:
     """Refuse (ValueError naming parameter ``name``) a topic that a parameter gives and that rclpy
     would refuse (a traceback) when the node creates it: ``topic`` itself, or with ``suffix`` the
     topic ``topic/suffix`` (``topic`` a prefix, as the controller's and the mux's ``output``, which
-    must also be relative: :func:`sim_node.lockstep.check_output_prefix`, in their configurations)."""
+    must also be relative: :func:`sim_node.protocol.check_output_prefix`, in their configurations)."""
     kind = "topic prefix" if suffix else "topic name"
     full = f"{topic}/{suffix}" if suffix else topic
     try:

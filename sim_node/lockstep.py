@@ -8,8 +8,8 @@ Which command answers state k (lockstep protocol)
 -------------------------------------------------
 Float64MultiArray has no header, so the answer carries the stamp of the state it answers in
 its layout: ``layout.dim[0]`` is the array's one dimension (size 2, stride 2) and its
-``label`` reads ``answers_ns=<state header.stamp in ns>`` (:func:`tag_thrust`,
-:func:`thrust_tag`, :func:`thrust_tag_raw` for the serialized message). The sim steps when
+``label`` reads ``answers_ns=<state header.stamp in ns>`` (:mod:`sim_node.protocol`'s
+``tag_thrust``, ``thrust_tag``, ``thrust_tag_raw`` for the serialized message). The sim steps when
 the thrust tagged with the current state's stamp arrives; a reply with an older tag (a late
 one, or a second one after a mux swap) is *stale*: counted and ignored, so a late reply can
 never shift the pairing. A thrust without a tag (a third-party controller) answers whatever
@@ -45,17 +45,7 @@ import numpy as np
 from controller_nodes.base import error_state
 from sim_node import cdr, frames
 from sim_node.params import MAX_DURATION_S, SimConfig, VehicleParams
-from sim_node.protocol import (  # noqa: F401  (re-exported: the graph's message protocol lives there)
-    ANSWER_KEY,
-    TailPairing,
-    check_output_prefix,
-    check_realtime_priority,
-    check_subscriber_count,
-    tag_from_label,
-    tag_thrust,
-    thrust_tag,
-    thrust_tag_raw,
-)
+from sim_node.protocol import check_realtime_priority
 from sim_node.task import BOX_HALF_WIDTH, out_of_box
 from sim_node.world import World
 

@@ -82,9 +82,9 @@ from sim_node.lockstep import (
     SimCore,
     SimNodeConfig,
     StepMessages,
-    tag_from_label,
 )
 from sim_node.params import SimConfig
+from sim_node.protocol import tag_from_label
 
 REPUBLISH_S = 0.05  # wall s between re-publications of an unanswered state 0
 START_WAIT_S = 10.0  # wall s the sim waits for state 0's answer before it goes ahead

@@ -1,5 +1,5 @@
 """The graph's message protocol, without the physics (the mux, the controllers and the recorder
-import it; :mod:`sim_node.lockstep` re-exports it): the lockstep tag an answer carries, the checks
+import it, and so does :mod:`sim_node.lockstep`): the lockstep tag an answer carries, the checks
 of the parameters the sim, the controller and the mux share, and the recorder's pairing of tail
 torques with their thrusts.
 

@@ -224,7 +224,7 @@ class _ClockProbe:
         from std_msgs.msg import Float64MultiArray
 
         from birotor.ros_util import RELIABLE
-        from sim_node.lockstep import thrust_tag
+        from sim_node.protocol import thrust_tag
 
         self.rclpy, self.context = rclpy, Context()
         rclpy.init(context=self.context, domain_id=domain)

@@ -8,7 +8,7 @@ import pytest
 
 from controller_nodes.mux_core import MuxConfig, MuxCore, MuxSource
 from sim_node import cdr
-from sim_node.lockstep import thrust_tag_raw
+from sim_node.protocol import thrust_tag_raw
 
 STEP = 10_000_000
 

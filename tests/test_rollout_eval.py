@@ -77,7 +77,7 @@ def test_every_message_decodes_as_rclpys_serialization_of_the_builders(rollout):
     from rclpy.serialization import deserialize_message, serialize_message
 
     from sim_node import ros_messages as rm
-    from sim_node.lockstep import tag_thrust
+    from sim_node.protocol import tag_thrust
 
     path, traj = rollout
     v = traj.vehicle

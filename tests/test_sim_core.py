@@ -23,12 +23,9 @@ from sim_node.lockstep import (
     SimCore,
     SimNodeConfig,
     StepMessages,
-    TailPairing,
-    tag_thrust,
-    thrust_tag,
-    thrust_tag_raw,
 )
 from sim_node.params import VehicleParams
+from sim_node.protocol import TailPairing, tag_thrust, thrust_tag, thrust_tag_raw
 
 
 @pytest.mark.parametrize("tail", [False, True])
