@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller_nodes.base import Controller, error_state
-from sim_node.params import SimConfig, VehicleParams
+from sim_node.params import SimConfig, VehicleParams, control_steps
 from sim_node.task import normalized_action, out_of_box, reward
 from sim_node.world import World
 
@@ -60,7 +60,7 @@ def run(
     """
     vehicle = controller.vehicle
     world = world or World(vehicle, config)
-    n = round(duration / world.config.dt)
+    n = control_steps(duration, world.config.dt)
     states = np.zeros((n + 1, vehicle.state_dim))
     commands = np.zeros((n + 1, vehicle.command_dim))
     thrust = np.zeros((n + 1, 2))

@@ -44,7 +44,7 @@ import numpy as np
 
 from controller_nodes.base import error_state
 from sim_node import cdr, frames
-from sim_node.params import MAX_DURATION_S, SimConfig, VehicleParams
+from sim_node.params import MAX_DURATION_S, SimConfig, VehicleParams, control_steps
 from sim_node.protocol import check_realtime_priority
 from sim_node.task import BOX_HALF_WIDTH, out_of_box
 from sim_node.world import World
@@ -199,7 +199,7 @@ class SimNodeConfig:
     @property
     def steps(self) -> int | None:
         """Steps of the run, None = forever."""
-        return round(self.duration / self.sim.dt) if self.duration > 0 else None
+        return control_steps(self.duration, self.sim.dt) if self.duration > 0 else None
 
 
 @dataclass

@@ -25,6 +25,13 @@ def _require(condition: bool, message: str) -> None:
         raise ValueError(message)
 
 
+def control_steps(duration: float, dt: float) -> int:
+    """The control steps a run of ``duration`` seconds makes at step ``dt``: ``round(duration / dt)``
+    (half to even: exactly half a step makes none). Every run counts its steps so (the in-process
+    runner, the sim node); the command-line checks refuse a duration that makes none."""
+    return round(duration / dt)
+
+
 def is_number(value: object) -> TypeGuard[float]:
     """A real, finite number (YAML and JSON may give ints); bools and strings are not numbers here."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from sim_node.params import control_steps
+
 # An in-process rollout holds its whole trajectory in memory (about 120 bytes a step) and writes
 # it at the end; an hour of sim time is 360,000 steps, some 45 MB, and a few minutes of CPU.
 # Longer runs are `birotor fly`'s job: its recorder streams to the file.
@@ -25,9 +27,9 @@ def check_duration(duration: float, dt: float, maximum: float, streams: bool = F
             raise ValueError(f"--duration {duration:.15g} s is more than a run's sim time can count ({maximum:g} s)")
         raise ValueError(f"--duration {duration:.15g} s is more than a rollout holds ({maximum:g} s, kept in memory); "
                          "fly longer runs with `birotor fly`, whose recorder streams to the file")
-    # Rounds to no step at all, as the runs count them (round(duration / dt): exactly half a step rounds, half
-    # to even, to none); below dt only, so that 1e308 / dt cannot overflow round().
-    if duration < dt and round(duration / dt) < 1:
+    # Makes no step at all, as the runs count them (sim_node.params.control_steps: exactly half a step makes
+    # none); below dt only, so that 1e308 / dt cannot overflow round().
+    if duration < dt and control_steps(duration, dt) < 1:
         raise ValueError(f"--duration {duration} s is shorter than one step ({dt} s)")
 
 

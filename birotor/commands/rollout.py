@@ -24,7 +24,7 @@ import numpy as np
 
 from controller_nodes.base import Controller, build_controller
 from sim_node.lockstep import check_start_in_box
-from sim_node.params import SimConfig, VehicleParams
+from sim_node.params import SimConfig, VehicleParams, control_steps
 from sim_node.task import InitialStateDistribution
 
 from .checks import MAX_ROLLOUT_S, check_duration, check_positions, check_seed
@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     # cannot be written is refused before the simulation) and renamed: a failure never leaves a half
     # file or eats an old run, and no other file (a RUN.mcap.part a cut-short flight left) is touched.
     with StagedFile(out) as staged:
-        steps = round(args.duration / config.dt)
+        steps = control_steps(args.duration, config.dt)
         if steps >= PROGRESS_BAR_STEPS:
             from tqdm import tqdm
 
