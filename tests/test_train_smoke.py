@@ -385,6 +385,48 @@ def test_resume_applies_the_new_hyperparameters_and_records_what_was_used(tmp_pa
     assert not (tmp_path / "c").exists()
 
 
+def test_resume_keeps_the_checkpoint_runs_settings_unless_given(tmp_path, capsys):
+    """As PPO.load keeps a saved model's settings: `train --resume RUN` alone continues the run as it was
+    configured (strategy, gamma, schedule, worlds, seed, budget ...); an option given replaces the run's
+    (--target-kl off too); --timesteps replaces --budget; --init is never taken over."""
+    from stable_baselines3 import PPO
+
+    first = ["train", "--strategy", "p2p", "--n-envs", "2", "--timesteps", "512", "--gamma", "0.995",
+             "--lr-schedule", "linear", "--target-kl", "0.05", "--seed", "7", "--no-progress"]
+    assert cli.main([*first, "--out", str(tmp_path / "a")]) == 0
+    capsys.readouterr()
+    assert cli.main(["train", "--resume", str(tmp_path / "a"), "--timesteps", "1024", "--no-progress",
+                     "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("[train] --resume: the options not given"))
+    for shown in ("--strategy p2p", "--gamma 0.995", "--lr-schedule linear", "--target-kl 0.05", "--seed 7",
+                  "--n-envs 2"):
+        assert shown in line, line
+    record = _strict_json(tmp_path / "b" / "config.json")
+    assert (record["strategy"], record["gamma"], record["lr_schedule"], record["target_kl"], record["seed"],
+            record["n_envs"], record["batch_size"], record["timesteps"]) == ("p2p", 0.995, "linear", 0.05, 7, 2,
+                                                                            512, 1024)
+    # given options replace the run's; 'off' turns --target-kl off
+    assert cli.main(["train", "--resume", str(tmp_path / "a" / "final_model.zip"), "--timesteps", "1024",
+                     "--gamma", "0.9", "--target-kl", "off", "--no-progress", "--out", str(tmp_path / "c")]) == 0
+    record = _strict_json(tmp_path / "c" / "config.json")
+    assert (record["gamma"], record["target_kl"], record["lr_schedule"]) == (0.9, None, "linear")
+    assert "--gamma 0.995 -> 0.9" in capsys.readouterr().out
+    # without --resume --strategy is required; a checkpoint with no record of its run needs it too
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["train", "--timesteps", "512", "--out", str(tmp_path / "d")])
+    assert exc.value.code == 2 and "required: --strategy" in capsys.readouterr().err
+    bare = PPO.load(tmp_path / "a" / "final_model.zip", device="cpu")
+    del bare.birotor_config
+    (tmp_path / "bare").mkdir()
+    bare.save(tmp_path / "bare" / "model.zip")
+    assert cli.main(["train", "--resume", str(tmp_path / "bare" / "model.zip"), "--timesteps", "1024",
+                     "--out", str(tmp_path / "e")]) == 1
+    err = capsys.readouterr().err
+    assert "carries no record of its run" in err and "give --strategy" in err and err.count("\n") == 1
+    assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()
+
+
 def test_resuming_a_finished_checkpoint_says_so_and_rewrites_nothing(tmp_path, capsys):
     """Item 4: nothing left to train is a one-line message, not a traceback after rewriting files."""
     cfg = TrainConfig(strategy="vanilla", timesteps=1024, **SMALL)

@@ -41,7 +41,8 @@
   checkpoint carries the run's configuration (``birotor_config``). ``resume``
   continues one to the configured total: the curriculum stage follows from the step count; a
   checkpoint of another strategy, observation, vehicle or exploration is refused; the
-  hyperparameters of ``config`` apply from the first update on (``PPO.load(custom_objects=...)``),
+  hyperparameters of ``config`` apply from the first update on (``PPO.load(custom_objects=...)``;
+  ``birotor train --resume`` builds ``config`` from that record for every option not given),
   and the records say so (``resumed_from``). Resuming into the checkpoint's own run folder keeps
   that run's best-parameter record when the scores are comparable.
 * **Output folder**: one that holds another run's outputs is refused unless ``overwrite``

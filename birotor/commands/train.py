@@ -62,51 +62,66 @@ def _fraction(text: str) -> float:
     return value
 
 
+TARGET_KL_OFF = "off"
+
+
+def _target_kl(text: str) -> float | str:
+    if text.strip().lower() == TARGET_KL_OFF:
+        return TARGET_KL_OFF
+    try:
+        return float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a number or 'off': {text!r}") from exc
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--strategy", choices=["vanilla", "curriculum", "p2p"], required=True,
-                        help="initial-state distribution: vanilla (p_max 3), curriculum (Table 6.4), p2p (+-2, 0)")
-    parser.add_argument("--tail", action="store_true", help="the tailed vehicle")
+    parser.set_defaults(_parser=parser)  # (run: argparse's own error for a missing --strategy)
+    parser.add_argument("--strategy", choices=["vanilla", "curriculum", "p2p"], default=None,
+                        help="initial-state distribution: vanilla (p_max 3), curriculum (Table 6.4), p2p (+-2, 0); "
+                             "required, except with --resume (the checkpoint run's)")
+    parser.add_argument("--tail", action="store_true", default=None, help="the tailed vehicle")
     parser.add_argument("--timesteps", type=_positive_int, default=None,
                         help="env steps (default: thesis budget times --budget: 1e7, curriculum 1.075e8); rounded "
                              "up to whole rollouts (--n-envs x 256 steps), and config.json records the count trained")
     parser.add_argument("--budget", type=_fraction, default=None,
                         help="fraction of the thesis budget (scales the curriculum schedule); default 1; not with "
                              "--timesteps")
-    parser.add_argument("--seed", type=_seed, default=0, help="seed of PPO and of the initial states (default 0)")
-    parser.add_argument("--obs", choices=list(OBS_MODES), default="state",
+    parser.add_argument("--seed", type=_seed, default=None, help="seed of PPO and of the initial states (default 0)")
+    parser.add_argument("--obs", choices=list(OBS_MODES), default=None,
                         help="observation: the error state (thesis), + rotor speeds, or + previous action")
-    parser.add_argument("--n-envs", type=_positive_int, default=32, help="worlds stepped per call (default 32)")
-    parser.add_argument("--gamma", type=float, default=0.99,
+    parser.add_argument("--n-envs", type=_positive_int, default=None, help="worlds stepped per call (default 32)")
+    parser.add_argument("--gamma", type=float, default=None,
                         help="discount factor (default 0.99, stable-baselines3's; 0.995 looks 2 s ahead)")
     parser.add_argument("--init", choices=["none", "pd"], default="none",
                         help="pd: clone the tuned PD (behaviour cloning) before PPO (training.warmstart); "
                              "not with --resume")
-    parser.add_argument("--log-std-init", type=float, default=-0.5,
+    parser.add_argument("--log-std-init", type=float, default=None,
                         help="initial log std of the Gaussian policy, normalized units (default -0.5); with "
                              "--resume it must be the checkpoint run's")
-    parser.add_argument("--sde", action="store_true",
+    parser.add_argument("--sde", action="store_true", default=None,
                         help="generalized state-dependent exploration (stable-baselines3's use_sde): noise that is "
                              "a function of the state, redrawn every --sde-sample-freq steps; use with "
                              "--log-std-init -2")
     parser.add_argument("--sde-sample-freq", type=int, default=None,
                         help="with --sde only: steps between new noise weights, -1 once per rollout (default 4)")
-    parser.add_argument("--stage-std", choices=("every", "first", "none"), default="every",
+    parser.add_argument("--stage-std", choices=("every", "first", "none"), default=None,
                         help="curriculum only: the stage boundaries at which the exploration std is set back to "
                              "--log-std-init: every one (default), only the first (leaving p_max 0, where hovering "
                              "shrinks it to ~0.01), or none")
-    parser.add_argument("--learning-rate", type=float, default=3e-4, help="Adam step size (default 3e-4)")
-    parser.add_argument("--lr-schedule", choices=["constant", "linear"], default="constant",
+    parser.add_argument("--learning-rate", type=float, default=None, help="Adam step size (default 3e-4)")
+    parser.add_argument("--lr-schedule", choices=["constant", "linear"], default=None,
                         help="linear: anneal the step size to 0 over the run (the curriculum: over each stage); "
                              "default constant")
-    parser.add_argument("--select", choices=["return20", "eval", "settling"], default="return20",
+    parser.add_argument("--select", choices=["return20", "eval", "settling"], default=None,
                         help="best parameters by the last 20 training episodes' mean return (thesis 5.2.2, default), "
                              "or by deterministic episodes from 50 fixed validation starts every 250k steps (the "
                              "rollout ends that far apart, the untrained first one not scored; the end of training "
                              "only in a run too short for any): their mean return (eval) or mean 2 %% settling "
                              "time of |p|/|p0| (settling, Case 2's figure)")
-    parser.add_argument("--target-kl", type=float, default=None,
-                        help="stop an update's epochs once the approximate KL exceeds 1.5x this (default: off)")
-    parser.add_argument("--checkpoint-every", type=_positive_int, default=1_000_000, metavar="STEPS",
+    parser.add_argument("--target-kl", type=_target_kl, default=None,
+                        help="stop an update's epochs once the approximate KL exceeds 1.5x this; 'off' (the default) "
+                             "never")
+    parser.add_argument("--checkpoint-every", type=_positive_int, default=None, metavar="STEPS",
                         help="env steps between checkpoints in OUT/checkpoints (default 1e6; Ctrl-C also saves one)")
     parser.add_argument("--out", type=Path, default=None,
                         help="output directory (default runs/train/<strategy>_<tail|notail>_<obs>[_pdinit][_sde]"
@@ -123,10 +138,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", type=Path, default=None,
                         help="continue a stable-baselines3 checkpoint (OUT/final_model.zip, OUT/best_model.zip or "
                              "OUT/checkpoints/ppo_<steps>_steps.zip, which Ctrl-C and SIGTERM also write; or a run "
-                             "folder OUT: its checkpoint with the most steps) to --timesteps; "
-                             "--strategy, --tail, --obs, --sde and --log-std-init must be the checkpoint run's, the "
-                             "other options apply from the first update on; with --out its own run folder the run "
-                             "goes on in place")
+                             "folder OUT: its checkpoint with the most steps) to --timesteps. Every option not given "
+                             "is the checkpoint run's (its record: in the checkpoint, or config.json beside it), as "
+                             "PPO.load keeps a model's settings; of those given, --strategy, --tail, --obs, --sde and "
+                             "--log-std-init must be the run's, the others apply from the first update on. With "
+                             "--out the run's own folder (the default for a run that had the default) the run goes "
+                             "on in place")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bar (the [train] log lines every 200k steps stay)")
 
@@ -138,6 +155,44 @@ def _name_options(message: str, names: dict[str, str]) -> str:
     fields = "|".join(sorted(map(re.escape, names), key=len, reverse=True))
     message = re.sub(rf"(?<![\w^/.-])({fields}) \((--[\w-]+)\)", lambda m: m.group(2), message)
     return re.sub(rf"(?<![\w^/.-])({fields})(?![\w-])", lambda m: names[m.group(1)], message)
+
+
+def _given_settings(args: argparse.Namespace, names: dict[str, str]) -> dict[str, Any]:
+    """The TrainConfig fields the command line gives (``names``: field -> option, training.ppo.OPTION_NAMES),
+    by field; an option not given is None in ``args`` (its default is TrainConfig's, or the resumed run's)."""
+    given = {}
+    for field_name, option in names.items():
+        value = getattr(args, option[2:].replace("-", "_"))
+        if value is not None:
+            given[field_name] = None if value == TARGET_KL_OFF else value
+    return given
+
+
+def _with_checkpoint_settings(given: dict[str, Any], resume: Path, ppo: Any) -> dict[str, Any]:
+    """``given`` completed with the settings of the run that wrote the ``--resume`` checkpoint, as
+    ``PPO.load`` keeps a model's: every option not given is that run's (its record, stored in the
+    checkpoint or ``config.json`` beside it), except ``--init`` (a resume continues a policy, it clones
+    none). ``--timesteps`` and ``--budget`` go together: giving either replaces both. Says what it took."""
+    checkpoint = ppo.resume_from_folder(resume) if Path(resume).is_dir() else Path(resume)
+    data, prior, source = ppo.read_checkpoint(checkpoint)
+    if prior is None:  # (an older checkpoint, or one trained elsewhere): only what SB3's own data says
+        kwargs = data.get("policy_kwargs")
+        prior = {"use_sde": bool(data.get("use_sde", False))}
+        if isinstance(kwargs, dict) and isinstance(kwargs.get("log_std_init"), int | float):
+            prior["log_std_init"] = float(kwargs["log_std_init"])
+        source = f"{checkpoint}'s stable-baselines3 data (no run record in it or beside it)"
+        if "strategy" not in given:
+            raise ValueError(f"--resume {resume}: the checkpoint carries no record of its run (not in it, no "
+                             "config.json beside it), so give --strategy (and the run's other options)")
+    skip = {"init"} | ({"timesteps", "budget"} if {"timesteps", "budget"} & given.keys() else set())
+    taken = {k: prior[k] for k in ppo.OPTION_NAMES if k in prior and k not in given and k not in skip}
+    defaults = ppo.TrainConfig()
+    shown = [ppo.OPTION_NAMES[k] if v is True else f"{ppo.OPTION_NAMES[k]} {v}"
+             for k, v in taken.items() if v != getattr(defaults, k)]
+    if taken:
+        print(f"[train] --resume: the options not given are the checkpoint run's ({source}): "
+              + (f"{', '.join(shown)}, the others at their defaults" if shown else "all at their defaults"), flush=True)
+    return {**given, **taken}
 
 
 class _StoppedBeforeStart(Exception):
@@ -180,40 +235,29 @@ def run(args: argparse.Namespace) -> int:
         ppo = _import_training()
     except _StoppedBeforeStart as exc:
         return 143 if exc.signum == signal.SIGTERM else 130
-    DEFAULT_SDE_SAMPLE_FREQ, SELECTION_KEY, TrainConfig, train = (  # names of training.ppo
-        ppo.DEFAULT_SDE_SAMPLE_FREQ, ppo.SELECTION_KEY, ppo.TrainConfig, ppo.train)
+    SELECTION_KEY, TrainConfig, train = ppo.SELECTION_KEY, ppo.TrainConfig, ppo.train
 
+    given = _given_settings(args, ppo.OPTION_NAMES)
+    settings = dict(given)
+    if args.resume is not None and given.get("init") != "pd":  # (--init pd with --resume: train's error)
+        settings = _with_checkpoint_settings(given, args.resume, ppo)
+    elif "strategy" not in given:
+        args._parser.error("the following arguments are required: --strategy (except with --resume)")
     # Contradictory options (--budget with --timesteps, --sde-sample-freq without --sde, --init pd with
     # --resume) are refused by TrainConfig and train, before anything is written: one-line errors, TrainConfig's
-    # reworded to name the options (its messages name its fields).
+    # reworded to name the options (its messages name its fields). What no option sets is TrainConfig's default.
+    n_envs = settings.get("n_envs", TrainConfig.n_envs)
     try:
         config = TrainConfig(
-            strategy=args.strategy,
-            tail=args.tail,
-            obs=args.obs,
-            seed=args.seed,
-            timesteps=args.timesteps,
-            budget=args.budget if args.budget is not None else 1.0,
-            n_envs=args.n_envs,
-            gamma=args.gamma,
-            init=args.init,
-            log_std_init=args.log_std_init,
-            use_sde=args.sde,
-            sde_sample_freq=args.sde_sample_freq if args.sde_sample_freq is not None else DEFAULT_SDE_SAMPLE_FREQ,
-            learning_rate=args.learning_rate,
-            lr_schedule=args.lr_schedule,
-            stage_reset_std=args.stage_std,
-            target_kl=args.target_kl,
-            select=args.select,
-            checkpoint_every=args.checkpoint_every,
-            batch_size=min(2048, args.n_envs * 256),
+            **settings,
+            batch_size=min(2048, n_envs * 256),
             command=["birotor", "train", *sys.argv[2:]] if sys.argv[1:2] == ["train"] else ["birotor", "train"],
         )
     except ValueError as exc:
         raise ValueError(_name_options(str(exc), ppo.OPTION_NAMES)) from None
     out = args.out or Path("runs/train") / (
-        f"{args.strategy}_{'tail' if args.tail else 'notail'}_{args.obs.replace('+', '_')}"
-        f"{'_pdinit' if args.init == 'pd' else ''}{'_sde' if args.sde else ''}_s{args.seed}"
+        f"{config.strategy}_{'tail' if config.tail else 'notail'}_{config.obs.replace('+', '_')}"
+        f"{'_pdinit' if config.init == 'pd' else ''}{'_sde' if config.use_sde else ''}_s{config.seed}"
     )
     try:
         result = train(config, out, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
