@@ -18,6 +18,14 @@ Definitions (SPEC.md section 5):
   command logged before ``t_k`` (zero-order hold, as the simulator does), clipped to the
   actuator range as the simulator clips it, normalized with ``normalized_action``;
 * ``terminated``: some state left the 10 m box around the goal (4.20).
+
+A run file may lack states (a recovered file whose damaged chunks were cut out, a recording that
+began after the run): the figures then count from the run's start, sim time 0, and its start
+state from the run record (when the first state recorded is later than that), and a settling
+time that fell where no state was recorded (the band entered within a hole, or before the first
+state recorded) is ``None`` with a problem line saying where, not the first state after it. A run
+that left the box, or shorter than the 0.5 s window, has no steady state (``None``, said why); a
+run none of whose steps had a command has no ``total_reward`` (``None``).
 """
 
 from __future__ import annotations
@@ -29,12 +37,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from runlog.metadata import controller_type
-from sim_node.params import VehicleParams, is_number
+from sim_node.params import SimConfig, VehicleParams, is_number
 from sim_node.task import normalized_action, out_of_box, reward
 
 if TYPE_CHECKING:
     from runlog.reader import Run
 
+GAP_STEPS = 1.5  # steps between neighbouring messages beyond which some are missing (here and in runlog.reader)
 SETTLING_FRACTION = 0.02
 STEADY_STATE_WINDOW = 0.5  # s
 NOTHING_TO_EVALUATE = "no state samples: nothing to evaluate"
@@ -107,6 +116,27 @@ def steady_state_error(
     return {name: float(v) for name, v in zip(names, mean, strict=True)}
 
 
+def settling_in_record(
+    times: np.ndarray, signal: np.ndarray, band: float, origin: float, max_step: float
+) -> tuple[float | None, str | None]:
+    """:func:`settling_time` of recorded samples that may have holes and may begin after the run's
+    start ``origin``: the time from ``origin`` of the first sample after which ``|signal| <= band``
+    holds, and ``None`` if never; also ``None``, with the span in words, when the sample before that
+    one (or ``origin``) lies more than ``max_step`` before it: the band was entered unseen."""
+    t = np.asarray(times, dtype=float)
+    s = np.abs(np.asarray(signal, dtype=float))
+    if t.size == 0:
+        return None, None
+    outside = np.flatnonzero(~(s <= band))  # NaN counts as outside
+    if outside.size and outside[-1] == t.size - 1:
+        return None, None
+    k = int(outside[-1]) + 1 if outside.size else 0
+    before = float(t[k - 1]) if k > 0 else origin
+    if t[k] - before > max_step:
+        return None, f"entered its band between {before:.2f} s and {t[k]:.2f} s, where no state was recorded"
+    return float(t[k] - origin), None
+
+
 def error_states(states: np.ndarray, goal: Sequence[float]) -> np.ndarray:
     e = np.array(states, dtype=float, copy=True)
     if e.size:
@@ -151,7 +181,8 @@ def step_rewards(vehicle: VehicleParams, errors: np.ndarray, commands: np.ndarra
     return reward(errors, normalized_action(commands, vehicle), vehicle)
 
 
-def _describe_one(desc: Any) -> str:
+def controller_name(desc: Any) -> str:
+    """A controller description in a few words: ``pd``, ``policy vanilla_no_tail``, ``unknown``."""
     kind = controller_type(desc)
     if kind is None:  # no controller description: runlog.reader reports the bad value
         return "unknown"
@@ -175,15 +206,15 @@ def controller_label(metadata: dict[str, Any]) -> str:
     """Which controller flew, for people: ``pd``, ``policy vanilla_no_tail``, or with a live swap
     ``pd, then policy p2p_no_tail from 1 s``, ``pd, then pd with other gains from 2 s`` (the run
     metadata's ``controller`` and ``swap``)."""
-    label = _describe_one(metadata.get("controller"))
+    label = controller_name(metadata.get("controller"))
     swap = metadata.get("swap")
     if isinstance(swap, dict):
         at = swap.get("at")
         when = f" from {at:g} s" if is_number(at) and at >= 0 else ""
         to = swap.get("controller")
         first = metadata.get("controller")
-        other = _describe_one(to)
-        if other == "pd" == _describe_one(first) and isinstance(to, dict) and isinstance(first, dict) \
+        other = controller_name(to)
+        if other == "pd" == controller_name(first) and isinstance(to, dict) and isinstance(first, dict) \
                 and to.get("gains") != first.get("gains"):
             other = "pd with other gains"  # (PD to PD: what tells the two apart)
         label += f", then {other}{when}"
@@ -235,18 +266,36 @@ def evaluate(run: Run) -> dict[str, Any]:
     t = run.state.t
     states = run.state.values
     errors = error_states(states, goal)
-    out["duration"] = float(t[-1] - t[0])
+    dt = run.dt if run.dt is not None else _median_step(t)
+    origin, start = _run_start(run, dt, problems)
+    out["duration"] = float(t[-1] - origin)
     out["steps"] = int(len(t) - 1)
-    out["start"] = [float(v) for v in states[0]]
-    out["settling_time_x"] = settling_time_x(t, states[:, 0], goal[0])
-    out["settling_time"] = settling_time_normalized(t, states[:, :2], goal)
+    out["start"] = [float(v) for v in start]
     # Bands relative to a zero offset are empty: say why the figures are null, not "never settles".
-    if states[0, 0] == goal[0]:
+    offset_x = float(start[0] - goal[0])
+    offset = float(np.hypot(start[0] - goal[0], start[1] - goal[1]))
+    if offset_x == 0.0:
         problems.append("p_x starts at the goal: settling_time_x is undefined (a band of 2 % of 0 m)")
-    if states[0, 0] == goal[0] and states[0, 1] == goal[1]:
+    else:
+        out["settling_time_x"], unseen = settling_in_record(
+            t, errors[:, 0], SETTLING_FRACTION * abs(offset_x), origin, GAP_STEPS * dt)
+        if unseen:
+            problems.append(f"settling_time_x is unknown: p_x {unseen}")
+    if offset == 0.0:
         problems.append("the start is the goal: settling_time is undefined (|p(0) - g| = 0)")
-    out["steady_state_error"] = steady_state_error(t, errors, vehicle.state_names)
+    else:
+        out["settling_time"], unseen = settling_in_record(
+            t, np.hypot(errors[:, 0], errors[:, 1]) / offset, SETTLING_FRACTION, origin, GAP_STEPS * dt)
+        if unseen:
+            problems.append(f"settling_time is unknown: |p - g| / |p(0) - g| {unseen}")
     out["terminated"] = bool(np.any(out_of_box(errors)))
+    if out["terminated"]:
+        problems.append("the vehicle left the box: no steady state")
+    elif t[-1] - origin < STEADY_STATE_WINDOW - 1e-9:
+        problems.append(f"the run lasted {t[-1] - origin:.2f} s, less than the {STEADY_STATE_WINDOW:g} s window of "
+                        "the steady state: none given")
+    else:
+        out["steady_state_error"] = steady_state_error(t, errors, vehicle.state_names)
     if len(run.cmd_thrust) == 0:
         problems.append("no thrust commands: total_reward not computed")
     elif len(t) > 1:
@@ -258,6 +307,41 @@ def evaluate(run: Run) -> dict[str, Any]:
         missing = int(np.count_nonzero(~have))
         if missing:
             problems.append(f"{missing} step(s) before the first command left out of total_reward")
-        rewards = step_rewards(vehicle, errors[1:][have], commands[have])
-        out["total_reward"] = float(np.sum(rewards))
+        # A step whose state before it was not recorded (a hole) has no known command: the one logged
+        # before it is from before the hole.
+        after_hole = np.diff(t) > GAP_STEPS * dt
+        if np.any(after_hole & have):
+            problems.append(f"{int(np.count_nonzero(after_hole & have))} step(s) after a hole in the states left out "
+                            "of total_reward")
+        if origin < t[0] or np.any(after_hole):
+            problems.append(f"total_reward sums the {int(np.count_nonzero(have & ~after_hole))} step(s) recorded, not "
+                            "the whole run's")
+        have &= ~after_hole
+        if np.any(have):
+            rewards = step_rewards(vehicle, errors[1:][have], commands[have])
+            out["total_reward"] = float(np.sum(rewards))
     return out
+
+
+def _median_step(t: np.ndarray) -> float:
+    steps = np.diff(np.asarray(t, dtype=float))
+    steps = steps[steps > 0]
+    return float(np.median(steps)) if steps.size else SimConfig().dt
+
+
+def _run_start(run: Run, dt: float, problems: list[str]) -> tuple[float, np.ndarray]:
+    """The run's start (sim time, s) and start state: the first state recorded, unless it is stamped
+    later than the run's start, sim time 0 (lost with a damaged chunk, or a recording begun late),
+    and the run record holds the start state; then 0 and that one."""
+    t0, first = float(run.state.t[0]), run.state.values[0]
+    if t0 <= 0.5 * dt:
+        return t0, first
+    start = run.metadata.get("start")
+    dim = first.shape[0]
+    if isinstance(start, list) and len(start) == dim and all(is_number(v) for v in start):
+        problems.append(f"the first state recorded is at {t0:.2f} s: the figures count from the run's start at 0 s, "
+                        "from the run record's start state")
+        return 0.0, np.asarray(start, dtype=float)
+    problems.append(f"the first state recorded is at {t0:.2f} s, after the run's start, and the run record has no "
+                    "usable start state: the figures count from that state")
+    return t0, first

@@ -34,31 +34,45 @@ def plot_run(run: Run, out_dir: str | Path, stem: str | None = None) -> list[Pat
     vehicle = run.vehicle
     if vehicle is None or len(run.state) == 0:
         return written
-    t = run.state.t
-    x = run.state.values
+    from runlog.metrics import GAP_STEPS, SETTLING_FRACTION, controller_name, evaluate
+
+    metrics = evaluate(run)  # the band and the settling instant as eval gives them (a lost start, holes)
+    t, x = _broken_at_holes(run.state.t, run.state.values, GAP_STEPS * (run.dt or 0.0))
     gx, gy = run.goal
     note = " (partial)" if run.partial else ""
+    title = printable(stem)
+    swap = run.metadata.get("swap")
+    swap = swap if isinstance(swap, dict) else {}
+    swap_at = swap.get("at")
+    swap_at = float(swap_at) if isinstance(swap_at, int | float) and not isinstance(swap_at, bool) else None
+
+    def mark_swap(axes) -> None:
+        for k, ax in enumerate(np.atleast_1d(axes)):
+            if swap_at is not None:
+                ax.axvline(swap_at, color="tab:purple", ls="--", lw=0.9,
+                           label=f"swap to {controller_name(swap.get('controller'))} at {swap_at:g} s" if k == 0
+                           else None)
 
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5))
     ax1.plot(t, x[:, 0] - gx, label="$p_x - g_x$")
     ax1.plot(t, x[:, 1] - gy, label="$p_y - g_y$")
     # The 2 % band of the initial p_x offset and the settling instant (SPEC section 5).
-    from runlog.metrics import settling_time_x
-
-    offset = float(x[0, 0] - gx)
+    offset = float(metrics["start"][0] - gx)
     if offset != 0.0:
-        band = 0.02 * abs(offset)
+        band = SETTLING_FRACTION * abs(offset)
         ax1.axhspan(-band, band, color="tab:green", alpha=0.15, label=f"2 % band (±{band:.3g} m)")
-        t_s = settling_time_x(t, x[:, 0], gx)
-        if t_s is not None:
-            ax1.axvline(t_s, color="tab:green", ls=":", label=f"$p_x$ settled {t_s:.2f} s")
-            ax2.axvline(t_s, color="tab:green", ls=":")
+        t_s = metrics["settling_time_x"]
+        if t_s is not None:  # (from the run's start: the last state's time less the duration)
+            at = t_s + float(run.state.t[-1]) - metrics["duration"]
+            ax1.axvline(at, color="tab:green", ls=":", label=f"$p_x$ settled {t_s:.2f} s")
+            ax2.axvline(at, color="tab:green", ls=":")
+    mark_swap((ax1, ax2))
     ax1.set_ylabel("position error [m]")
     ax2.plot(t, x[:, 3], label="$v_x$")
     ax2.plot(t, x[:, 4], label="$v_y$")
     ax2.set_ylabel("velocity [m/s]")
     ax2.set_xlabel("time [s]")
-    fig.suptitle(f"{stem}: positions and velocities{note}")
+    fig.suptitle(f"{title}: positions and velocities{note}")
     written.append(_save(fig, (ax1, ax2), out / f"{stem}_states.png"))
 
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5))
@@ -70,7 +84,8 @@ def plot_run(run: Run, out_dir: str | Path, stem: str | None = None) -> list[Pat
     ax1.set_ylabel("angle [rad]")
     ax2.set_ylabel("angular velocity [rad/s]")
     ax2.set_xlabel("time [s]")
-    fig.suptitle(f"{stem}: body{' and tail' if vehicle.tail else ''} angles{note}")
+    mark_swap((ax1, ax2))
+    fig.suptitle(f"{title}: body{' and tail' if vehicle.tail else ''} angles{note}")
     written.append(_save(fig, (ax1, ax2), out / f"{stem}_angles.png"))
 
     n_axes = 3 if vehicle.tail else 2
@@ -93,9 +108,27 @@ def plot_run(run: Run, out_dir: str | Path, stem: str | None = None) -> list[Pat
             axes[2].step(run.cmd_tail.t, run.cmd_tail.values, where="post", label=r"$\tau_{tail}$ command")
         axes[2].set_ylabel("tail torque [N m]")
     axes[-1].set_xlabel("time [s]")
-    fig.suptitle(f"{stem}: commands{note}")
+    mark_swap(axes)
+    fig.suptitle(f"{title}: commands{note}")
     written.append(_save(fig, axes, out / f"{stem}_commands.png"))
     return written
+
+
+def printable(name: str) -> str:
+    """A file name for people (a title, a table, a message): one that is not UTF-8 (its bytes kept as
+    surrogates, which a UTF-8 terminal or matplotlib cannot encode) with U+FFFD for them."""
+    return name.encode("utf-8", "surrogateescape").decode("utf-8", "replace")
+
+
+def _broken_at_holes(t: np.ndarray, x: np.ndarray, max_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """The states with a NaN row inside each hole (neighbours more than ``max_step`` apart), so that no
+    line is drawn across states that were not recorded."""
+    if max_step <= 0 or len(t) < 2:
+        return t, x
+    holes = np.flatnonzero(np.diff(t) > max_step) + 1
+    if holes.size == 0:
+        return t, x
+    return np.insert(t, holes, np.nan), np.insert(x.astype(float), holes, np.nan, axis=0)
 
 
 def _save(fig, axes, path: Path) -> Path:

@@ -110,6 +110,7 @@ from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
 from runlog.metadata import controller_type, vehicle_from_metadata
+from runlog.metrics import GAP_STEPS  # message steps the times either side of a skipped span may be apart
 from runlog.writer import ROSBAG2_RECORD, RUN_RECORD, decode_metadata
 from sim_node import ros_messages as rm
 from sim_node.params import MAX_DURATION_S, SimConfig, VehicleParams, is_number
@@ -117,7 +118,6 @@ from sim_node.task import out_of_box
 
 NS_PER_S = 1_000_000_000
 SHORTFALL_STEPS = 1.5  # control steps a run's states may fall short of its duration unflagged
-GAP_STEPS = 1.5  # message steps the times either side of a skipped span may be apart with nothing lost
 
 
 @dataclass
@@ -163,6 +163,7 @@ class Run:
     cmd_tail: Series = field(default_factory=lambda: Series.empty(None))
     clock: Series = field(default_factory=lambda: Series.empty(None))
     odom_count: int = 0
+    dt: float | None = None  # the control step (s): the run record's sim_config.dt, else the states' median step
     messages_read: int = 0
     problems: list[str] = field(default_factory=list)
     partial: bool = False
@@ -430,6 +431,11 @@ class RecordScanner:
         with open(self.path, "rb") as f:
             magic = f.read(len(MCAP0_MAGIC))
         if magic != MCAP0_MAGIC:
+            if not magic:
+                raise ValueError(f"{self.path}: an empty file (0 bytes), not a run")
+            if MCAP0_MAGIC.startswith(magic):
+                raise ValueError(f"{self.path}: an MCAP file cut short inside its opening magic bytes ({len(magic)} "
+                                 "bytes): nothing of the run is in it")
             raise ValueError(f"{self.path}: not an MCAP file (it does not start with the MCAP magic bytes)")
 
     @property
@@ -844,6 +850,7 @@ def read_run(path: str | Path) -> Run:
     collectors = {k: _Collector() for k in ("state", "rotor_thrust", "cmd/thrust", "cmd/tail_torque")}
     collectors["clock"] = _Collector(np.int64)
     efforts = _Collector()  # beside the states, one row each (their stamps: the states')
+    off_clock, off_clock_max = 0, 0  # state messages whose log_time is not their header stamp, and the largest gap
     counts: dict[int, int] = {}
     inferred_vehicle = False
     header_read = False
@@ -897,6 +904,9 @@ def read_run(path: str | Path) -> Run:
                         run.vehicle, inferred_vehicle = used, True
                     coll.add(stamp, state)
                     efforts.add(stamp, effort)
+                    if record.log_time != stamp:  # (INTERFACES.md: log_time is sim time, the stamp's)
+                        off_clock += 1
+                        off_clock_max = max(off_clock_max, abs(record.log_time - stamp))
                 elif role == "clock":
                     coll.add(record.log_time, rm.time_to_ns(msg.clock))
                 elif role == "cmd/tail_torque":
@@ -907,6 +917,11 @@ def read_run(path: str | Path) -> Run:
                 coll.fail(f"{type(exc).__name__}: {exc}")
 
     # --- assemble ---------------------------------------------------------------------------
+    if off_clock:
+        run.problems.append(
+            f"{off_clock} state message(s) logged at another time than their header stamp (by up to "
+            f"{off_clock_max / NS_PER_S:.3g} s; log_time should be sim time, as the stamps are): the commands are "
+            "paired with the states by log_time, so total_reward may not be the run's")
     run.message_counts = {channels[c].topic: n for c, n in counts.items() if c in channels}
     for topic in run.channels:
         run.message_counts.setdefault(topic, 0)
@@ -952,6 +967,7 @@ def read_run(path: str | Path) -> Run:
         if recovery.get("damage") and len(run.state) == 0:
             run.partial = True  # from a damaged source, and no state kept: the run was lost with the damage
     dt, dt_problem = _control_step(run)
+    run.dt = dt
     shortfall = _shortfall(run, dt)
     if shortfall is not None:
         # Lost to damage (a recovered copy) is partial; an intact file that ends early is a run
@@ -989,10 +1005,14 @@ def read_run(path: str | Path) -> Run:
     if vehicle is not None and vehicle.tail:
         expected.append("cmd/tail_torque")
     present = set(roles.values()) | {_role(ch, schemas, run.metadata) for ch in channels.values()}
-    for rel in expected:
-        if rel not in present:
-            name = rm.CLOCK_TOPIC if rel == "clock" else f"{_namespace(run.metadata)}/{rel}"
-            run.problems.append(f"missing topic {name}")
+    absent = [rm.CLOCK_TOPIC if rel == "clock" else f"{_namespace(run.metadata)}/{rel}"
+              for rel in expected if rel not in present]
+    if absent and not (scanner.complete and not run.recoveries):
+        # A damaged or cut file: its channels may have been recorded in what was lost.
+        run.problems.append(f"no message of {', '.join(absent)} in what was read (the file is damaged or cut short: "
+                            "they may have been in the part lost)")
+    else:
+        run.problems += [f"missing topic {name}" for name in absent]
     for role, coll in collectors.items():
         if coll.failures:
             run.problems.append(f"{coll.failures} message(s) of '{role}' skipped: {coll.first_error}")

@@ -61,11 +61,13 @@ def trajs() -> dict[bool, Trajectory]:
 
 
 def _write(path: Path, traj: Trajectory, *, raw: dict[str, str] | None = None, edit: Edit | None = None,
-           stamps: list[int] | None = None, jumps: dict[int, tuple[int, int]] | None = None) -> Path:
+           stamps: list[int] | None = None, jumps: dict[int, tuple[int, int]] | None = None,
+           log_offset_ns: int = 0) -> Path:
     """A run file as ``birotor rollout`` writes it: per step k the clock, state, rotor thrust and odom
     at t_k, then the command answering state k. ``stamps``: the step of each state written, in file
     order (default 0 ... N-1); ``jumps``: before the i-th, a ``time_jump`` record (from_ns, to_ns) as
-    the recorder writes it; ``raw``: run record values replaced by this JSON text (any text at all)."""
+    the recorder writes it; ``raw``: run record values replaced by this JSON text (any text at all);
+    ``log_offset_ns``: added to every log_time (a recorder on wall time), the stamps kept."""
     vehicle = traj.vehicle
     n = len(traj.times)
     md = encode_metadata(run_metadata(vehicle, {"type": "pd"}, traj.states[0], duration=1.0))
@@ -80,7 +82,8 @@ def _write(path: Path, traj: Trajectory, *, raw: dict[str, str] | None = None, e
         def put(rel: str, k: int, msg: Any, t: int) -> None:
             msg = edit(rel, k, msg)
             if msg is not None:
-                w.write(rm.CLOCK_TOPIC if rel == "clock" else rm.topic_name(rel), serialize_message(msg), t)
+                w.write(rm.CLOCK_TOPIC if rel == "clock" else rm.topic_name(rel), serialize_message(msg),
+                        t + log_offset_ns)
 
         for i, k in enumerate(stamps if stamps is not None else range(n)):
             if i in jumps:
@@ -309,6 +312,9 @@ def test_a_state_stamped_out_of_order_is_reported(tmp_path: Path, trajs: dict[bo
 
     run = read_run(_write(tmp_path / "stamp.mcap", trajs[False], edit=restamp))
     problems = [p for p in run.problems if not p.startswith("1 step(s) before the first command")]
+    # (the restamped state's log_time is its old stamp: said too)
+    assert f"1 state message(s) logged at another time than their header stamp (by up to {abs(stamp - 50) / 100:.3g} " \
+           "s; log_time should be sim time" in problems.pop(1)
     assert run.partial and problems == expected
 
 
@@ -459,7 +465,7 @@ def test_a_pipe_or_a_directory_is_a_clear_error(good: Path, tmp_path: Path,
     assert main(["eval", str(fifo), str(tmp_path), str(good)]) == 1
     captured = capsys.readouterr()
     assert f"{fifo}: not a regular file (a pipe or a device?): a run file is read by seeking" in captured.err
-    assert f"{tmp_path}: is a directory, not a run file" in captured.err
+    assert f"{tmp_path}: a folder with no .mcap file in it" in captured.err  # (a FIFO is not one)
     assert "good.mcap" in captured.out
 
 
@@ -478,6 +484,108 @@ def test_an_unexpected_error_in_one_run_is_reported_and_the_others_evaluated(
 
     monkeypatch.setattr(runlog.metrics, "evaluate", flaky)
     rc, results, err = _eval_json(capsys, good, good)
-    assert rc == 1 and len(results) == 1
+    assert rc == 1 and len(results) == 2 and results[0]["error"].startswith("could not be evaluated (IndexError")
     assert "could not be evaluated (IndexError: index 199 is out of bounds); this is a bug in birotor eval" in err
     assert "Traceback (most recent call last)" in err and "in flaky" in err  # where the bug is, for its report
+
+
+# --- 8. lost states, short runs and runs that left the box (the 2026-12-22 analyst's walkthrough) --------
+@pytest.fixture(scope="module")
+def three_s(trajs: dict[bool, Trajectory]) -> Trajectory:
+    return run_loop(PDController(NO_TAIL), np.array([*START, 0, 0, 0, 0]), duration=3.0)
+
+
+def test_a_lost_start_counts_from_the_run_record_start(tmp_path: Path, three_s: Trajectory) -> None:
+    """Was: the figures counted from the first state recorded, its offset the band (0.54 s for a 1.25 s run)."""
+    intact = evaluate(read_run(_write(tmp_path / "intact.mcap", three_s, raw={"duration": "3.0"})))
+    assert intact["settling_time_x"] is not None and intact["settling_time_x"] > 0.5
+    lost = evaluate(read_run(_write(tmp_path / "lost.mcap", three_s, raw={"duration": "3.0"},
+                                    stamps=list(range(40, 301)))))
+    for key in ("settling_time_x", "settling_time", "start", "duration", "steady_state_error"):
+        assert lost[key] == intact[key], key
+    assert "the first state recorded is at 0.40 s: the figures count from the run's start at 0 s, from the run " \
+           "record's start state" in lost["problems"]
+    assert any(p.startswith("total_reward sums the 260 step(s) recorded") for p in lost["problems"])
+    # without a start in the run record: from the first state recorded, said so
+    bare = evaluate(read_run(_write(tmp_path / "bare.mcap", three_s, raw={"duration": "3.0", "start": "null"},
+                                    stamps=list(range(40, 301)))))
+    assert bare["start"] == [float(v) for v in three_s.states[40]]
+    assert any("has no usable start state: the figures count from that state" in p for p in bare["problems"])
+
+
+def test_a_settling_time_inside_a_hole_is_unknown(tmp_path: Path, three_s: Trajectory,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """Was: the first state after the hole (2 s for a 1.25 s run)."""
+    intact = evaluate(read_run(_write(tmp_path / "intact.mcap", three_s, raw={"duration": "3.0"})))
+    k = round(intact["settling_time_x"] / 0.01)
+    holed = _write(tmp_path / "holed.mcap", three_s, raw={"duration": "3.0"},
+                   stamps=[i for i in range(301) if not k - 20 <= i < k + 20])
+    result = evaluate(read_run(holed))
+    assert result["settling_time_x"] is None
+    assert f"settling_time_x is unknown: p_x entered its band between {(k - 21) / 100:.2f} s and " \
+           f"{(k + 20) / 100:.2f} s, where no state was recorded" in result["problems"]
+    assert "1 step(s) after a hole in the states left out of total_reward" in result["problems"]
+    # a hole away from the settling instant changes nothing of it
+    early = evaluate(read_run(_write(tmp_path / "early.mcap", three_s, raw={"duration": "3.0"},
+                                     stamps=[i for i in range(301) if not 10 <= i < 30])))
+    assert early["settling_time_x"] == intact["settling_time_x"]
+    assert main(["eval", "--plots", str(tmp_path / "plots"), str(holed)]) == 0  # figures drawn across it
+    assert len(list((tmp_path / "plots").glob("holed_*.png"))) == 3
+    capsys.readouterr()
+
+
+def test_no_steady_state_for_a_run_that_left_the_box_or_is_too_short(tmp_path: Path,
+                                                                     trajs: dict[bool, Trajectory]) -> None:
+    """Was: "steady-state p_x (last 0.5 s) 3.684" for a run that left the box; all of a 0.2 s run's samples."""
+    def leave(rel: str, k: int, msg: Any) -> Any:
+        if rel == "state" and k == N - 1:
+            msg.position[1] = -20.0
+        return msg
+
+    left = evaluate(read_run(_write(tmp_path / "left.mcap", trajs[False], edit=leave)))
+    assert left["terminated"] and left["steady_state_error"] is None
+    assert "the vehicle left the box: no steady state" in left["problems"]
+    short = run_loop(PDController(NO_TAIL), np.array([*START, 0, 0, 0, 0]), duration=0.2)
+    result = evaluate(read_run(_write(tmp_path / "short.mcap", short, raw={"duration": "0.2"})))
+    assert result["steady_state_error"] is None and result["total_reward"] is not None
+    assert "the run lasted 0.20 s, less than the 0.5 s window of the steady state: none given" in result["problems"]
+
+
+def test_log_times_off_sim_time_are_reported_and_score_no_reward(tmp_path: Path, trajs: dict[bool, Trajectory]) -> None:
+    """Was: total_reward 0.0 (nothing paired) with no word on the clock (a recorder on wall time)."""
+    result = evaluate(read_run(_write(tmp_path / "wall.mcap", trajs[False], log_offset_ns=1_700_000_000 * 10**9)))
+    assert result["total_reward"] is None
+    assert any(p.startswith(f"{N} state message(s) logged at another time than their header stamp (by up to 1.7e+09 s")
+               for p in result["problems"]), result["problems"]
+
+
+def test_eval_takes_folders_and_gives_one_json_object_per_input(good: Path, tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """Was: a folder refused, and no object for an input that could not be read (the lines out of step)."""
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    (bag / "b.mcap").write_bytes(good.read_bytes())
+    (bag / "a.mcap").write_bytes(good.read_bytes())
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    empty_dir = tmp_path / "nothing"
+    empty_dir.mkdir()
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    rc, results, err = _eval_json(capsys, good, tmp_path / "missing.mcap", bag, empty, empty_dir)
+    assert rc == 1
+    assert [r["file"] for r in results] == [str(good), str(tmp_path / "missing.mcap"), str(bag / "a.mcap"),
+                                            str(bag / "b.mcap"), str(empty), str(empty_dir)]
+    assert [r.get("error") for r in results] == [None, "no such file", None, None, "an empty file (0 bytes), not a run",
+                                                 "a folder with no .mcap file in it"]
+    assert f"birotor eval: error: {empty_dir}: a folder with no .mcap file in it" in err
+
+
+def test_a_file_name_that_is_not_utf8_gets_its_figures(good: Path, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """Was: a traceback from matplotlib (a lone surrogate in the title) and no figures."""
+    name = tmp_path / os.fsdecode(b"lat\xe9.mcap")
+    name.write_bytes(good.read_bytes())
+    assert main(["eval", "--plots", str(tmp_path / "plots"), str(name)]) == 0  # (capsys: a strict UTF-8 stdout)
+    assert len(list((tmp_path / "plots").glob("lat*_states.png"))) == 1
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err and "lat\ufffd.mcap" in captured.out

@@ -198,8 +198,12 @@ def test_not_mcap_and_empty_files_are_clear_errors(tmp_path):
         read_run(bad)
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
-    with pytest.raises(ValueError, match="not an MCAP file"):
+    with pytest.raises(ValueError, match=r"an empty file \(0 bytes\), not a run"):
         read_run(empty)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(b"\x89MCA")
+    with pytest.raises(ValueError, match=r"cut short inside its opening magic bytes \(4 bytes\)"):
+        read_run(cut)
     with pytest.raises(OSError):
         read_run(tmp_path / "missing.mcap")
 
@@ -257,8 +261,8 @@ def test_truncated_file_partial_and_recover(tmp_path):
     report = recover(cut, fixed)
     assert report.messages == run.messages_read and not report.complete_source
     again = read_run(fixed)
-    # not written ("missing topic"), and the copy says it was recovered
-    assert not again.partial and all(p.startswith(("missing topic", "recovered from a damaged file"))
+    # not written (a recovered copy cannot tell them from lost ones), and the copy says it was recovered
+    assert not again.partial and all(p.startswith(("no message of", "recovered from a damaged file"))
                                      for p in again.problems)
     assert any(p.startswith("recovered from a damaged file") for p in again.problems)
     np.testing.assert_array_equal(again.state.values, run.state.values)

@@ -1,8 +1,10 @@
 """``birotor eval``: metrics (and plots) of run files, from the files alone.
 
-Without ``--json``: one table, one column per run. With ``--json``: one JSON object per run
-per line (INTERFACES.md keys plus ``file``, ``controller``, ``vehicle``, ``partial``,
-``problems``, ...). A partial (truncated) run is evaluated as far as it goes and marked. A
+Without ``--json``: one table, one column per run. With ``--json``: one JSON object per input
+per line, in order (INTERFACES.md keys plus ``file``, ``controller``, ``vehicle``, ``partial``,
+``problems``, ...; for an input that cannot be read ``{"file": ..., "error": ...}``). A folder
+stands for the ``.mcap`` files in it (:func:`expand_folders`). A partial (truncated) run is
+evaluated as far as it goes and marked. A
 file that cannot be read at all (one line: ``RUN: no such file``, as ``birotor recover`` says,
 ``RUN: is a directory, not a run file``, ``RUN: not an MCAP file ...``), a run with nothing to
 evaluate (no usable state: a header-only or foreign file, one cut before its first chunk), and a
@@ -32,7 +34,9 @@ LARGE_RUN_BYTES = 20_000_000  # a run file this large is announced on stderr bef
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("runs", nargs="+", type=Path, metavar="RUN.mcap", help="run files")
+    parser.add_argument("runs", nargs="+", type=Path, metavar="RUN.mcap",
+                        help="run files; a folder stands for the .mcap files in it (a rosbag2 bag folder, a "
+                             "`birotor cases` runs/ folder), in name order")
     parser.add_argument("--json", action="store_true", help="one JSON object per run per line")
     parser.add_argument("--plots", type=Path, metavar="DIR", help="also write PNG figures per run into DIR")
 
@@ -43,7 +47,10 @@ def _fmt(value: Any, unit: str = "") -> str:
     if isinstance(value, bool):
         return "yes" if value else "no"
     if isinstance(value, float):
-        return f"{value:.4g}{unit}" if math.isfinite(value) else str(value)
+        if not math.isfinite(value):
+            return str(value)
+        # 4 significant digits, without an exponent for large values (a reward of 71450, not 7.145e+04)
+        return f"{value:.0f}{unit}" if 1e4 <= abs(value) < 1e15 else f"{value:.4g}{unit}"
     return f"{value}{unit}"
 
 
@@ -100,7 +107,9 @@ def check_plots_dir(path: Path) -> None:
 
 def table(results: list[dict[str, Any]]) -> str:
     """A readable table: one row per metric, one column per run."""
-    labels = distinct_names([Path(r["file"]) for r in results])
+    from runlog.plots import printable
+
+    labels = [printable(n) for n in distinct_names([Path(r["file"]) for r in results])]
     names: list[str] = []
     for r in results:
         for n in (r.get("steady_state_error") or {}):
@@ -145,7 +154,21 @@ def run(args: argparse.Namespace) -> int:
         check_plots_dir(args.plots)
     results: list[dict[str, Any]] = []
     failed = 0
-    for path, stem in zip(args.runs, plot_stems(args.runs), strict=True):
+
+    def fail(path: Path, error: object) -> None:
+        """One line on stderr, and with --json an object for the run (one per input, in order)."""
+        _error(path, error)
+        if args.json:
+            text = str(error)
+            text = text[len(f"{path}: "):] if text.startswith(f"{path}: ") else text
+            print(json.dumps({"file": str(path), "error": text}), flush=True)
+
+    runs = expand_folders(args.runs)
+    for path, stem in zip(runs, plot_stems(runs), strict=True):
+        if path.is_dir():  # (one with .mcap files in it was replaced by them)
+            fail(path, "a folder with no .mcap file in it")
+            failed += 1
+            continue
         try:
             size = os.stat(path).st_size if os.path.isfile(path) else 0
             if size >= LARGE_RUN_BYTES:  # a long flight: a minute or two (about 0.6 s a MB here)
@@ -153,20 +176,20 @@ def run(args: argparse.Namespace) -> int:
             run_data = read_run(path)
             result = evaluate(run_data)
         except (FileNotFoundError, NotADirectoryError):  # in recover's words (a directory: the reader's)
-            _error(path, "no such file")
+            fail(path, "no such file")
             failed += 1
             continue
         except OSError as exc:  # unreadable (permissions, an I/O error): one line, not Python's repr
-            _error(path, f"cannot be read ({exc.strerror or exc})")
+            fail(path, f"cannot be read ({exc.strerror or exc})")
             failed += 1
             continue
         except ValueError as exc:
-            _error(path, exc)
+            fail(path, exc)
             failed += 1
             continue
         except Exception as exc:  # a defect of eval itself: this run is reported, the others still evaluated
             traceback.print_exc(file=sys.stderr)  # the bug's whereabouts, for its report
-            _error(path, f"could not be evaluated ({type(exc).__name__}: {exc}); this is a bug in birotor eval")
+            fail(path, f"could not be evaluated ({type(exc).__name__}: {exc}); this is a bug in birotor eval")
             failed += 1
             continue
         if not evaluated(result):
@@ -192,7 +215,19 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def expand_folders(paths: list[Path]) -> list[Path]:
+    """Each folder among ``paths`` replaced by the ``.mcap`` files in it, in name order (a rosbag2 bag
+    folder holds its MCAP file beside ``metadata.yaml``); a folder without any is kept (and reported)."""
+    out: list[Path] = []
+    for p in paths:
+        found = sorted(c for c in p.iterdir() if c.suffix == ".mcap" and c.is_file()) if p.is_dir() else []
+        out += found or [p]
+    return out
+
+
 def _error(path: Path, error: object) -> None:
+    from runlog.plots import printable
+
     text = str(error)
-    print(f"birotor eval: error: {path}: {text}" if str(path) not in text else f"birotor eval: error: {text}",
-          file=sys.stderr)
+    line = f"birotor eval: error: {path}: {text}" if str(path) not in text else f"birotor eval: error: {text}"
+    print(printable(line), file=sys.stderr)

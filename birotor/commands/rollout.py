@@ -102,7 +102,7 @@ def settling_text(t_settle: float | None, start_x: float, goal_x: float) -> str:
 def run(args: argparse.Namespace) -> int:
     from controller_nodes.runner import run as run_loop
     from runlog.metadata import run_metadata
-    from runlog.metrics import settling_time_x
+    from runlog.metrics import settling_time_normalized, settling_time_x
     from runlog.rollout import write_trajectory
     from runlog.writer import StagedFile, prepare_output, refuse_inputs
 
@@ -145,6 +145,9 @@ def run(args: argparse.Namespace) -> int:
         staged.commit()
     t_settle = settling_time_x(traj.times, traj.states[:, 0], goal[0])
     settle = settling_text(t_settle, float(traj.states[0, 0]), goal[0])
+    if traj.states[0, 1] != goal[1]:  # a start off the x axis: Case 2's figure too, |p - g| / |p(0) - g|
+        t_norm = settling_time_normalized(traj.times, traj.states[:, :2], goal)
+        settle += f", settling_time {'never' if t_norm is None else f'{t_norm:.3f} s'}"
     print(
         f"rollout {args.controller} {'tail' if vehicle.tail else 'no_tail'} from ({start[0]:g}, {start[1]:g}) "
         f"to ({goal[0]:g}, {goal[1]:g}): {traj.times[-1]:.2f} s, {len(traj.times) - 1} steps"
