@@ -3,7 +3,8 @@ the ROS adapter; the conventions are in its module doc).
 
 :class:`MuxCore` keeps each source's latest answer (serialized: forwarded as it came), decides
 the active source (the selected one if alive, else the alive source of highest priority; alive
-= its last thrust younger than its wall-clock timeout) and forwards through ``emit(tail,
+= its last thrust younger than its wall-clock timeout, or holding an answer to a state newer than
+the last forwarded, :meth:`MuxCore.alive`) and forwards through ``emit(tail,
 thrust)``; ``on_switch(old, new)`` hears every change of the active source (after the forward), whose reason
 (:meth:`MuxCore.switch_reason`: ``selected``, ``timeout fallback``, ``recovered``, ``no source
 alive``) is then in :attr:`MuxCore.last_reason`; ``on_report()`` is called once a second of sim
@@ -135,9 +136,21 @@ class MuxCore:
         if self.finished_at is not None or self.paused_at is not None:
             judge_timeouts = False  # no states come: silent sources are not dead (run_finished, sim_paused)
         for name in ([self.selected] if self.selected else []) + self.priority_order:
-            if self.sources[name].alive(now) or (not judge_timeouts and name == self.active):
+            if self.alive(name, now) or (not judge_timeouts and name == self.active):
                 return name
         return None
+
+    def alive(self, name: str, now: float) -> bool:
+        """Whether source ``name`` is alive: its last answer younger than its timeout, or an answer of
+        it waits to be forwarded, to a state newer than the last forwarded one. Such a source answered
+        a state the active source has not: in lockstep no newer state comes until one of them answers
+        it, so its silence since is the loop waiting, not its death (before, a dead active source and
+        the backup that had answered went silent together, and the mux found no source alive). Once
+        forwarded, its answer is no longer waiting, and its timeout counts from that answer as before."""
+        src = self.sources[name]
+        if src.alive(now):
+            return True
+        return src.tag is not None and self.forwarded is not None and src.tag > self.forwarded
 
     def run_finished(self, stamp_ns: int) -> None:
         """The simulator reported its run finished at sim time ``stamp_ns``: no more states come, so
@@ -197,7 +210,7 @@ class MuxCore:
         """Why the active source changes from ``old`` to ``new`` (before the change)."""
         if new is None:
             return "no source alive"
-        if old is not None and not self.sources[old].alive(self._clock()):
+        if old is not None and not self.alive(old, self._clock()):
             return "timeout fallback"
         if self._selecting or old is None or new == self.selected:
             return "selected"
@@ -217,7 +230,7 @@ class MuxCore:
             message = f"{self.active} active: {preferred} is not alive"
         values = {"active": self.active or "", "selected": self.selected, "switches": str(self.switches),
                   "forwarded": str(self.forwarded_count)}
-        values.update({f"alive.{n}": str(s.alive(now)).lower() for n, s in self.sources.items()})
+        values.update({f"alive.{n}": str(self.alive(n, now)).lower() for n in self.sources})
         return ok, message, values
 
     def select(self, name: str) -> str:
@@ -276,9 +289,14 @@ class MuxCore:
             if first_of_run:  # (every source answers state 0: usually one periodic report at 0, not one per source)
                 self._next_report_ns = 0
             # Every source is alive for one timeout from here, answer or not: the first answer of
-            # a lower-priority source must not win the first step over a slower selected one.
+            # a lower-priority source must not win the first step over a slower selected one. The
+            # answers held from the previous run are dropped: none may be forwarded in this one, nor
+            # keep its source alive as an answer waiting (alive).
             for other in self.sources.values():
                 other.seen = src.seen
+                if other.tag not in (None, 0):
+                    other.thrust = other.tail = other.tag = None
+                    other.retry = False
             if self.swap_pending or self.cfg.swap_at >= 0:
                 self.swap_pending = self.cfg.swap_at >= 0
                 self.selected = self.cfg.select

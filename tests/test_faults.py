@@ -211,6 +211,39 @@ def test_killed_controller_without_fallback_cuts_the_motors(controller_kills: di
     assert np.all(np.isfinite(run.state.values))
 
 
+def test_lockstep_killed_controller_falls_back_without_a_late_step(tmp_path: Path) -> None:
+    """Lockstep, birotor fly's timeouts (sources 0.5 s, the sim's answer 1 s): a, the active source, is
+    SIGKILLed mid-flight; b has answered the state a never will, then waits (no newer state comes). Was
+    (2026-12-22, a third-party controller flown by hand): both silent past 0.5 s, `no source alive`,
+    the sim's late step, then `selected`. Now: `timeout fallback` to b, and no late step."""
+    out = tmp_path / "run.mcap"
+    names = ["a", "b"]
+    with _new_graph(tmp_path / "logs") as g:
+        for name in names:
+            g.start_node("controller", name, {"use_sim_time": True, "output": f"controllers/{name}/cmd"})
+        g.start_node("mux", "mux", {"sources": names, **{f"{n}.timeout": 0.5 for n in names}})
+        g.start_node("recorder", "recorder", {"out": str(out)})
+        # 120 s of sim time: several wall seconds at any speed seen, so that a is killed mid-run, and the
+        # run ends with the sim's `finished` (after which the mux judges no silence)
+        g.start_node("sim", "sim", {"mode": "lockstep", "duration": 120.0, "start": [0.5, 0.0],
+                                    "lockstep_timeout": 1.0, "wait_for_subscribers": len(names) + 1,
+                                    "wait_for_recorder": True, "settle_time": SETTLE, "exit_when_done": True})
+        _wait_log(g, "sim", "running lockstep")
+        _wait_log(g, "mux", "-> a")
+        time.sleep(0.5)
+        g.procs["a"].send_signal(signal.SIGKILL)
+        _wait_log(g, "mux", "active source: a -> b")
+        rc = g.wait("sim", 100)
+        assert rc == 0, g.log("sim")
+        assert g.stop(["recorder"], timeout=20) == {"recorder": 0}, g.log("recorder")
+        mux_log = g.log("mux", last=200_000)
+    reasons = [d.get("reason") for d in recorded_statuses(out, "mux") if d.get("reason")]
+    assert reasons == ["selected", "timeout fallback"], (reasons, mux_log[-3000:])
+    final = sim_diagnostics(out)[-1]
+    assert final["late_steps"] == "0" and final["steps"] == "12000", final
+    print(f"FIGURES lockstep fallback: {final['steps']} steps, {final['late_steps']} late, mux {reasons}")
+
+
 # --- 2. the recorder SIGKILLed: recovery keeps all but the last second ---------------------------------
 class _ClockProbe:
     """The latest /clock and the tags of the thrust commands, heard by an rclpy node in the test process

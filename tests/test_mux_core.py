@@ -183,6 +183,30 @@ def test_a_host_stall_does_not_hand_a_step_to_the_backup() -> None:
     assert not h.core.update() and h.core.active == "a"
 
 
+def test_lockstep_a_dead_active_source_falls_back_to_the_backup_that_answered() -> None:
+    """Lockstep: the active source dies before answering state 2; the backup has answered it and then
+    waits (no state 3 comes), so it too is silent past its timeout when the mux judges. Was: `no source
+    alive`, then the sim's late step and `selected` (found flying a third-party controller by hand)."""
+    h = Harness()
+    for k in (0, 1):
+        h.answer("a", k)
+        h.answer("b", k)
+    h.answer("b", 2)  # a never answers state 2
+    h.now = 0.2  # both silent past 0.05 s
+    assert h.core.update() and h.core.active == "b" and h.reasons[-1] == "timeout fallback"
+    assert h.tags() == [0, STEP, 2 * STEP]  # b's answer to state 2 at once: the loop goes on
+    h.answer("b", 3)
+    assert h.tags()[-1] == 3 * STEP
+    h.now = 0.3  # now b dies too: its answer was forwarded, so its silence counts
+    assert h.core.update() and h.core.active is None and h.reasons[-1] == "no source alive"
+    # realtime: two sources that die together are both dead (neither holds an answer not forwarded)
+    r = Harness()
+    r.answer("a", 0)
+    r.answer("b", 0)
+    r.now = 0.1
+    assert r.core.update() and r.core.active is None
+
+
 def test_a_report_once_a_second_of_sim_time() -> None:
     h = Harness()
     for k in range(250):
