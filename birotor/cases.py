@@ -1177,15 +1177,51 @@ def _case2(plan: Plan, ev: Evaluated, titles: dict[str, str], plots_dir: Path, o
         + "\n\nThe mean and std are over the episodes that settle; an episode settles when |p(t)|/|p(0)| enters "
           "the 2 % band and stays in it to the end of the run.",
         _answer(plan, data, "settling_time_mean", "mean settling time of |p(t)|/|p(0)|",
-                "(Table 6.3) PD 1.61 s both ways; PPO 2.02 s without tail, 1.86 s with tail."),
+                "(Table 6.3) PD 1.61 s both ways; PPO 2.02 s without tail, 1.86 s with tail.",
+                per_start={label: [r.metrics["settling_time"] for r in rs] for label, rs in ev.results.items()}),
     ]
     return sections, data, plots
 
 
-def _answer(plan: Plan, data: dict[str, dict[str, Any]], key: str, what: str, thesis: str) -> str:
-    """The user's question, answered from one settling-time entry of the case's table."""
+def paired_difference(a: list[float | None], b: list[float | None]) -> tuple[int, int, int, float, float] | None:
+    """Settling times of two controllers from the same starts, paired: over the starts both settled
+    from, (n, how many b was faster from, how many a was, mean of a - b, its standard error); None
+    under two pairs."""
+    d = np.array([x - y for x, y in zip(a, b, strict=True) if x is not None and y is not None])
+    if d.size < 2:
+        return None
+    return d.size, int(np.count_nonzero(d > 0)), int(np.count_nonzero(d < 0)), float(d.mean()), \
+        float(d.std(ddof=1) / math.sqrt(d.size))
+
+
+def _paired_text(a: list[float | None], b: list[float | None], first: str, second: str) -> tuple[str, bool]:
+    """Words for :func:`paired_difference` (``first`` is a's name), and whether it is a tie: |t| < 2,
+    a difference within what the starts' own spread gives by chance."""
+    stats = paired_difference(a, b)
+    if stats is None:
+        return "", False
+    n, b_faster, a_faster, mean, se = stats
+    t = mean / se if se > 0 else (0.0 if mean == 0 else math.copysign(math.inf, mean))
+    tie = abs(t) < 2
+    text = (f"; paired over the {n} starts both settled from: {second} faster from {b_faster}, {first} from "
+            f"{a_faster}, mean difference {mean:+.3f} ± {se:.3f} s (t = {t:.1f})")
+    if tie:
+        text += f": **a tie within the noise of {n} starts** (|t| < 2)"
+    return text, tie
+
+
+def _answer(plan: Plan, data: dict[str, dict[str, Any]], key: str, what: str, thesis: str,
+            per_start: dict[str, list[float | None]] | None = None) -> str:
+    """The user's question, answered from one settling-time entry of the case's table; with
+    ``per_start`` (label -> settling time per start, the same starts for every label) each difference
+    also paired start by start, and one within the noise called a tie."""
     lines = [f"### Which controller is better, with or without the tail, and by how much ({what})"]
     by = {(c.kind, c.tail): label for label, c in plan.choices.items()}
+
+    def paired(first: tuple[str, bool], second: tuple[str, bool], names: tuple[str, str]) -> tuple[str, bool]:
+        if per_start is None or first not in by or second not in by:
+            return "", False
+        return _paired_text(per_start[by[first]], per_start[by[second]], *names)
 
     def mean(kind: str, tail: bool) -> float | None:
         label = by.get((kind, tail))
@@ -1212,9 +1248,12 @@ def _answer(plan: Plan, data: dict[str, dict[str, Any]], key: str, what: str, th
                 lines.append(f"- {where}: only one controller ran, no comparison.")
             continue
         better, worse = ("PD", "the policy") if a <= b else ("the policy", "PD")
+        extra, tie = paired(("pd", tail), ("policy", tail), ("PD", "the policy"))
+        verdict = f"{better} has the lower mean" if tie else f"{better} settles faster"
         lines.append(
-            f"- {where}: {better} settles faster, {fmt(min(a, b))} s vs {fmt(max(a, b))} s "
-            f"({fmt(abs(a - b))} s, {100 * abs(a - b) / max(a, b):.0f} % less time; {worse} is slower); "
+            f"- {where}: {verdict}, {fmt(min(a, b))} s vs {fmt(max(a, b))} s "
+            f"({fmt(abs(a - b))} s, {100 * abs(a - b) / max(a, b):.0f} % less time"
+            f"{'' if tie else f'; {worse} is slower'}){extra}; "
             f"settled: PD {share('pd', tail)}, policy {share('policy', tail)}."
         )
     titles = {(c.kind, c.tail): c.title for c in plan.choices.values()}
@@ -1223,8 +1262,10 @@ def _answer(plan: Plan, data: dict[str, dict[str, Any]], key: str, what: str, th
         if a is None or b is None:
             continue
         faster = "with the tail" if b < a else "without the tail"
-        lines.append(f"- {titles[(kind, False)]} {fmt(a)} s, {titles[(kind, True)]} {fmt(b)} s: faster {faster} "
-                     f"by {fmt(abs(a - b))} s ({100 * abs(a - b) / max(a, b):.0f} %).")
+        extra, tie = paired((kind, False), (kind, True), ("without the tail", "with it"))
+        lines.append(f"- {titles[(kind, False)]} {fmt(a)} s, {titles[(kind, True)]} {fmt(b)} s: "
+                     f"{'lower' if tie else 'faster'} {faster} by {fmt(abs(a - b))} s "
+                     f"({100 * abs(a - b) / max(a, b):.0f} %){extra}.")
     lines.append(f"- Thesis: {thesis}")
     return "\n".join(lines)
 

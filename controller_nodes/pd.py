@@ -11,6 +11,17 @@ saturates (attitude priority, :meth:`PDController.mix`).
 ``f_x = -f sin(theta)`` (3.6), that tilts the wrong way (from (2, 0) the vehicle flies
 off). The consistent law is ``theta_des = atan2(-f_x,des, f_y,des)``; the printed one
 is kept behind ``PDGains.printed_eq_3_18`` so a test can show it diverging.
+
+**Downward desired force.** More than about 1 m above the goal, ``f_y,des`` (3.16) is
+negative: the desired force points down, which rotors that push along the body axis
+cannot make (3.17 gives f <= 0, and the rotors cut). Its angle is then beyond +-90 deg,
+clipped to +-theta_max with the sign of a near-zero ``f_x,des``: the desired tilt
+flipped between the two limits step by step, and a pure vertical step from (0, 3) tilted
+0.59 rad and drifted sideways. The angle is taken of the desired force with its vertical
+part at least ``FY_ANGLE_FLOOR`` of the weight, so a downward demand asks for a level body
+(and a large horizontal one still for the full tilt); above that floor 3.18 is unchanged.
+Angles are wrapped to (-pi, pi] (the simulator's are not: a vehicle that turned once has
+theta = 2 pi).
 """
 
 from __future__ import annotations
@@ -28,7 +39,16 @@ from sim_node.params import VehicleParams
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 BODY_GAINS = ("k_px", "k_dx", "k_py", "k_dy", "k_ptheta", "k_dtheta")
+FY_ANGLE_FLOOR = 0.1  # of the weight M g: the least vertical force the desired angle is taken of (module doc)
 TAIL_GAINS = ("k_ptheta_tail", "k_dtheta_tail", "k_pphi", "k_dphi")
+
+
+def _wrapped(angle: float) -> float:
+    """``angle`` in (-pi, pi] (the same attitude)."""
+    if -math.pi < angle <= math.pi:  # (nearly always: as it is, exactly)
+        return angle
+    w = math.remainder(angle, math.tau)
+    return math.pi if w == -math.pi else w
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -234,12 +254,15 @@ class PDController:
         v = self.vehicle
         px, py, theta, vx, vy = error[:5]
         fx_des = -(k.k_px * px + k.k_dx * vx)  # 3.15
-        fy_des = v.total_mass * v.g - (k.k_py * py + k.k_dy * vy)  # 3.16, total mass
+        weight = v.total_mass * v.g
+        fy_des = weight - (k.k_py * py + k.k_dy * vy)  # 3.16, total mass
         # 3.17; beyond ~84 deg the projection is meaningless: hold the divisor at 0.1.
         f = fy_des / max(math.cos(theta), 0.1)
-        # Erratum 3.18: f_x = -f sin(theta) (3.6), so a force toward -x needs theta > 0.
+        # Erratum 3.18: f_x = -f sin(theta) (3.6), so a force toward -x needs theta > 0. A downward
+        # demand gets the angle of a small upward one (module doc: it flipped between the limits).
         sign = 1.0 if k.printed_eq_3_18 else -1.0
-        theta_des = min(max(math.atan2(sign * fx_des, fy_des), -k.theta_max), k.theta_max)  # 3.19
+        fy_angle = max(fy_des, FY_ANGLE_FLOOR * weight)
+        theta_des = min(max(math.atan2(sign * fx_des, fy_angle), -k.theta_max), k.theta_max)  # 3.19
         return f, theta_des
 
     def compute(self, error: np.ndarray) -> np.ndarray:
@@ -249,7 +272,8 @@ class PDController:
         e = error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
         k = self.gains
         v = self.vehicle
-        theta, omega = e[2], e[5]
+        e[2] = theta = _wrapped(e[2])
+        omega = e[5]
         f, theta_des = self.outer_loop(e)
         tau = k.k_ptheta * (theta_des - theta) - k.k_dtheta * omega  # 3.20
         f_l, f_r = self.mix(f, tau)
@@ -258,7 +282,7 @@ class PDController:
         # simulator for the impossible (which it would clip and count).
         out = [min(max(f_l, 0.0), f_max), min(max(f_r, 0.0), f_max)]
         if v.tail:
-            phi, phi_dot = e[6], e[7]
+            phi, phi_dot = _wrapped(e[6]), e[7]
             # 5.4: the joint torque reacts on the body with the opposite sign (4.15), so the
             # tail helps the body's attitude loop with -(PD on theta).
             tau_tail1 = -(k.k_ptheta_tail * (theta_des - theta) - k.k_dtheta_tail * omega)

@@ -291,3 +291,19 @@ def test_a_damaged_policy_description_is_an_error_naming_it(tmp_path, capsys):
     desc.write_text(json.dumps({"format": "other/2"}))
     with pytest.raises(ValueError, match=r"tj.json has format 'other/2'"):
         cases.find_policies(tmp_path)
+
+
+def test_a_paired_difference_within_the_noise_is_called_a_tie() -> None:
+    """A student's `cases 2 --episodes 10` named a winner on a 0.012 s gap: the report now pairs the
+    starts and calls |t| < 2 a tie (the README's statistics, in the report)."""
+    from birotor.cases import _paired_text, paired_difference
+
+    a = [1.5, 1.6, None, 1.7, 1.4]
+    b = [1.4, 1.65, 1.0, 1.72, 1.38]
+    n, b_faster, a_faster, mean, _se = paired_difference(a, b)  # type: ignore[misc]
+    assert (n, b_faster, a_faster) == (4, 2, 2) and mean == pytest.approx(0.0125)
+    text, tie = _paired_text(a, b, "PD", "the policy")
+    assert tie and "a tie within the noise of 4 starts" in text and "the policy faster from 2, PD from 2" in text
+    clear = [x + 0.1 for x in b[:2]] + [None] + [x + 0.1 for x in b[3:]]
+    text, tie = _paired_text(clear, [1.4, 1.65, None, 1.72, 1.38], "PD", "the policy")
+    assert not tie and "(t = inf)" in text

@@ -11,6 +11,7 @@ import pytest
 from controller_nodes.base import Controller
 from controller_nodes.pd import PDController, PDGains, default_gains_path, tunable_names
 from controller_nodes.runner import run
+from runlog.metrics import settling_time_normalized
 from sim_node.params import VehicleParams
 
 TAILS = pytest.mark.parametrize("tail", [False, True], ids=["no_tail", "tail"])
@@ -343,13 +344,43 @@ def test_compute_is_the_law_written_out_for_any_input_type(tail: bool) -> None:
         for _ in range(50):
             e = rng.normal(scale=scale, size=v.state_dim)
             f, theta_des = pd.outer_loop(e)
-            tau = k.k_ptheta * (theta_des - e[2]) - k.k_dtheta * e[5]
+            theta = math.remainder(e[2], math.tau)  # angles wrapped to (-pi, pi]
+            tau = k.k_ptheta * (theta_des - theta) - k.k_dtheta * e[5]
             want = [min(max(x, 0.0), v.f_max) for x in pd.mix(f, tau)]
             if tail:
-                tt = (-(k.k_ptheta_tail * (theta_des - e[2]) - k.k_dtheta_tail * e[5])
-                      + k.k_pphi * (-theta_des - e[6]) - k.k_dphi * e[7])
+                tt = (-(k.k_ptheta_tail * (theta_des - theta) - k.k_dtheta_tail * e[5])
+                      + k.k_pphi * (-theta_des - math.remainder(e[6], math.tau)) - k.k_dphi * e[7])
                 want.append(min(max(tt, -v.tail_torque_max), v.tail_torque_max))
             for given in (e, e.tolist(), tuple(e.tolist())):
                 got = pd.compute(given)  # type: ignore[arg-type]
                 assert isinstance(got, np.ndarray) and got.shape == (v.command_dim,)
                 assert got.tolist() == pytest.approx(want, abs=1e-12)
+
+
+@TAILS
+def test_a_downward_demand_asks_for_a_level_body(tail: bool) -> None:
+    """From (0, 3) f_y,des < 0: its angle was beyond +-90 deg, clipped to +-theta_max by the sign of a
+    near-zero f_x,des, so the desired tilt flipped between the limits (walkthrough 2026-12-22: 0.59 rad
+    of tilt, 2.55 s to settle, a sideways drift). Now: no tilt, no drift; a horizontal demand still tilts."""
+    v = VehicleParams.for_tail(tail)
+    pd = PDController(v)
+    x0 = np.zeros(v.state_dim)
+    x0[:2] = (0.0, 3.0)
+    traj = run(pd, x0, duration=4.0)
+    assert np.max(np.abs(traj.states[:, 2])) < 1e-9 and np.max(np.abs(traj.states[:, 0])) < 1e-9
+    assert settling_time_normalized(traj.times, traj.states[:, :2]) < 1.6
+    e = np.zeros(v.state_dim)
+    e[:2] = (2.0, 3.0)  # above and beside the goal: the full tilt toward it, as before
+    assert pd.outer_loop(e)[1] == pytest.approx(pd.gains.theta_max)
+
+
+def test_angles_are_wrapped() -> None:
+    """theta = 2 pi - 0.2 is the attitude -0.2 (the simulator's angle is not wrapped): was, left the box."""
+    v = VehicleParams.no_tail()
+    x0 = np.zeros(6)
+    x0[2] = -0.2
+    ref = run(PDController(v), x0, duration=4.0)
+    x0[2] = 2 * math.pi - 0.2
+    turned = run(PDController(v), x0, duration=4.0)
+    assert not turned.terminated
+    np.testing.assert_allclose(turned.states[:, :2], ref.states[:, :2], atol=1e-6)
