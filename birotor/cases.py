@@ -418,10 +418,15 @@ def _map(fn: Callable, items: Sequence, jobs: int, progress: Callable[[int], Non
             progress(len(results))
         return results
     # fork: the children inherit the loaded modules (no second ROS wheel bootstrap, no re-import).
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("fork")) as pool:
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("fork"))
+    try:
         for result in pool.map(fn, items, chunksize=max(1, len(items) // (8 * jobs))):
             results.append(result)
             progress(len(results))
+    finally:
+        # On an interrupt the items not yet started are dropped, not run to the end first (the `with`
+        # form's shutdown waits for every submitted one); those running finish (one run or file each).
+        pool.shutdown(wait=True, cancel_futures=True)
     return results
 
 

@@ -46,14 +46,28 @@ def _stdout_closed() -> bool:
         return False
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command stands (as SIGINT raises KeyboardInterrupt): every cleanup
+    that runs on Ctrl-C runs on it too."""
+
+
+def _terminated(_signum: int, _frame: object) -> None:
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     stacks_on_sigusr1()
     # SIGINT stops every command (KeyboardInterrupt: fly stops its graph, train saves a checkpoint),
     # also when it was started with SIGINT ignored, as a script's background job (`cmd &`) is: Python
     # then leaves SIGINT ignored, and `kill -INT` did nothing (rclpy's tools override it too).
+    # SIGTERM (`kill`, `timeout`, a job scheduler) stops a command as SIGINT does, so that it cleans up
+    # the same way (a rollout's or a case's staging folder, tune-pd's best-so-far gains) and exits 143;
+    # before, SIGTERM killed the interpreter where it stood and left hidden .tmp folders. Commands with
+    # their own handling (train, fly, node) install it over this one.
     if threading.current_thread() is threading.main_thread():  # (signal.signal works there only)
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, _terminated)
     commands = _available()
     top = argparse.ArgumentParser(
         prog="birotor",
@@ -76,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         rc = int(module.run(args) or 0)
         sys.stdout.flush()  # here, not at interpreter exit: a closed pipe must end up below
         return rc
+    except Terminated:
+        print("terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

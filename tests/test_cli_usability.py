@@ -6,6 +6,7 @@ No ROS graph is started here."""
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -172,3 +173,35 @@ def test_a_large_run_file_is_announced_before_it_is_read(tmp_path: Path, capsys,
     assert cli.main(["eval", str(run)]) == 0
     captured = capsys.readouterr()
     assert captured.err.startswith(f"birotor eval: reading {run} (") and "reading" not in captured.out
+
+
+@pytest.mark.parametrize("argv", [
+    ["rollout", "--controller", "pd", "--duration", "3000", "--out", "{out}/run.mcap"],
+    ["tune-pd", "--particles", "4", "--iterations", "1000", "--nm-evals", "10", "--starts", "2", "--workers", "1",
+     "--out", "{out}/gains.yaml"],
+    ["cases", "2", "--controllers", "pd", "--vehicles", "no_tail", "--jobs", "1", "--no-plots", "--out", "{out}/c2"],
+], ids=["rollout", "tune-pd", "cases"])
+def test_sigterm_cleans_up_as_ctrl_c_does(tmp_path: Path, argv: list[str]) -> None:
+    """A student's walkthrough (2026-12-22): `kill -TERM` (or `timeout`) left hidden staging folders
+    (.run.mcap.XXXX.tmp, .gains.yaml.XXXX.tmp, .cases-staging.XXXX.tmp) and tune-pd printed no gains.
+    Now SIGTERM stops a command as Ctrl-C does: cleaned up, `terminated`, exit 143."""
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "birotor.cli", *[a.format(out=tmp_path) for a in argv]],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(tmp_path.rglob(".*.tmp")) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert list(tmp_path.rglob(".*.tmp")), f"never under way (exit {proc.poll()})"
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143 and "terminated" in err, (proc.returncode, err[-2000:])
+    assert not list(tmp_path.rglob(".*.tmp")), list(tmp_path.rglob("*"))
+    assert "Traceback" not in err, err[-2000:]
+    if argv[0] == "tune-pd":
+        assert "k_px" in out + err  # the best gains so far, as on Ctrl-C

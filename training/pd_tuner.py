@@ -390,7 +390,7 @@ def _tune(config: TunerConfig, start: PDGains, pool_map: Callable[..., Any], say
             f"(objective {best['objective']:.1f}, reward {best['reward']:.1f}; start {start_eval.objective:.1f}), "
             "as evaluated (not refined further):")
         for name, value in asdict(best["gains"]).items():
-            say(f"  {name}: {value}")
+            say(f"  {name}: {str(value).lower() if isinstance(value, bool) else value}")  # (YAML's spelling)
         raise
 
 

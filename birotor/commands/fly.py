@@ -22,7 +22,6 @@ import argparse
 import json
 import math
 import os
-import signal
 import sys
 import tempfile
 import time
@@ -441,10 +440,8 @@ def run(args: argparse.Namespace) -> int:
     if args.logs is not None and (args.logs.exists() or args.logs.is_symlink()) and not args.logs.is_dir():
         raise ValueError(f"--logs {args.logs}: not a directory (the nodes' logs and parameter files go there)")
 
-    def _terminate(_signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt  # the Graph context stops every node on the way out
-
-    signal.signal(signal.SIGTERM, _terminate)
+    # SIGTERM raises birotor.cli.Terminated, a KeyboardInterrupt: the Graph context stops every node on
+    # the way out, as for Ctrl-C.
     echo = ProgressEcho()
     if args.logs is not None:
         result = fly(plan, args.logs, monitor=echo)

@@ -58,7 +58,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--settling-target", type=float, default=d.settling_target, metavar="S",
-        help="Case-1 p_x settling-time target, s, for the tie-break (default: none)",
+        help="Case-1 p_x settling-time target, s: with --settling-penalty, every second of settling beyond it is "
+             "penalized (default 0: the whole settling time)",
     )
     parser.add_argument(
         "--settling-penalty", type=float, default=d.settling_penalty, metavar="R",
