@@ -115,6 +115,7 @@ def rss_mb(pid: int | None = None) -> float:
 # --- configuration --------------------------------------------------------------------------
 MODES = ("lockstep", "realtime")
 _PROBLEM_NAMES = ("rejected commands", "late steps", "motor-cut steps", "missed steps", "clamped commands")
+PROBLEM_REPORT_GAP_NS = 100_000_000  # sim ns: problem reports at most this often (SimCore.diagnostics_due)
 
 
 @dataclass(frozen=True)
@@ -323,6 +324,7 @@ class SimCore:
         self._run_counts = (0, 0, 0, 0, 0)  # ... at the start of the run (a reset's; start-up's for the first)
         self._restarted = False
         self._next_diag_ns = 0
+        self._next_problem_ns = 0  # a problem is reported at once from this sim time on (diagnostics_due)
         self._pub_wall: dict[int, float] = {}
         self.latency = SampleRing(100_000)  # the last ~17 min at 100 Hz
         self.jitter = SampleRing(100_000)
@@ -442,6 +444,7 @@ class SimCore:
         self._pub_wall.clear()  # the new run's stamps start again at 0
         self.held[:] = 0.0
         self._next_diag_ns = 0
+        self._next_problem_ns = 0
         self.awaiting = 0
         self.answered = False
         self._last_tick = None
@@ -485,10 +488,15 @@ class SimCore:
             pub.pop(next(iter(pub)))
 
     def diagnostics_due(self) -> bool:
-        """True (once) when a report is due: the run ended, a problem this step, or the period elapsed."""
+        """True (once) when a report is due: the run ended, the period elapsed, or a problem since the last
+        report, at most once every ``PROBLEM_REPORT_GAP_NS`` of sim time: a run of problem steps (a stall
+        of late, missed or motor-cut steps, a burst of bad commands) is reported at its first step and
+        then every 0.1 s, not at every step (a report costs the sim ~0.7 ms, while it is behind already;
+        the counters carry every step's)."""
         now = self.now_ns
-        if self.done or self.problem_this_step or now >= self._next_diag_ns:
+        if self.done or now >= self._next_diag_ns or (self.problem_this_step and now >= self._next_problem_ns):
             self._next_diag_ns = now + self._diag_period_ns
+            self._next_problem_ns = now + PROBLEM_REPORT_GAP_NS
             return True
         return False
 

@@ -3,8 +3,9 @@
 Topics (INTERFACES.md; names relative to the node namespace, default ``/birotor``):
 publishes ``/clock``, ``state``, ``rotor_thrust``, ``odom`` once per step and ``/diagnostics``
 (diagnostic_msgs/DiagnosticArray, every ``diagnostics_period`` of sim time, at once after a
-rejected or clamped command, at the end of a run, once a wall second while a finished run
-waits for a reset, and in lockstep once a wait for the recorder has lasted ``PAUSE_REPORT_S``: state
+step with a problem (at most every 0.1 s of sim time), at the end of a run, once a wall second
+while a finished run waits for a reset (logged once), and in lockstep once a wait for the
+recorder has lasted ``PAUSE_REPORT_S``: state
 ``paused``; status name ``<namespace>/sim``, hardware_id the namespace; level and
 message from :meth:`sim_node.lockstep.SimCore.status`: how things stand now, the counters
 keep the history); subscribes ``cmd/thrust`` and, with
@@ -389,12 +390,20 @@ class SimNode(Node):
         period = cfg.sim.dt
         next_tick = time.perf_counter() + period
         idle_report = 0.0
+        waiting_said = False
         while not Stop.requested:
             if core.done:
                 if cfg.exit_when_done:
                     break
+                if not waiting_said:  # (said once a run: with exit_when_done false nothing else shows it)
+                    waiting_said = True
+                    self.get_logger().info(f"run finished at sim time {core.now_ns / 1e9:g} s ({core.k} steps"
+                                           f"{', left the box' if core.terminated else ''}): waiting for a reset "
+                                           "(std_srvs/Trigger on reset)")
                 self.executor_.spin_once(0.1)  # idle: a reset service call restarts
                 if not core.done:
+                    self.get_logger().info("reset: a new run from the start state")
+                    waiting_said = False
                     core.wall_start = time.perf_counter()
                     next_tick = core.wall_start + period
                 elif time.monotonic() - idle_report >= IDLE_REPORT_S:  # still there: not stale to a monitor

@@ -444,3 +444,23 @@ def test_a_command_before_the_run_answers_nothing_and_untagged_answers_are_noted
     assert core.answered and core.untagged_answers  # the node now drops what is queued before each state
     core.dropped_queued(3)
     assert core.count.stale_replies == 4
+
+
+def test_a_run_of_problem_steps_is_reported_at_its_first_and_then_every_0_1_s() -> None:
+    """A stall of late steps (or a burst of bad commands) reported each step made ~0.7 ms of work a step
+    while the loop was behind (121 reports in 2.13 s of a stalled realtime flight, 2026-12-22)."""
+    core = _core(start=(0.5, 0.0))
+    due = []
+    for _ in range(60):  # 0.6 s of late steps
+        core.late()
+        if core.diagnostics_due():
+            due.append(core.k)
+            core.problem_this_step = False  # (the node's report clears it)
+        core.step()
+    assert due == [0, 10, 20, 30, 40, 50]
+    assert core.count.late_steps == 60
+    for _ in range(30):  # quiet: the period's report only
+        core.diagnostics_due()
+        core.step()
+    core.late()  # a lone problem after a quiet while: at once
+    assert core.diagnostics_due()
