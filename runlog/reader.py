@@ -45,8 +45,9 @@ The state series is also checked for stamps recorded twice and for stamps earlie
 before them in the file; both are reported (not partial). A stamp going back is a restarted
 simulator when the recorder marked it (``time_jump``, ``time_jump.<n>`` records with
 ``from_ns`` and ``to_ns``, :mod:`runlog.recorder_node`): the states then split into one segment
-per run of the simulator, checked each on its own, and nothing is reported. The series are
-evaluated sorted by stamp either way, as before.
+per run of the simulator, checked each on its own, and nothing is reported of them; the
+:class:`Run` then holds the last run only (every series from its last marked jump back on),
+and a problem line says how many runs the file held. The series are sorted by stamp.
 
 A recovered copy always says so in ``problems`` (``recovered from a damaged file (...)``). One
 whose source was only cut at its end is partial through the duration check when the intended
@@ -830,10 +831,11 @@ class _Collector:
         self.failures += 1
         self.first_error = self.first_error or error
 
-    def series(self, width: int | None) -> Series:
-        if not len(self):
+    def series(self, width: int | None, start: int = 0) -> Series:
+        """The rows from the ``start``-th in file order on (:func:`_last_run_start`), sorted by time."""
+        if len(self) <= start:
             return Series.empty(width)
-        t, values = self.t, self.values(width)
+        t, values = self.t[start:], self.values(width)[start:]
         order = np.argsort(t, kind="stable")  # a recorder may log slightly out of order
         return Series(t[order], values[order])
 
@@ -927,15 +929,26 @@ def read_run(path: str | Path) -> Run:
         run.message_counts.setdefault(topic, 0)
     vehicle = run.vehicle
     state_coll = collectors["state"]
+    # A file that holds several runs of the simulator (a reset, a restarted sim: the recorder marks each
+    # jump back of sim time) is evaluated on its last run only: before, the runs' states and commands
+    # were merged by stamp, and the figures (steps, total_reward) were of neither run.
+    marks = _time_jumps(run.other_metadata)
+    dt_guess = _control_step(run)[0] if marks else SimConfig().dt
+    starts = {role: _last_run_start(coll.t, marks, dt_guess) for role, coll in collectors.items()}
+    if starts["state"]:
+        run.problems.append(
+            f"the file holds {_runs_in(state_coll.t, marks, dt_guess)} runs of the simulator (the recorder marked the "
+            "jumps back of sim time: a reset or a restarted simulator); only the last is evaluated, "
+            f"{len(state_coll) - starts['state']} of the file's {len(state_coll)} states")
     if vehicle is not None:
-        run.state = state_coll.series(vehicle.state_dim)
+        run.state = state_coll.series(vehicle.state_dim, starts["state"])
         n_q = len(vehicle.coordinate_names)
-        run.effort = efforts.series(n_q) if len(efforts) else Series.empty(n_q)
-    run.rotor_thrust = collectors["rotor_thrust"].series(2)
-    run.cmd_thrust = collectors["cmd/thrust"].series(2)
-    run.cmd_tail = collectors["cmd/tail_torque"].series(None)
+        run.effort = efforts.series(n_q, starts["state"]) if len(efforts) else Series.empty(n_q)
+    run.rotor_thrust = collectors["rotor_thrust"].series(2, starts["rotor_thrust"])
+    run.cmd_thrust = collectors["cmd/thrust"].series(2, starts["cmd/thrust"])
+    run.cmd_tail = collectors["cmd/tail_torque"].series(None, starts["cmd/tail_torque"])
     clock = collectors["clock"]
-    run.clock = Series(clock.t, clock.values(None))
+    run.clock = Series(clock.t[starts["clock"]:], clock.values(None)[starts["clock"]:])
     run.odom_count = sum(n for c, n in counts.items() if roles.get(c) == "odom")
 
     # --- problems ---------------------------------------------------------------------------
@@ -1216,6 +1229,31 @@ class _StateChecks:
 
     missing: str | None = None
     others: list[str] = field(default_factory=list)
+
+
+def _jumps_back(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> list[int]:
+    """The indices (file order) of ``t`` where a series goes back in time as a ``time_jump`` mark says
+    the simulator's sim time did: to about the mark's ``to_ns``, from about its ``from_ns`` (within a
+    few steps: commands and the clock are logged near the states' stamps, not at them)."""
+    if not marks or len(t) < 2:
+        return []
+    slack = 5 * max(1, round(dt * NS_PER_S))
+    out = []
+    for i in (np.flatnonzero(t[1:] < t[:-1]) + 1).tolist():
+        if any(t[i] <= to_ns + slack and t[i - 1] + slack >= from_ns for from_ns, to_ns in marks):
+            out.append(i)
+    return out
+
+
+def _last_run_start(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> int:
+    """Where (file order) the last run of the simulator begins in a series: at its last marked jump back
+    in time (:func:`_jumps_back`); 0 without one."""
+    jumps = _jumps_back(t, marks, dt)
+    return jumps[-1] if jumps else 0
+
+
+def _runs_in(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> int:
+    return len(_jumps_back(t, marks, dt)) + 1
 
 
 def _time_jumps(other: dict[str, dict[str, str]]) -> list[tuple[int, int]]:

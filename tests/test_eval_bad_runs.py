@@ -318,25 +318,31 @@ def test_a_state_stamped_out_of_order_is_reported(tmp_path: Path, trajs: dict[bo
     assert run.partial and problems == expected
 
 
-def test_marked_time_jumps_evaluate_as_before_and_unmarked_ones_are_reported(
-        tmp_path: Path, trajs: dict[bool, Trajectory]) -> None:
-    """The recorder marks a jump back of sim time (a restarted simulator) with time_jump records: the
-    states of both runs of the simulator, evaluated in stamp order as before, and no duplicate or
-    backward stamp reported; the same file without the marks is reported."""
+def test_marked_time_jumps_evaluate_the_last_run_and_unmarked_ones_are_reported(
+        good: Path, tmp_path: Path, trajs: dict[bool, Trajectory]) -> None:
+    """The recorder marks a jump back of sim time (a reset, a restarted simulator) with time_jump records:
+    the last run of the simulator is evaluated, said so, and no duplicate or backward stamp reported (was:
+    both runs merged by stamp, steps and total_reward of neither, no word: a ROS user's walkthrough,
+    2026-12-22); the same file without the marks is reported."""
     stamps = [*range(60), *range(N)]  # 0 ... 0.59 s, then the simulator restarted: 0 ... 1.00 s
     marked = _write(tmp_path / "marked.mcap", trajs[False], stamps=stamps, jumps={60: (59 * STEP_NS, 0)})
     unmarked = _write(tmp_path / "unmarked.mcap", trajs[False], stamps=stamps)
     run = read_run(marked)
-    assert run.problems == [] and not run.partial and len(run.state) == 161
-    np.testing.assert_array_equal(run.state.t_ns, np.sort(np.asarray(stamps) * STEP_NS))
-    assert evaluate(run)["total_reward"] == evaluate(read_run(unmarked))["total_reward"]
+    assert run.problems == ["the file holds 2 runs of the simulator (the recorder marked the jumps back of sim time: "
+                            "a reset or a restarted simulator); only the last is evaluated, 101 of the file's 161 "
+                            "states"] and not run.partial
+    np.testing.assert_array_equal(run.state.t_ns, np.arange(N) * STEP_NS)
+    alone, last = evaluate(read_run(good)), evaluate(run)
+    for key in ("total_reward", "steps", "settling_time_x", "steady_state_error", "duration"):
+        assert last[key] == alone[key], key
+    assert len(run.cmd_thrust) == N - 1
     problems = read_run(unmarked).problems
     assert problems[0].startswith("60 state stamp(s) recorded more than once: 0.00 s, 0.01 s, 0.02 s, ...")
     assert problems[1].startswith("1 state(s) stamped earlier than the state before them in the file, with no "
                                   "time_jump record to explain it: 0.00 s after 0.59 s")
     copy = tmp_path / "copy.mcap"  # recover writes the marks elsewhere among the chunks: matched by their times
     recover(marked, copy)
-    assert read_run(copy).problems == []
+    assert read_run(copy).problems == run.problems
 
 
 def test_a_hole_a_recovery_already_reports_is_not_reported_again(good: Path, tmp_path: Path) -> None:
