@@ -51,6 +51,39 @@ def _wrapped(angle: float) -> float:
     return math.pi if w == -math.pi else w
 
 
+def _gains_mapping(path: Path) -> dict[Any, Any]:
+    """The mapping of a gains file: ``<node>: {ros__parameters: {...}}`` or flat (:meth:`PDGains.from_yaml`)."""
+    try:
+        data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # a SafeLoader subclass: no arbitrary objects
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{path}: not valid YAML: {yaml_error_line(exc)}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read gains file: {exc}") from exc
+    except RecursionError as exc:  # PyYAML's composer recurses per nesting level
+        raise ValueError(f"{path}: nested too deeply to be a gains file") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping of gains, got {type(data).__name__}")
+    if len(data) == 1:
+        (node, inner) = next(iter(data.items()))
+        if isinstance(inner, dict) and "ros__parameters" in inner:
+            data = inner["ros__parameters"]
+            if not isinstance(data, dict):
+                raise ValueError(f"{path}: {node}.ros__parameters must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def filled_gains_note(path: str | Path, tail: bool) -> str | None:
+    """What a partial gains file took from the vehicle's shipped gains (:meth:`PDGains.from_yaml`), in
+    words for the command line; None for a file that gives them all (a student's Table 6.1 file without
+    ``theta_max`` flew the shipped 0.5844 rad, not the 0.6 of :meth:`PDGains.thesis`, unsaid)."""
+    given = set(_gains_mapping(Path(path)))
+    names = BODY_GAINS + (TAIL_GAINS if tail else ()) + ("theta_max",)
+    missing = [n for n in names if n not in given]
+    if not missing:
+        return None
+    return f"{path} does not give {', '.join(missing)}: taken from the shipped {default_gains_path(tail).name}"
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
     """PyYAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the last silently:
     a gains file with ``k_px`` twice would fly a value the reader of the file may not have meant)."""
@@ -159,22 +192,7 @@ class PDGains:
         no-tail column (:class:`PDGains`' field defaults).
         """
         path = Path(path)
-        try:
-            data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # a SafeLoader subclass: no arbitrary objects
-        except yaml.YAMLError as exc:
-            raise ValueError(f"{path}: not valid YAML: {yaml_error_line(exc)}") from exc
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ValueError(f"{path}: cannot read gains file: {exc}") from exc
-        except RecursionError as exc:  # PyYAML's composer recurses per nesting level
-            raise ValueError(f"{path}: nested too deeply to be a gains file") from exc
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of gains, got {type(data).__name__}")
-        if len(data) == 1:
-            (node, inner) = next(iter(data.items()))
-            if isinstance(inner, dict) and "ros__parameters" in inner:
-                data = inner["ros__parameters"]
-                if not isinstance(data, dict):
-                    raise ValueError(f"{path}: {node}.ros__parameters must be a mapping, got {type(data).__name__}")
+        data = _gains_mapping(path)
         file_tail = data.get("tail")
         if file_tail is not None and not isinstance(file_tail, bool):
             raise ValueError(f"{path}: tail must be true or false, got {file_tail!r}")

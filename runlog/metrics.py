@@ -182,10 +182,13 @@ def step_rewards(vehicle: VehicleParams, errors: np.ndarray, commands: np.ndarra
 
 
 def controller_name(desc: Any) -> str:
-    """A controller description in a few words: ``pd``, ``policy vanilla_no_tail``, ``unknown``."""
+    """A controller description in a few words: ``pd`` (the shipped gains), ``pd (own gains)``,
+    ``policy vanilla_no_tail``, ``unknown``."""
     kind = controller_type(desc)
     if kind is None:  # no controller description: runlog.reader reports the bad value
         return "unknown"
+    if kind == "pd" and isinstance(desc.get("gains"), dict) and not _shipped_pd_gains(desc["gains"]):
+        return "pd (own gains)"  # (a tuned or hand-edited file: told apart from the shipped PD in a table)
     if kind == "policy" and desc.get("file"):
         stem = str(desc["file"]).rsplit(".", 1)[0]
         folder = PurePath(str(desc.get("path") or "")).parent.name
@@ -193,6 +196,15 @@ def controller_name(desc: Any) -> str:
             stem = f"{folder}/{stem}"
         return f"policy {stem}"
     return kind
+
+
+def _shipped_pd_gains(gains: dict[str, Any]) -> bool:
+    """Whether ``gains`` (a run record's) are the project's shipped PD gains of either vehicle."""
+    from dataclasses import asdict
+
+    from controller_nodes.pd import PDGains
+
+    return any(gains == asdict(PDGains.default(tail)) for tail in (False, True))
 
 
 def _policy_of(desc: Any) -> dict[str, Any] | None:
@@ -214,8 +226,8 @@ def controller_label(metadata: dict[str, Any]) -> str:
         to = swap.get("controller")
         first = metadata.get("controller")
         other = controller_name(to)
-        if other == "pd" == controller_name(first) and isinstance(to, dict) and isinstance(first, dict) \
-                and to.get("gains") != first.get("gains"):
+        if controller_type(to) == "pd" == controller_type(first) and isinstance(to, dict) \
+                and isinstance(first, dict) and to.get("gains") != first.get("gains"):
             other = "pd with other gains"  # (PD to PD: what tells the two apart)
         label += f", then {other}{when}"
     return label

@@ -195,6 +195,20 @@ def test_a_run_that_leaves_the_box_is_terminated(tmp_path):
     assert result["terminated"] is True and result["duration"] < 3.0
 
 
+def test_own_gains_are_told_apart_and_a_partial_file_says_what_it_took(tmp_path, capsys):
+    """A student's walkthrough (2026-12-22): every PD run read `pd` in eval's table, tuned or shipped, and
+    a gains file without some keys (Table 6.1 has no theta_max) was completed from the shipped file unsaid."""
+    partial = tmp_path / "partial.yaml"
+    partial.write_text("k_px: 3.23\nk_dx: 2.57\nk_py: 4.45\nk_dy: 2.89\nk_ptheta: 11.79\nk_dtheta: 2.40\n")
+    own, shipped = tmp_path / "own.mcap", tmp_path / "shipped.mcap"
+    assert main(["rollout", "--controller", "pd", "--gains", str(partial), "--duration", "1", "--out", str(own)]) == 0
+    err = capsys.readouterr().err
+    assert f"{partial} does not give theta_max: taken from the shipped pd_gains_no_tail.yaml" in err
+    assert main(["rollout", "--controller", "pd", "--duration", "1", "--out", str(shipped)]) == 0
+    assert "does not give" not in capsys.readouterr().err
+    assert [evaluate(read_run(p))["controller_detail"] for p in (own, shipped)] == ["pd (own gains)", "pd"]
+
+
 def test_rollout_bad_input_is_a_one_line_error(tmp_path, capsys):
     out = tmp_path / "x.mcap"
     cases = [

@@ -242,8 +242,16 @@ def plan_from_args(args: argparse.Namespace) -> FlyPlan:
 
 def describe_controller(spec: ControllerSpec, vehicle: VehicleParams, config: SimConfig) -> dict[str, Any]:
     """Build the control law here too: a bad gains/policy file fails before any process starts,
-    and its description (gains, or policy file and hash) goes into the run metadata."""
-    return build_controller(spec.kind, vehicle, config, spec.gains_file, spec.policy_file).describe()
+    and its description (gains, or policy file and hash) goes into the run metadata. A partial gains
+    file is said to have been completed from the shipped gains."""
+    desc = build_controller(spec.kind, vehicle, config, spec.gains_file, spec.policy_file).describe()
+    if spec.kind == "pd" and spec.gains_file:
+        from controller_nodes.pd import filled_gains_note
+
+        note = filled_gains_note(spec.gains_file, vehicle.tail)
+        if note:
+            print(f"birotor fly: {note}", file=sys.stderr)
+    return desc
 
 
 @dataclass

@@ -57,7 +57,14 @@ def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimCon
         raise ValueError("--gains applies to --controller pd")
     if args.controller == "policy" and args.policy is None:
         raise ValueError("--controller policy needs --policy FILE")
-    return build_controller(args.controller, vehicle, config, args.gains, args.policy)
+    controller = build_controller(args.controller, vehicle, config, args.gains, args.policy)
+    if args.gains is not None:
+        from controller_nodes.pd import filled_gains_note
+
+        note = filled_gains_note(args.gains, vehicle.tail)
+        if note:
+            print(f"birotor rollout: {note}", file=sys.stderr)
+    return controller
 
 
 def start_state(args: argparse.Namespace, vehicle: VehicleParams) -> np.ndarray:
