@@ -49,12 +49,21 @@ from sim_node.protocol import check_realtime_priority
 from sim_node.task import BOX_HALF_WIDTH, out_of_box
 from sim_node.world import World
 
+GOAL_LIMIT_M = 1e6  # |g_x|, |g_y| at most: float64 resolves 1e-10 m there (check_start_in_box)
+
 
 def check_start_in_box(start: Any, goal: Any) -> None:
     """A start the run does not end at once: within the box around the goal where the simulator's
     own termination test (thesis Eq. 4.20, :func:`sim_node.task.out_of_box`; ``stop_on_exit``)
     keeps flying. ``start``: [p_x, p_y, ...], ``goal``: [g_x, g_y]. The one check and message of
-    the sim node (:class:`SimNodeConfig`), the launch files and ``birotor fly``/``rollout``."""
+    the sim node (:class:`SimNodeConfig`), the launch files and ``birotor fly``/``rollout``. A goal
+    farther than ``GOAL_LIMIT_M`` from the origin is refused too: the world is in absolute coordinates,
+    where float64 no longer resolves the motion (at 1e15 m, steps of 0.125 m: a student's 2 m step
+    there never settled, and at 1e17 m the start and the goal were one point)."""
+    if not max(abs(float(goal[0])), abs(float(goal[1]))) <= GOAL_LIMIT_M:
+        raise ValueError(f"the goal ({goal[0]:g}, {goal[1]:g}) is farther than {GOAL_LIMIT_M:g} m from the origin: "
+                         "the simulator works in absolute coordinates, where float64 cannot resolve the vehicle's "
+                         "motion that far out; fly the same step around a goal nearer the origin")
     if out_of_box(np.subtract(start[:2], goal[:2])):
         raise ValueError(
             f"the start ({start[0]:g}, {start[1]:g}) is outside the box of +-{BOX_HALF_WIDTH:g} m in x and in y "

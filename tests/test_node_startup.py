@@ -340,6 +340,9 @@ def test_the_start_box_is_the_sim_configs_check_with_one_message() -> None:
         SimNodeConfig(start=(100.0, 0.0))
     with pytest.raises(ValueError) as from_fly:
         check_start_in_box((100.0, 0.0), (0.0, 0.0))  # what birotor fly and rollout call
+    with pytest.raises(ValueError, match=r"the goal \(1e\+15, 0\) is farther than 1e\+06 m from the origin"):
+        check_start_in_box((1e15 + 2, 0.0), (1e15, 0.0))
+    check_start_in_box((1e6 - 2, 0.0), (1e6, 0.0))  # at the limit: fine
     assert str(from_sim.value) == str(from_fly.value)
     assert "the start (100, 0) is outside the box of +-5 m in x and in y around the goal (0, 0)" in str(from_sim.value)
     # around the goal, whatever the state vector's length; the box's edge is inside (Eq. 4.20: > 5 m ends)
