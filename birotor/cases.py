@@ -418,16 +418,30 @@ def _map(fn: Callable, items: Sequence, jobs: int, progress: Callable[[int], Non
             progress(len(results))
         return results
     # fork: the children inherit the loaded modules (no second ROS wheel bootstrap, no re-import).
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("fork"))
+    # One item a task (a rollout or a file, 10-100 ms: the overhead is small) and workers that leave the
+    # signals to the parent, which stops them: an interrupt then loses at most the items running.
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("fork"), initializer=_worker_signals)
     try:
-        for result in pool.map(fn, items, chunksize=max(1, len(items) // (8 * jobs))):
+        for result in pool.map(fn, items):
             results.append(result)
             progress(len(results))
-    finally:
-        # On an interrupt the items not yet started are dropped, not run to the end first (the `with`
-        # form's shutdown waits for every submitted one); those running finish (one run or file each).
-        pool.shutdown(wait=True, cancel_futures=True)
+    except BaseException:
+        # The items not yet started are dropped and the running ones stopped (the `with` form's shutdown
+        # ran every submitted item first; workers that had inherited the parent's SIGTERM handler ran on).
+        workers = list(getattr(pool, "_processes", {}).values())  # (no public way to stop them)
+        pool.shutdown(wait=False, cancel_futures=True)
+        for worker in workers:
+            worker.terminate()
+        raise
+    pool.shutdown()
     return results
+
+
+def _worker_signals() -> None:
+    """A case's pool worker: Ctrl-C is the parent's to handle (ignored here), SIGTERM ends the worker
+    (the default; not the parent's handler, inherited by the fork, that raises where the worker stands)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 class Progress:
@@ -857,7 +871,8 @@ PREVIOUS_PREFIX = ".cases-previous."
 
 @contextmanager
 def _signals_deferred() -> Iterator[None]:
-    """Hold a SIGINT (Ctrl-C) or SIGTERM until the block is done, then raise KeyboardInterrupt: the few
+    """Hold a SIGINT (Ctrl-C) or SIGTERM until the block is done, then raise KeyboardInterrupt (for SIGTERM
+    its subclass :class:`birotor.cli.Terminated`, exit 143): the few
     renames that swap a case's outputs (and their rollback) are not cut in half. Elsewhere than in the
     main thread (where no signal handler can be set) the block just runs."""
     if threading.current_thread() is not threading.main_thread():
@@ -874,7 +889,9 @@ def _signals_deferred() -> Iterator[None]:
         for s, old in previous.items():  # (None: a handler not set from Python; the default then)
             signal.signal(s, old if old is not None else signal.SIG_DFL)
     if caught:
-        raise KeyboardInterrupt
+        from birotor.cli import Terminated
+
+        raise Terminated if caught[0] == signal.SIGTERM else KeyboardInterrupt
 
 
 class StagedOutput:

@@ -15,6 +15,7 @@ import select
 import signal
 import sys
 import threading
+from typing import Any
 
 from birotor import __version__, stacks_on_sigusr1
 
@@ -65,9 +66,19 @@ def main(argv: list[str] | None = None) -> int:
     # the same way (a rollout's or a case's staging folder, tune-pd's best-so-far gains) and exits 143;
     # before, SIGTERM killed the interpreter where it stood and left hidden .tmp folders. Commands with
     # their own handling (train, fly, node) install it over this one.
+    previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():  # (signal.signal works there only)
+        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
         signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.signal(signal.SIGTERM, _terminated)
+    try:
+        return _main(argv)
+    finally:  # (an in-process caller, e.g. a test, gets its handlers back)
+        for s, old in previous.items():
+            signal.signal(s, old if old is not None else signal.SIG_DFL)
+
+
+def _main(argv: list[str]) -> int:
     commands = _available()
     top = argparse.ArgumentParser(
         prog="birotor",

@@ -83,6 +83,7 @@ class _Source:
         self.tag: int | None = None  # thrust's answer tag (thrust_tag_raw), set with it
         self.retry = False  # thrust is this source's second answer to state 0 in a row (MuxCore.forward)
         self.tail: bytes | None = None
+        self.tail_fresh = False  # tail came after thrust: it is for the next thrust (kept at a new run)
         self.seen: float | None = None  # steady clock
 
     def alive(self, now: float) -> bool:
@@ -113,6 +114,7 @@ class MuxCore:
         self.open = False
         self.last_reason = ""
         self.latest_tag: int | None = None  # the newest tag any source answered (sim time, ns)
+        self._untagged_forward = False  # the last forwarded answer had no tag (alive)
         self._selecting = False
         self.finished_at: int | None = None  # the sim's run finished at this sim time (run_finished)
         self.paused_at: int | None = None  # the sim's run is paused at this sim time (sim_paused)
@@ -150,7 +152,10 @@ class MuxCore:
         src = self.sources[name]
         if src.alive(now):
             return True
-        return src.tag is not None and self.forwarded is not None and src.tag > self.forwarded
+        # (Not after an untagged forward: the last forwarded tag then says nothing of the state the sim
+        # waits for, and a tagged source silent since would stay alive for good.)
+        return src.tag is not None and self.forwarded is not None and src.tag > self.forwarded \
+            and not self._untagged_forward
 
     def run_finished(self, stamp_ns: int) -> None:
         """The simulator reported its run finished at sim time ``stamp_ns``: no more states come, so
@@ -256,21 +261,29 @@ class MuxCore:
         if tag is not None and self.forwarded is not None and tag <= self.forwarded \
                 and not (src.retry and tag == self.forwarded == 0):
             return
+        waited = tag is not None and self.forwarded is not None and tag > self.forwarded
         self.emit(src.tail if self.cfg.tail else None, msg)  # type: ignore[misc]
         src.retry = False  # forwarded once: a later switch back to this source does not send it again
         self.forwarded_count += 1
+        self._untagged_forward = tag is None
         if tag is not None:
             self.forwarded = tag
+        if waited and src.seen is not None:
+            # Its answer waited to be forwarded (alive): the next state goes out only now, so its silence
+            # counts from now (a fallback found it silent past its timeout, and the next check, before
+            # its answer to the next state came, judged it dead: `no source alive` under load).
+            src.seen = max(src.seen, self._clock())
 
     def on_tail(self, name: str, msg: bytes) -> None:
         # Held until the thrust that follows it: the pair is forwarded together (forward).
-        self.sources[name].tail = msg
+        src = self.sources[name]
+        src.tail, src.tail_fresh = msg, True
 
     def on_thrust(self, name: str, msg: bytes) -> None:
         src = self.sources[name]
         tag = thrust_tag_raw(msg)
         src.retry = tag == 0 and src.tag == 0  # state 0 answered again: the start-up retry (forward)
-        src.thrust, src.tag = msg, tag
+        src.thrust, src.tag, src.tail_fresh = msg, tag, False
         src.seen = self._clock()
         if self.finished_at is not None and (tag is None or tag == 0 or tag > self.finished_at):
             self.finished_at = None  # a new run, or a state after the end: a run goes on (run_finished)
@@ -295,8 +308,10 @@ class MuxCore:
             for other in self.sources.values():
                 other.seen = src.seen
                 if other.tag not in (None, 0):
-                    other.thrust = other.tail = other.tag = None
+                    other.thrust = other.tag = None
                     other.retry = False
+                    if not other.tail_fresh:  # (a tail torque sent since is the new run's, for its next thrust)
+                        other.tail = None
             if self.swap_pending or self.cfg.swap_at >= 0:
                 self.swap_pending = self.cfg.swap_at >= 0
                 self.selected = self.cfg.select

@@ -18,8 +18,9 @@ cannot make (3.17 gives f <= 0, and the rotors cut). Its angle is then beyond +-
 clipped to +-theta_max with the sign of a near-zero ``f_x,des``: the desired tilt
 flipped between the two limits step by step, and a pure vertical step from (0, 3) tilted
 0.59 rad and drifted sideways. The angle is taken of the desired force with its vertical
-part at least ``FY_ANGLE_FLOOR`` of the weight, so a downward demand asks for a level body
-(and a large horizontal one still for the full tilt); above that floor 3.18 is unchanged.
+part at least ``FY_ANGLE_FLOOR`` of the weight: under a downward demand the tilt follows the
+horizontal demand alone, smoothly (a level body for a pure vertical step; the full tilt once
+|f_x,des| > 0.066 of the weight, about 0.13 m aside at rest); above the floor 3.18 is unchanged.
 Angles are wrapped to (-pi, pi] (the simulator's are not: a vehicle that turned once has
 theta = 2 pi).
 """
@@ -276,8 +277,8 @@ class PDController:
         fy_des = weight - (k.k_py * py + k.k_dy * vy)  # 3.16, total mass
         # 3.17; beyond ~84 deg the projection is meaningless: hold the divisor at 0.1.
         f = fy_des / max(math.cos(theta), 0.1)
-        # Erratum 3.18: f_x = -f sin(theta) (3.6), so a force toward -x needs theta > 0. A downward
-        # demand gets the angle of a small upward one (module doc: it flipped between the limits).
+        # Erratum 3.18: f_x = -f sin(theta) (3.6), so a force toward -x needs theta > 0. Under a downward
+        # demand the angle is of a small upward one (module doc: it flipped between the limits).
         sign = 1.0 if k.printed_eq_3_18 else -1.0
         fy_angle = max(fy_des, FY_ANGLE_FLOOR * weight)
         theta_des = min(max(math.atan2(sign * fx_des, fy_angle), -k.theta_max), k.theta_max)  # 3.19

@@ -59,13 +59,7 @@ def settling_time(times: np.ndarray, signal: np.ndarray, band: float) -> float |
         raise ValueError(f"band must be > 0, got {band!r}")
     if t.size == 0:
         return None
-    outside = np.flatnonzero(~(s <= band))  # NaN counts as outside
-    if outside.size == 0:
-        return 0.0
-    last = int(outside[-1])
-    if last == t.size - 1:
-        return None
-    return float(t[last + 1] - t[0])
+    return settling_in_record(t, s, band, float(t[0]), np.inf)[0]  # (every sample there, from the first)
 
 
 def settling_time_x(
@@ -199,12 +193,14 @@ def controller_name(desc: Any) -> str:
 
 
 def _shipped_pd_gains(gains: dict[str, Any]) -> bool:
-    """Whether ``gains`` (a run record's) are the project's shipped PD gains of either vehicle."""
+    """Whether ``gains`` (a run record's) are the project's shipped PD gains of either vehicle; a record
+    that does not give every gain is not judged (True)."""
     from dataclasses import asdict
 
     from controller_nodes.pd import PDGains
 
-    return any(gains == asdict(PDGains.default(tail)) for tail in (False, True))
+    shipped = [asdict(PDGains.default(tail)) for tail in (False, True)]
+    return not set(shipped[0]) <= set(gains) or any(gains == s for s in shipped)
 
 
 def _policy_of(desc: Any) -> dict[str, Any] | None:
@@ -239,6 +235,16 @@ def _swap_summary(swap: Any) -> dict[str, Any] | None:
     desc = swap.get("controller")
     return {"at": swap.get("at"), "to": swap.get("to"),
             "controller": controller_type(desc), "policy": _policy_of(desc)}
+
+
+# INTERFACES.md's keys of `birotor eval --json` (its "at least"): an input that cannot be read has them too, null.
+CONTRACT_KEYS = ("settling_time_x", "settling_time", "steady_state_error", "total_reward", "terminated", "duration")
+
+
+def unreadable(path: str, error: str) -> dict[str, Any]:
+    """The ``birotor eval --json`` object of an input that could not be read: ``file``, ``error`` and
+    INTERFACES.md's keys, null (one object per input, and the same keys in each)."""
+    return {"file": path, "error": error, **dict.fromkeys(CONTRACT_KEYS)}
 
 
 def evaluated(result: dict[str, Any]) -> bool:
@@ -278,7 +284,7 @@ def evaluate(run: Run) -> dict[str, Any]:
     t = run.state.t
     states = run.state.values
     errors = error_states(states, goal)
-    dt = run.dt if run.dt is not None else _median_step(t)
+    dt = run.dt if run.dt is not None else (median_step(run.state.t_ns) or SimConfig().dt)
     origin, start = _run_start(run, dt, problems)
     out["duration"] = float(t[-1] - origin)
     out["steps"] = int(len(t) - 1)
@@ -335,10 +341,12 @@ def evaluate(run: Run) -> dict[str, Any]:
     return out
 
 
-def _median_step(t: np.ndarray) -> float:
-    steps = np.diff(np.asarray(t, dtype=float))
+def median_step(t_ns: np.ndarray) -> float | None:
+    """The median positive step (s) between stamps (ns), None without one: a run's control step when
+    its record does not say (every state is one step; runlog.reader's checks, and :func:`evaluate`)."""
+    steps = np.diff(np.asarray(t_ns, dtype=np.int64))
     steps = steps[steps > 0]
-    return float(np.median(steps)) if steps.size else SimConfig().dt
+    return float(np.median(steps)) / 1e9 if steps.size else None
 
 
 def _run_start(run: Run, dt: float, problems: list[str]) -> tuple[float, np.ndarray]:

@@ -8,7 +8,7 @@ torque ``(f_r - f_l) d`` and the tail torque command. matplotlib's Agg backend: 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -16,12 +16,14 @@ if TYPE_CHECKING:
     from runlog.reader import Run
 
 
-def plot_run(run: Run, out_dir: str | Path, stem: str | None = None) -> list[Path]:
+def plot_run(run: Run, out_dir: str | Path, stem: str | None = None,
+             metrics: dict[str, Any] | None = None) -> list[Path]:
     """Write ``<stem>_states.png``, ``<stem>_angles.png``, ``<stem>_commands.png``; return their paths.
 
     ``stem`` defaults to the run file's stem; ``birotor eval`` passes a longer one when two runs
     given together share a file name (``exp1/pd.mcap`` and ``exp2/pd.mcap``), and one with a numeric
-    suffix when two would still write the same files (``birotor.commands.evaluate.plot_stems``)."""
+    suffix when two would still write the same files (``birotor.commands.evaluate.plot_stems``).
+    ``metrics``: the run's :func:`runlog.metrics.evaluate` result, if the caller has it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -36,7 +38,8 @@ def plot_run(run: Run, out_dir: str | Path, stem: str | None = None) -> list[Pat
         return written
     from runlog.metrics import GAP_STEPS, SETTLING_FRACTION, controller_name, evaluate
 
-    metrics = evaluate(run)  # the band and the settling instant as eval gives them (a lost start, holes)
+    if metrics is None:  # the band and the settling instant as eval gives them (a lost start, holes)
+        metrics = evaluate(run)
     t, x = _broken_at_holes(run.state.t, run.state.values, GAP_STEPS * (run.dt or 0.0))
     gx, gy = run.goal
     note = " (partial)" if run.partial else ""

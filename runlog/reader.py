@@ -111,7 +111,7 @@ from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
 from runlog.metadata import controller_type, vehicle_from_metadata
-from runlog.metrics import GAP_STEPS  # message steps the times either side of a skipped span may be apart
+from runlog.metrics import GAP_STEPS, median_step  # (GAP_STEPS: the steps a skipped span's neighbours may be apart)
 from runlog.writer import ROSBAG2_RECORD, RUN_RECORD, decode_metadata
 from sim_node import ros_messages as rm
 from sim_node.params import MAX_DURATION_S, SimConfig, VehicleParams, is_number
@@ -1148,10 +1148,9 @@ def _control_step(run: Run) -> tuple[float, str | None]:
     dt, problem = _metadata_dt(run.metadata, run.metadata_not_json)
     if dt is not None:
         return dt, None
-    steps = np.diff(run.state.t_ns)
-    steps = steps[steps > 0]
-    if steps.size:
-        dt, source = float(np.median(steps)) / NS_PER_S, "the median step of the state stamps"
+    dt = median_step(run.state.t_ns)
+    if dt is not None:
+        source = "the median step of the state stamps"
     else:
         dt, source = SimConfig().dt, "the simulator's default"
     return dt, None if problem is None else f"{problem}: the control step is taken as {source}, {dt:g} s"
@@ -1245,15 +1244,28 @@ def _jumps_back(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> list[
     return out
 
 
+LATE_ROWS = 10  # a jump back this few rows after another is a previous run's late message, not a new run
+
+
+def _run_starts(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> list[int]:
+    """Where (file order) each later run of the simulator begins in a series: its marked jumps back in
+    time (:func:`_jumps_back`), those within ``LATE_ROWS`` of the one before dropped (a command of the
+    previous run logged after the new run's first: ``[5.98, 5.99, 0, 6.00, 0.01]`` begins at the 0)."""
+    starts: list[int] = []
+    for i in _jumps_back(t, marks, dt):
+        if not starts or i - starts[-1] > LATE_ROWS:
+            starts.append(i)
+    return starts
+
+
 def _last_run_start(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> int:
-    """Where (file order) the last run of the simulator begins in a series: at its last marked jump back
-    in time (:func:`_jumps_back`); 0 without one."""
-    jumps = _jumps_back(t, marks, dt)
-    return jumps[-1] if jumps else 0
+    """Where (file order) the last run of the simulator begins in a series (:func:`_run_starts`); 0 without."""
+    starts = _run_starts(t, marks, dt)
+    return starts[-1] if starts else 0
 
 
 def _runs_in(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> int:
-    return len(_jumps_back(t, marks, dt)) + 1
+    return len(_run_starts(t, marks, dt)) + 1
 
 
 def _time_jumps(other: dict[str, dict[str, str]]) -> list[tuple[int, int]]:

@@ -503,9 +503,11 @@ class SimCore:
         then every 0.1 s, not at every step (a report costs the sim ~0.7 ms, while it is behind already;
         the counters carry every step's)."""
         now = self.now_ns
-        if self.done or now >= self._next_diag_ns or (self.problem_this_step and now >= self._next_problem_ns):
+        problem = self.problem_this_step and now >= self._next_problem_ns
+        if self.done or now >= self._next_diag_ns or problem:
             self._next_diag_ns = now + self._diag_period_ns
-            self._next_problem_ns = now + PROBLEM_REPORT_GAP_NS
+            if problem:  # (a periodic report does not delay the next problem's)
+                self._next_problem_ns = now + PROBLEM_REPORT_GAP_NS
             return True
         return False
 

@@ -179,7 +179,7 @@ def test_a_large_run_file_is_announced_before_it_is_read(tmp_path: Path, capsys,
     ["rollout", "--controller", "pd", "--duration", "3000", "--out", "{out}/run.mcap"],
     ["tune-pd", "--particles", "4", "--iterations", "1000", "--nm-evals", "10", "--starts", "2", "--workers", "1",
      "--out", "{out}/gains.yaml"],
-    ["cases", "2", "--controllers", "pd", "--vehicles", "no_tail", "--jobs", "1", "--no-plots", "--out", "{out}/c2"],
+    ["cases", "2", "--controllers", "pd", "--vehicles", "no_tail", "--jobs", "2", "--no-plots", "--out", "{out}/c2"],
 ], ids=["rollout", "tune-pd", "cases"])
 def test_sigterm_cleans_up_as_ctrl_c_does(tmp_path: Path, argv: list[str]) -> None:
     """A student's walkthrough (2026-12-22): `kill -TERM` (or `timeout`) left hidden staging folders

@@ -428,7 +428,7 @@ def test_a_run_whose_figures_fail_keeps_its_metrics(good: Path, tmp_path: Path, 
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     import runlog.plots
 
-    def failing(run: Any, out_dir: Any, stem: str | None = None) -> list[Path]:
+    def failing(run: Any, out_dir: Any, stem: str | None = None, metrics: Any = None) -> list[Path]:
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(runlog.plots, "plot_run", failing)
@@ -595,3 +595,24 @@ def test_a_file_name_that_is_not_utf8_gets_its_figures(good: Path, tmp_path: Pat
     assert len(list((tmp_path / "plots").glob("lat*_states.png"))) == 1
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err and "lat\ufffd.mcap" in captured.out
+
+
+def test_a_late_message_of_the_previous_run_is_not_a_new_run() -> None:
+    """The review of 2026-12-22: a command of the previous run logged after the new run's first one made
+    a second jump back, and the cut there dropped the new run's first command."""
+    from runlog.reader import _last_run_start
+
+    t = (np.array([5.98, 5.99, 0.0, 6.00, 0.01, 0.02]) * 1e9).astype(np.int64)
+    assert _last_run_start(t, [(5_990_000_000, 0)], 0.01) == 2
+    assert _last_run_start(t, [], 0.01) == 0  # no mark: nothing is cut
+
+
+def test_figures_leave_holes_blank() -> None:
+    """No line is drawn across states that were not recorded: a NaN row inside each hole."""
+    from runlog.plots import _broken_at_holes
+
+    t = np.array([0.0, 0.01, 0.02, 0.5, 0.51])
+    x = np.arange(10.0).reshape(5, 2)
+    tb, xb = _broken_at_holes(t, x, 0.015)
+    assert np.isnan(tb[3]) and np.all(np.isnan(xb[3])) and len(tb) == 6
+    np.testing.assert_array_equal(np.delete(xb, 3, axis=0), x)

@@ -199,12 +199,56 @@ def test_lockstep_a_dead_active_source_falls_back_to_the_backup_that_answered() 
     assert h.tags()[-1] == 3 * STEP
     h.now = 0.3  # now b dies too: its answer was forwarded, so its silence counts
     assert h.core.update() and h.core.active is None and h.reasons[-1] == "no source alive"
-    # realtime: two sources that die together are both dead (neither holds an answer not forwarded)
+    # two sources that die together are both dead (neither holds an answer not forwarded)
     r = Harness()
     r.answer("a", 0)
     r.answer("b", 0)
     r.now = 0.1
     assert r.core.update() and r.core.active is None
+
+
+def test_the_backup_a_fallback_forwards_gets_a_full_timeout_for_the_next_state() -> None:
+    """Found under load in the lockstep SIGKILL flight: b's waiting answer was forwarded at the fallback,
+    but its silence still counted from that answer, so the next check, before b's answer to the newly
+    released state came, found it dead (`no source alive`, then `selected`)."""
+    h = Harness()
+    h.answer("a", 0)
+    h.answer("b", 0)
+    h.answer("b", 1)  # a never answers state 1
+    h.now = 0.2
+    assert h.core.update() and h.core.active == "b" and h.tags() == [0, STEP]
+    h.now = 0.24  # b's answer to state 2 not here yet: b is still alive (its clock started at the forward)
+    assert not h.core.update() and h.core.active == "b"
+    h.answer("b", 2)
+    assert h.tags()[-1] == 2 * STEP and h.switches == [(None, "a"), ("a", "b")]
+
+
+def test_a_waiting_answer_keeps_no_source_alive_after_an_untagged_forward() -> None:
+    """The review of 2026-12-22: the forwarded tag does not move with an untagged source, so a tagged
+    backup silent for 10 s stayed `alive` (and a fallback to it forwarded its 10 s old answer)."""
+    h = Harness(select="b")
+    for k in (0, 1):  # b flies first, tagged
+        h.answer("b", k)
+    assert h.core.forwarded == STEP
+    assert h.core.select("a") == ""
+    h.core.on_thrust("a", cdr.float64_array2(1.0, 1.0, None))  # a (untagged) takes over
+    assert h.core.active == "a"
+    h.answer("b", 2)  # b's last answer, then it dies
+    h.now = 10.0
+    h.core.on_thrust("a", cdr.float64_array2(1.0, 1.0, None))
+    assert h.core.status()[2]["alive.b"] == "false"
+
+
+def test_a_tail_torque_sent_for_a_new_run_is_kept_at_its_start() -> None:
+    """The review of 2026-12-22: a's tail torque for the new run's state 0, sent before b's answer to
+    state 0 started the run, was dropped with a's answers of the previous run."""
+    h = Harness(tail=True)
+    h.answer("a", 0, tail=0.1)
+    h.answer("a", 1, tail=0.2)
+    h.core.on_tail("a", cdr.float64(0.7))  # a reset: a's torque for the new state 0 ...
+    h.answer("b", 0)  # ... then b's answer to state 0 starts the new run
+    h.core.on_thrust("a", cdr.float64_array2(1.0, 1.0, 0))
+    assert h.out[-1] == (cdr.float64(0.7), 0)
 
 
 def test_a_report_once_a_second_of_sim_time() -> None:

@@ -358,7 +358,7 @@ def test_compute_is_the_law_written_out_for_any_input_type(tail: bool) -> None:
 
 
 @TAILS
-def test_a_downward_demand_asks_for_a_level_body(tail: bool) -> None:
+def test_a_pure_vertical_step_from_above_keeps_the_body_level(tail: bool) -> None:
     """From (0, 3) f_y,des < 0: its angle was beyond +-90 deg, clipped to +-theta_max by the sign of a
     near-zero f_x,des, so the desired tilt flipped between the limits (walkthrough 2026-12-22: 0.59 rad
     of tilt, 2.55 s to settle, a sideways drift). Now: no tilt, no drift; a horizontal demand still tilts."""

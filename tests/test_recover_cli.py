@@ -142,12 +142,17 @@ def test_eval_of_a_missing_file_says_no_such_file_as_recover_does(
     captured = capsys.readouterr()
     assert captured.err.splitlines() == [
         f"birotor eval: error: {missing}: no such file",
-        f"birotor eval: error: {tmp_path}: is a directory, not a run file",
+        f"birotor eval: error: {tmp_path}: a folder with no .mcap file in it",
         f"birotor eval: error: {under_a_file}: no such file",
     ]
     assert run2.name in captured.out and "settling_time_x" in captured.out  # the good run is still evaluated
     assert main(["eval", "--json", str(missing)]) == 1
     captured = capsys.readouterr()
-    assert captured.out == "" and captured.err == f"birotor eval: error: {missing}: no such file\n"
+    assert captured.err == f"birotor eval: error: {missing}: no such file\n"
+    import json
+
+    (obj,) = [json.loads(line) for line in captured.out.splitlines()]  # one object per input, the keys null
+    assert obj["file"] == str(missing) and obj["error"] == "no such file" and obj["settling_time_x"] is None \
+        and obj["total_reward"] is None and "duration" in obj
     assert main(["recover", str(missing)]) == 1  # the same words
     assert _one_error_line(capsys) == f"birotor recover: error: {missing}: no such file"

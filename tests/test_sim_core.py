@@ -464,3 +464,11 @@ def test_a_run_of_problem_steps_is_reported_at_its_first_and_then_every_0_1_s() 
         core.step()
     core.late()  # a lone problem after a quiet while: at once
     assert core.diagnostics_due()
+    core.problem_this_step = False
+    for _ in range(200):  # to just after a periodic report ...
+        core.step()
+        if core.diagnostics_due():
+            break
+    core.step()
+    core.late()  # ... a problem is still reported at once (the review of 2026-12-22: it waited 0.1 s)
+    assert core.diagnostics_due()

@@ -385,7 +385,7 @@ def test_resume_applies_the_new_hyperparameters_and_records_what_was_used(tmp_pa
     assert not (tmp_path / "c").exists()
 
 
-def test_resume_keeps_the_checkpoint_runs_settings_unless_given(tmp_path, capsys):
+def test_resume_keeps_the_checkpoint_runs_settings_unless_given(tmp_path, capsys, monkeypatch):
     """As PPO.load keeps a saved model's settings: `train --resume RUN` alone continues the run as it was
     configured (strategy, gamma, schedule, worlds, seed, budget ...); an option given replaces the run's
     (--target-kl off too); --timesteps replaces --budget; --init is never taken over."""
@@ -425,6 +425,20 @@ def test_resume_keeps_the_checkpoint_runs_settings_unless_given(tmp_path, capsys
     err = capsys.readouterr().err
     assert "carries no record of its run" in err and "give --strategy" in err and err.count("\n") == 1
     assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()
+    # without --out: in place, in the checkpoint run's own folder (not the default folder of its options);
+    # --budget replaces the run's --timesteps
+    assert cli.main(["train", "--resume", str(tmp_path / "a"), "--budget", "0.0002", "--no-progress"]) == 0
+    record = _strict_json(tmp_path / "a" / "config.json")
+    assert (record["budget"], record["timesteps"], record["gamma"]) == (0.0002, None, 0.995)
+    assert record["resumed_from"]["timesteps"] == 512 and record["trained_timesteps"] == 2048
+    # --init is not taken over: a pd-initialized run resumes from its checkpoint, it is not cloned again
+    from birotor.commands import train as train_cmd
+    from training import ppo
+
+    prior = {**record, "init": "pd"}
+    monkeypatch.setattr(ppo, "read_checkpoint", lambda path: ({}, prior, "its config"))
+    settings, run_dir = train_cmd._with_checkpoint_settings({}, tmp_path / "a" / "final_model.zip", ppo)
+    assert "init" not in settings and settings["gamma"] == 0.995 and run_dir == tmp_path / "a"
 
 
 def test_resuming_a_finished_checkpoint_says_so_and_rewrites_nothing(tmp_path, capsys):

@@ -146,7 +146,7 @@ def table(results: list[dict[str, Any]]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runlog.metrics import evaluate, evaluated
+    from runlog.metrics import evaluate, evaluated, unreadable
     from runlog.reader import read_run
     from training.export import json_safe
 
@@ -161,12 +161,16 @@ def run(args: argparse.Namespace) -> int:
         if args.json:
             text = str(error)
             text = text[len(f"{path}: "):] if text.startswith(f"{path}: ") else text
-            print(json.dumps({"file": str(path), "error": text}), flush=True)
+            print(json.dumps(unreadable(str(path), text)), flush=True)
 
     runs = expand_folders(args.runs)
     for path, stem in zip(runs, plot_stems(runs), strict=True):
         if path.is_dir():  # (one with .mcap files in it was replaced by them)
-            fail(path, "a folder with no .mcap file in it")
+            try:
+                next(iter(path.iterdir()), None)
+                fail(path, "a folder with no .mcap file in it")
+            except OSError as exc:
+                fail(path, f"a folder that cannot be read ({exc.strerror or exc})")
             failed += 1
             continue
         try:
@@ -199,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
             from runlog.plots import plot_run
 
             try:
-                result["plots"] = [str(p) for p in plot_run(run_data, args.plots, stem=stem)]
+                result["plots"] = [str(p) for p in plot_run(run_data, args.plots, stem=stem, metrics=result)]
             except Exception as exc:  # matplotlib or the disk: the run's metrics stand, its figures failed
                 if not isinstance(exc, OSError):  # not the disk: matplotlib's or our bug, whose traceback helps
                     traceback.print_exc(file=sys.stderr)
@@ -220,7 +224,10 @@ def expand_folders(paths: list[Path]) -> list[Path]:
     folder holds its MCAP file beside ``metadata.yaml``); a folder without any is kept (and reported)."""
     out: list[Path] = []
     for p in paths:
-        found = sorted(c for c in p.iterdir() if c.suffix == ".mcap" and c.is_file()) if p.is_dir() else []
+        try:
+            found = sorted(c for c in p.iterdir() if c.suffix == ".mcap" and c.is_file()) if p.is_dir() else []
+        except OSError:  # unreadable: kept, and reported as the folder it is
+            found = []
         out += found or [p]
     return out
 

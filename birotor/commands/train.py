@@ -141,9 +141,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                              "folder OUT: its checkpoint with the most steps) to --timesteps. Every option not given "
                              "is the checkpoint run's (its record: in the checkpoint, or config.json beside it), as "
                              "PPO.load keeps a model's settings; of those given, --strategy, --tail, --obs, --sde and "
-                             "--log-std-init must be the run's, the others apply from the first update on. With "
-                             "--out the run's own folder (the default for a run that had the default) the run goes "
-                             "on in place")
+                             "--log-std-init must be the run's, the others apply from the first update on. Without "
+                             "--out (or with --out the run's own folder) the run goes on in place, in the "
+                             "checkpoint run's folder")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bar (the [train] log lines every 200k steps stay)")
 
@@ -168,13 +168,16 @@ def _given_settings(args: argparse.Namespace, names: dict[str, str]) -> dict[str
     return given
 
 
-def _with_checkpoint_settings(given: dict[str, Any], resume: Path, ppo: Any) -> dict[str, Any]:
+def _with_checkpoint_settings(given: dict[str, Any], resume: Path, ppo: Any) -> tuple[dict[str, Any], Path | None]:
     """``given`` completed with the settings of the run that wrote the ``--resume`` checkpoint, as
     ``PPO.load`` keeps a model's: every option not given is that run's (its record, stored in the
     checkpoint or ``config.json`` beside it), except ``--init`` (a resume continues a policy, it clones
-    none). ``--timesteps`` and ``--budget`` go together: giving either replaces both. Says what it took."""
+    none). ``--timesteps`` and ``--budget`` go together: giving either replaces both. Says what it took.
+    Also the checkpoint run's folder (None for a checkpoint with no record of its run): a resume without
+    ``--out`` goes on there, in place, whatever folder the run was given."""
     checkpoint = ppo.resume_from_folder(resume) if Path(resume).is_dir() else Path(resume)
     data, prior, source = ppo.read_checkpoint(checkpoint)
+    run_dir = ppo.checkpoint_run_dir(checkpoint) if prior is not None else None
     if prior is None:  # (an older checkpoint, or one trained elsewhere): only what SB3's own data says
         kwargs = data.get("policy_kwargs")
         prior = {"use_sde": bool(data.get("use_sde", False))}
@@ -192,7 +195,7 @@ def _with_checkpoint_settings(given: dict[str, Any], resume: Path, ppo: Any) -> 
     if taken:
         print(f"[train] --resume: the options not given are the checkpoint run's ({source}): "
               + (f"{', '.join(shown)}, the others at their defaults" if shown else "all at their defaults"), flush=True)
-    return {**given, **taken}
+    return {**given, **taken}, run_dir
 
 
 class _StoppedBeforeStart(Exception):
@@ -239,9 +242,10 @@ def run(args: argparse.Namespace) -> int:
 
     given = _given_settings(args, ppo.OPTION_NAMES)
     settings = dict(given)
+    run_dir: Path | None = None  # with --resume and no --out: the checkpoint run's own folder (in place)
     if args.resume is not None and given.get("init") != "pd":  # (--init pd with --resume: train's error)
-        settings = _with_checkpoint_settings(given, args.resume, ppo)
-    elif "strategy" not in given:
+        settings, run_dir = _with_checkpoint_settings(given, args.resume, ppo)
+    elif args.resume is None and "strategy" not in given:
         args._parser.error("the following arguments are required: --strategy (except with --resume)")
     # Contradictory options (--budget with --timesteps, --sde-sample-freq without --sde, --init pd with
     # --resume) are refused by TrainConfig and train, before anything is written: one-line errors, TrainConfig's
@@ -255,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise ValueError(_name_options(str(exc), ppo.OPTION_NAMES)) from None
-    out = args.out or Path("runs/train") / (
+    out = args.out or run_dir or Path("runs/train") / (
         f"{config.strategy}_{'tail' if config.tail else 'notail'}_{config.obs.replace('+', '_')}"
         f"{'_pdinit' if config.init == 'pd' else ''}{'_sde' if config.use_sde else ''}_s{config.seed}"
     )
