@@ -114,6 +114,17 @@ def _cuts_since(diags: list[dict[str, str]], step: int, until: int | None = None
     return (int(diags[-1]["motor_cut_steps"]) if until is None else at(until)) - at(step)
 
 
+def _start_two_controllers(g: Graph, out: Path, names: list[str], timeout: float, sim: dict[str, Any]) -> None:
+    """PD controllers ``names`` through the mux (each source ``timeout`` s), the recorder into ``out`` and
+    the sim from (0.5, 0) with ``sim``'s parameters, waiting for every reader and exiting when done."""
+    for name in names:
+        g.start_node("controller", name, {"use_sim_time": True, "output": f"controllers/{name}/cmd"})
+    g.start_node("mux", "mux", {"sources": names, **{f"{n}.timeout": timeout for n in names}})
+    g.start_node("recorder", "recorder", {"out": str(out)})
+    g.start_node("sim", "sim", {"start": [0.5, 0.0], "wait_for_subscribers": len(names) + 1, "wait_for_recorder": True,
+                                "settle_time": SETTLE, "exit_when_done": True, **sim})
+
+
 # --- 1. a controller SIGKILLed mid-flight, with a fallback source, then the fallback too ----------------
 @pytest.fixture(scope="module")
 def controller_kills(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
@@ -124,14 +135,8 @@ def controller_kills(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]
     out = tmp / "run.mcap"
     names = ["a", "b"]
     with _new_graph(tmp / "logs") as g:
-        for name in names:
-            g.start_node("controller", name, {"use_sim_time": True, "output": f"controllers/{name}/cmd"})
         # realtime: the mux's source timeout is 5 steps (birotor fly's realtime value)
-        g.start_node("mux", "mux", {"sources": names, **{f"{n}.timeout": 0.05 for n in names}})
-        g.start_node("recorder", "recorder", {"out": str(out)})
-        g.start_node("sim", "sim", {"mode": "realtime", "duration": 10.0, "start": [0.5, 0.0],
-                                    "wait_for_subscribers": len(names) + 1, "wait_for_recorder": True,
-                                    "settle_time": SETTLE, "exit_when_done": True, "command_timeout": 0.1})
+        _start_two_controllers(g, out, names, 0.05, {"mode": "realtime", "duration": 10.0, "command_timeout": 0.1})
         # The kills are timed from the mux's first forward ("-> a" in its log), not from "running
         # realtime": the realtime clock starts only at the first accepted command, and in CI
         # (2026-12-17) a killed 1 s after "running realtime" died before step 10, so the switch gap
@@ -219,15 +224,9 @@ def test_lockstep_killed_controller_falls_back_without_a_late_step(tmp_path: Pat
     out = tmp_path / "run.mcap"
     names = ["a", "b"]
     with _new_graph(tmp_path / "logs") as g:
-        for name in names:
-            g.start_node("controller", name, {"use_sim_time": True, "output": f"controllers/{name}/cmd"})
-        g.start_node("mux", "mux", {"sources": names, **{f"{n}.timeout": 0.5 for n in names}})
-        g.start_node("recorder", "recorder", {"out": str(out)})
         # 120 s of sim time: several wall seconds at any speed seen, so that a is killed mid-run, and the
         # run ends with the sim's `finished` (after which the mux judges no silence)
-        g.start_node("sim", "sim", {"mode": "lockstep", "duration": 120.0, "start": [0.5, 0.0],
-                                    "lockstep_timeout": 1.0, "wait_for_subscribers": len(names) + 1,
-                                    "wait_for_recorder": True, "settle_time": SETTLE, "exit_when_done": True})
+        _start_two_controllers(g, out, names, 0.5, {"mode": "lockstep", "duration": 120.0, "lockstep_timeout": 1.0})
         _wait_log(g, "sim", "running lockstep")
         _wait_log(g, "mux", "-> a")
         time.sleep(0.5)
