@@ -419,27 +419,25 @@ def _map(fn: Callable, items: Sequence, jobs: int, progress: Callable[[int], Non
         return results
     # fork: the children inherit the loaded modules (no second ROS wheel bootstrap, no re-import).
     # One item a task (a rollout or a file, 10-100 ms: the overhead is small) and workers that leave the
-    # signals to the parent, which stops them: an interrupt then loses at most the items running.
+    # signals to the parent: an interrupt then waits for the items running only.
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("fork"), initializer=_worker_signals)
     try:
         for result in pool.map(fn, items):
             results.append(result)
             progress(len(results))
-    except BaseException:
-        # The items not yet started are dropped and the running ones stopped (the `with` form's shutdown
-        # ran every submitted item first; workers that had inherited the parent's SIGTERM handler ran on).
-        workers = list(getattr(pool, "_processes", {}).values())  # (no public way to stop them)
-        pool.shutdown(wait=False, cancel_futures=True)
-        for worker in workers:
-            worker.terminate()
-        raise
-    pool.shutdown()
+    finally:
+        # On an interrupt the items not yet started are dropped (the `with` form's shutdown ran every
+        # submitted one first, and workers that had inherited the parent's SIGTERM handler ran on).
+        # Stopping the running ones too broke the pool, and Python 3.11's executor then printed an
+        # InvalidStateError traceback for the cancelled items (seen under load).
+        pool.shutdown(wait=True, cancel_futures=True)
     return results
 
 
 def _worker_signals() -> None:
-    """A case's pool worker: Ctrl-C is the parent's to handle (ignored here), SIGTERM ends the worker
-    (the default; not the parent's handler, inherited by the fork, that raises where the worker stands)."""
+    """A case's pool worker: Ctrl-C (which reaches the whole process group) is the parent's to handle,
+    and SIGTERM ends the worker (the default, not the parent's handler inherited by the fork, which
+    raised where the worker stood and let it run on): a worker stays killable should its parent die."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 

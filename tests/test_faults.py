@@ -166,18 +166,18 @@ def test_killed_controller_with_fallback_the_mux_switches_and_the_vehicle_settle
     run, diags, last_cmd = controller_kills["run"], controller_kills["diags"], controller_kills["last_cmd"]
     assert "active source: a -> b" in controller_kills["mux_log"]
     assert not run.partial, run.problems
-    # Unanswered states: the first one or two (before the first answer) and the switch gap
-    # (the 0.05 s source timeout + the mux's 0.01 s poll: ~6 steps; more on a loaded machine), the
-    # longest run of them; a loaded machine may leave a few more here and there (realtime: a stalled
-    # controller's answer comes after its step), not part of the switch.
+    # Unanswered states: the first one or two (before the first answer) and the switch gap (the 0.05 s
+    # source timeout + the mux's 0.01 s poll: ~6 steps; more on a loaded machine), the run that begins
+    # after the mux's a -> b report, which carries the newest tag it had (a's last answer). A loaded
+    # machine may leave more here and there (realtime: a stalled controller's answer comes after its
+    # step), not part of the switch: beside two busy loops once a run of 18 after the switch's 6 (the
+    # test took the longest run for the switch's then, 2026-12-22).
     runs = _runs([k for k in _unanswered(run) if 10 < k < last_cmd])
     assert runs, "no switch gap"
-    gap = max(runs, key=len)
-    assert 1 <= len(gap) <= 25, runs
-    assert sum(len(r) for r in runs) - len(gap) <= 10, runs
-    # ... and it is the switch's: the mux's a -> b report carries the newest tag it had (a's last answer)
     (switch,) = _switch_steps(controller_kills["out"], "timeout fallback")
-    assert abs(switch - (gap[0] - 1)) <= 2, (switch, gap)
+    gap = next((r for r in runs if abs(switch - (r[0] - 1)) <= 2), None)
+    assert gap is not None and 1 <= len(gap) <= 25, (switch, runs)
+    assert sum(len(r) for r in runs) - len(gap) <= 30, runs
     assert np.all(np.isfinite(run.state.values))
     settled = run.state.values[last_cmd]  # b flew it to the goal before it was killed in turn
     assert last_cmd > gap[-1] + 100
