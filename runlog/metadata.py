@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from runlog.writer import software_version
-from sim_node.params import SimConfig, VehicleParams
+from sim_node.params import SimConfig, VehicleParams, is_number
 
 MODES = ("rollout", "ros_graph")
 
@@ -87,6 +87,15 @@ def vehicle_from_metadata(metadata: Mapping[str, Any]) -> VehicleParams:
     if not isinstance(values, dict):
         raise ValueError("run metadata has no 'vehicle' entry")
     return VehicleParams.from_dict(values)
+
+
+def start_state_of(metadata: Mapping[str, Any], dim: int | None) -> list[float] | None:
+    """The run record's ``start``: a state vector (``dim`` finite numbers; any number of them for
+    ``dim`` None), else None (absent or unusable: ``runlog.reader`` reports a bad one)."""
+    start = metadata.get("start")
+    if isinstance(start, list) and start and all(is_number(v) for v in start) and (dim is None or len(start) == dim):
+        return [float(v) for v in start]
+    return None
 
 
 def controller_type(desc: Any) -> str | None:

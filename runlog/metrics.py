@@ -30,13 +30,14 @@ run none of whose steps had a command has no ``total_reward`` (``None``).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import PurePath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from runlog.metadata import controller_type
+from runlog.metadata import controller_type, start_state_of
 from sim_node.params import SimConfig, VehicleParams, is_number
 from sim_node.task import normalized_action, out_of_box, reward
 
@@ -72,15 +73,20 @@ def settling_time_x(
     return settling_time(times, e, fraction * abs(float(e[0])))
 
 
-def normalized_position_error(positions: np.ndarray, goal: Sequence[float] = (0.0, 0.0)) -> np.ndarray | None:
-    """``|p(t) - g| / |p(0) - g|`` for positions (N, 2); ``None`` if the run starts at the goal."""
+def normalized_position_error(positions: np.ndarray, goal: Sequence[float] = (0.0, 0.0),
+                              start: Sequence[float] | np.ndarray | None = None) -> np.ndarray | None:
+    """``|p(t) - g| / |p(0) - g|`` for positions (N, 2), ``p(0)`` the first position or ``start``
+    ([p_x, p_y, ...]: a run whose first state was not recorded, :func:`evaluate`); ``None`` if the
+    run starts at the goal."""
     p = np.asarray(positions, dtype=float)
     if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] == 0:
         raise ValueError(f"positions must have shape (N, 2), got {p.shape}")
-    d = np.linalg.norm(p - np.asarray(goal, dtype=float), axis=1)
-    if d[0] == 0.0:
+    g = np.asarray(goal, dtype=float)
+    d = np.linalg.norm(p - g, axis=1)
+    d0 = d[0] if start is None else float(np.linalg.norm(np.asarray(start[:2], dtype=float) - g))
+    if d0 == 0.0:
         return None
-    return d / d[0]
+    return d / d0
 
 
 def settling_time_normalized(
@@ -195,12 +201,19 @@ def controller_name(desc: Any) -> str:
 def _shipped_pd_gains(gains: dict[str, Any]) -> bool:
     """Whether ``gains`` (a run record's) are the project's shipped PD gains of either vehicle; a record
     that does not give every gain is not judged (True)."""
+    shipped = _shipped_gains_records()
+    return not set(shipped[0]) <= set(gains) or any(gains == s for s in shipped)
+
+
+@functools.cache
+def _shipped_gains_records() -> tuple[dict[str, Any], ...]:
+    """The shipped gains of both vehicles as run records hold them (read once: ``controller_name``
+    runs per run, 400 times in a Case 2)."""
     from dataclasses import asdict
 
     from controller_nodes.pd import PDGains
 
-    shipped = [asdict(PDGains.default(tail)) for tail in (False, True)]
-    return not set(shipped[0]) <= set(gains) or any(gains == s for s in shipped)
+    return tuple(asdict(PDGains.default(tail)) for tail in (False, True))
 
 
 def _policy_of(desc: Any) -> dict[str, Any] | None:
@@ -217,8 +230,8 @@ def controller_label(metadata: dict[str, Any]) -> str:
     label = controller_name(metadata.get("controller"))
     swap = metadata.get("swap")
     if isinstance(swap, dict):
-        at = swap.get("at")
-        when = f" from {at:g} s" if is_number(at) and at >= 0 else ""
+        at = swap_time(metadata)
+        when = f" from {at:g} s" if at is not None else ""
         to = swap.get("controller")
         first = metadata.get("controller")
         other = controller_name(to)
@@ -227,6 +240,13 @@ def controller_label(metadata: dict[str, Any]) -> str:
             other = "pd with other gains"  # (PD to PD: what tells the two apart)
         label += f", then {other}{when}"
     return label
+
+
+def swap_time(metadata: dict[str, Any]) -> float | None:
+    """The run record's swap time (``swap.at``, sim s), None without a usable one (the reader reports it)."""
+    swap = metadata.get("swap")
+    at = swap.get("at") if isinstance(swap, dict) else None
+    return float(at) if is_number(at) and at >= 0 else None
 
 
 def _swap_summary(swap: Any) -> dict[str, Any] | None:
@@ -291,7 +311,6 @@ def evaluate(run: Run) -> dict[str, Any]:
     out["start"] = [float(v) for v in start]
     # Bands relative to a zero offset are empty: say why the figures are null, not "never settles".
     offset_x = float(start[0] - goal[0])
-    offset = float(np.hypot(start[0] - goal[0], start[1] - goal[1]))
     if offset_x == 0.0:
         problems.append("p_x starts at the goal: settling_time_x is undefined (a band of 2 % of 0 m)")
     else:
@@ -299,11 +318,11 @@ def evaluate(run: Run) -> dict[str, Any]:
             t, errors[:, 0], SETTLING_FRACTION * abs(offset_x), origin, GAP_STEPS * dt)
         if unseen:
             problems.append(f"settling_time_x is unknown: p_x {unseen}")
-    if offset == 0.0:
+    normalized = normalized_position_error(states[:, :2], goal, start)
+    if normalized is None:
         problems.append("the start is the goal: settling_time is undefined (|p(0) - g| = 0)")
     else:
-        out["settling_time"], unseen = settling_in_record(
-            t, np.hypot(errors[:, 0], errors[:, 1]) / offset, SETTLING_FRACTION, origin, GAP_STEPS * dt)
+        out["settling_time"], unseen = settling_in_record(t, normalized, SETTLING_FRACTION, origin, GAP_STEPS * dt)
         if unseen:
             problems.append(f"settling_time is unknown: |p - g| / |p(0) - g| {unseen}")
     out["terminated"] = bool(np.any(out_of_box(errors)))
@@ -356,9 +375,8 @@ def _run_start(run: Run, dt: float, problems: list[str]) -> tuple[float, np.ndar
     t0, first = float(run.state.t[0]), run.state.values[0]
     if t0 <= 0.5 * dt:
         return t0, first
-    start = run.metadata.get("start")
-    dim = first.shape[0]
-    if isinstance(start, list) and len(start) == dim and all(is_number(v) for v in start):
+    start = start_state_of(run.metadata, first.shape[0])
+    if start is not None:
         problems.append(f"the first state recorded is at {t0:.2f} s: the figures count from the run's start at 0 s, "
                         "from the run record's start state")
         return 0.0, np.asarray(start, dtype=float)

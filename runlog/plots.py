@@ -36,7 +36,7 @@ def plot_run(run: Run, out_dir: str | Path, stem: str | None = None,
     vehicle = run.vehicle
     if vehicle is None or len(run.state) == 0:
         return written
-    from runlog.metrics import GAP_STEPS, SETTLING_FRACTION, controller_name, evaluate
+    from runlog.metrics import GAP_STEPS, SETTLING_FRACTION, controller_name, evaluate, swap_time
 
     if metrics is None:  # the band and the settling instant as eval gives them (a lost start, holes)
         metrics = evaluate(run)
@@ -44,16 +44,14 @@ def plot_run(run: Run, out_dir: str | Path, stem: str | None = None,
     gx, gy = run.goal
     note = " (partial)" if run.partial else ""
     title = printable(stem)
-    swap = run.metadata.get("swap")
-    swap = swap if isinstance(swap, dict) else {}
-    swap_at = swap.get("at")
-    swap_at = float(swap_at) if isinstance(swap_at, int | float) and not isinstance(swap_at, bool) else None
+    swap_at = swap_time(run.metadata)
+    swap_to = controller_name(run.metadata["swap"].get("controller")) if swap_at is not None else ""
 
     def mark_swap(axes) -> None:
         for k, ax in enumerate(np.atleast_1d(axes)):
             if swap_at is not None:
                 ax.axvline(swap_at, color="tab:purple", ls="--", lw=0.9,
-                           label=f"swap to {controller_name(swap.get('controller'))} at {swap_at:g} s" if k == 0
+                           label=f"swap to {swap_to} at {swap_at:g} s" if k == 0
                            else None)
 
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5))

@@ -110,7 +110,7 @@ from mcap.stream_reader import CRCValidationError, breakup_chunk
 from mcap.writer import MCAP0_MAGIC
 from mcap_ros2.decoder import DecoderFactory
 
-from runlog.metadata import controller_type, vehicle_from_metadata
+from runlog.metadata import controller_type, start_state_of, vehicle_from_metadata
 from runlog.metrics import GAP_STEPS, median_step  # (GAP_STEPS: the steps a skipped span's neighbours may be apart)
 from runlog.writer import ROSBAG2_RECORD, RUN_RECORD, decode_metadata
 from sim_node import ros_messages as rm
@@ -814,17 +814,23 @@ class _Collector:
     def __len__(self) -> int:
         return sum(len(b) for b in self._t_blocks) + len(self._t)
 
+    def _joined(self) -> None:
+        # Every block in one (joined once: the reading is over when the arrays are asked for, several times).
+        self._pack()
+        if len(self._t_blocks) > 1:
+            self._t_blocks, self._row_blocks = [np.concatenate(self._t_blocks)], [np.concatenate(self._row_blocks)]
+
     @property
     def t(self) -> np.ndarray:
         """The stamps in file order (int64 ns)."""
-        self._pack()
-        return np.concatenate(self._t_blocks) if self._t_blocks else np.zeros(0, dtype=np.int64)
+        self._joined()
+        return self._t_blocks[0] if self._t_blocks else np.zeros(0, dtype=np.int64)
 
     def values(self, width: int | None) -> np.ndarray:
         """The rows in file order (``width`` columns, or one value a row for None)."""
-        self._pack()
+        self._joined()
         if self._row_blocks:
-            return np.concatenate(self._row_blocks)
+            return self._row_blocks[0]
         return np.zeros((0,) if width is None else (0, width), dtype=self._dtype)
 
     def fail(self, error: str) -> None:
@@ -832,7 +838,7 @@ class _Collector:
         self.first_error = self.first_error or error
 
     def series(self, width: int | None, start: int = 0) -> Series:
-        """The rows from the ``start``-th in file order on (:func:`_last_run_start`), sorted by time."""
+        """The rows from the ``start``-th in file order on (the last run's, :func:`_run_starts`), sorted by time."""
         if len(self) <= start:
             return Series.empty(width)
         t, values = self.t[start:], self.values(width)[start:]
@@ -933,11 +939,13 @@ def read_run(path: str | Path) -> Run:
     # jump back of sim time) is evaluated on its last run only: before, the runs' states and commands
     # were merged by stamp, and the figures (steps, total_reward) were of neither run.
     marks = _time_jumps(run.other_metadata)
-    dt_guess = _control_step(run)[0] if marks else SimConfig().dt
-    starts = {role: _last_run_start(coll.t, marks, dt_guess) for role, coll in collectors.items()}
+    dt, dt_problem = _control_step(run, np.sort(state_coll.t))
+    run.dt = dt
+    run_starts = {role: _run_starts(coll.t, marks, dt) for role, coll in collectors.items()}
+    starts = {role: found[-1] if found else 0 for role, found in run_starts.items()}
     if starts["state"]:
         run.problems.append(
-            f"the file holds {_runs_in(state_coll.t, marks, dt_guess)} runs of the simulator (the recorder marked the "
+            f"the file holds {len(run_starts['state']) + 1} runs of the simulator (the recorder marked the "
             "jumps back of sim time: a reset or a restarted simulator); only the last is evaluated, "
             f"{len(state_coll) - starts['state']} of the file's {len(state_coll)} states")
     if vehicle is not None:
@@ -979,8 +987,6 @@ def read_run(path: str | Path) -> Run:
             run.partial = True  # messages cut out of the middle: a hole in the states
         if recovery.get("damage") and len(run.state) == 0:
             run.partial = True  # from a damaged source, and no state kept: the run was lost with the damage
-    dt, dt_problem = _control_step(run)
-    run.dt = dt
     shortfall = _shortfall(run, dt)
     if shortfall is not None:
         # Lost to damage (a recovered copy) is partial; an intact file that ends early is a run
@@ -1140,15 +1146,15 @@ def _metadata_dt(metadata: dict[str, Any], not_json: set[str]) -> tuple[float | 
     return float(dt), None
 
 
-def _control_step(run: Run) -> tuple[float, str | None]:
+def _control_step(run: Run, stamps: np.ndarray) -> tuple[float, str | None]:
     """The control step (s) the checks of the states use, and a problem line if the run record's is bad.
 
-    ``sim_config.dt`` of the run record; without a usable one the median step of the state stamps
-    (every state is one step), and without two states the simulator's default."""
+    ``sim_config.dt`` of the run record; without a usable one the median step of the state
+    ``stamps`` (sorted; every state is one step), and without two states the simulator's default."""
     dt, problem = _metadata_dt(run.metadata, run.metadata_not_json)
     if dt is not None:
         return dt, None
-    dt = median_step(run.state.t_ns)
+    dt = median_step(stamps)
     if dt is not None:
         source = "the median step of the state stamps"
     else:
@@ -1192,9 +1198,8 @@ def _metadata_problems(run: Run, not_json: set[str]) -> list[str]:
         out.append(f"run metadata: {_shown(md, 'goal', not_json)}, not [g_x, g_y] (two finite numbers): the goal is "
                    "taken as (0, 0)")
     if "start" in md:
-        start, dim = md["start"], run.vehicle.state_dim if run.vehicle is not None else None
-        if not (isinstance(start, list) and start and all(is_number(v) for v in start)
-                and (dim is None or len(start) == dim)):
+        dim = run.vehicle.state_dim if run.vehicle is not None else None
+        if start_state_of(md, dim) is None:
             want = f"{dim} finite numbers" if dim is not None else "finite numbers"
             out.append(f"run metadata: {_shown(md, 'start', not_json)}, not a state vector ({want}): not used, the "
                        "start shown is the first state's")
@@ -1257,15 +1262,6 @@ def _run_starts(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> list[
             starts.append(i)
     return starts
 
-
-def _last_run_start(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> int:
-    """Where (file order) the last run of the simulator begins in a series (:func:`_run_starts`); 0 without."""
-    starts = _run_starts(t, marks, dt)
-    return starts[-1] if starts else 0
-
-
-def _runs_in(t: np.ndarray, marks: list[tuple[int, int]], dt: float) -> int:
-    return len(_run_starts(t, marks, dt)) + 1
 
 
 def _time_jumps(other: dict[str, dict[str, str]]) -> list[tuple[int, int]]:

@@ -600,11 +600,11 @@ def test_a_file_name_that_is_not_utf8_gets_its_figures(good: Path, tmp_path: Pat
 def test_a_late_message_of_the_previous_run_is_not_a_new_run() -> None:
     """The review of 2026-12-22: a command of the previous run logged after the new run's first one made
     a second jump back, and the cut there dropped the new run's first command."""
-    from runlog.reader import _last_run_start
+    from runlog.reader import _run_starts
 
     t = (np.array([5.98, 5.99, 0.0, 6.00, 0.01, 0.02]) * 1e9).astype(np.int64)
-    assert _last_run_start(t, [(5_990_000_000, 0)], 0.01) == 2
-    assert _last_run_start(t, [], 0.01) == 0  # no mark: nothing is cut
+    assert _run_starts(t, [(5_990_000_000, 0)], 0.01) == [2]
+    assert _run_starts(t, [], 0.01) == []  # no mark: nothing is cut
 
 
 def test_figures_leave_holes_blank() -> None:
