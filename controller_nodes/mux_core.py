@@ -150,12 +150,13 @@ class MuxCore:
         the backup that had answered went silent together, and the mux found no source alive). Once
         forwarded, its answer is no longer waiting, and its timeout counts from that answer as before."""
         src = self.sources[name]
-        if src.alive(now):
-            return True
         # (Not after an untagged forward: the last forwarded tag then says nothing of the state the sim
         # waits for, and a tagged source silent since would stay alive for good.)
-        return src.tag is not None and self.forwarded is not None and src.tag > self.forwarded \
-            and not self._untagged_forward
+        return src.alive(now) or (self._newer_than_forwarded(src) and not self._untagged_forward)
+
+    def _newer_than_forwarded(self, src: _Source) -> bool:
+        """``src`` holds an answer to a state after the last forwarded answer's (both tagged)."""
+        return src.tag is not None and self.forwarded is not None and src.tag > self.forwarded
 
     def run_finished(self, stamp_ns: int) -> None:
         """The simulator reported its run finished at sim time ``stamp_ns``: no more states come, so
@@ -261,7 +262,7 @@ class MuxCore:
         if tag is not None and self.forwarded is not None and tag <= self.forwarded \
                 and not (src.retry and tag == self.forwarded == 0):
             return
-        waited = tag is not None and self.forwarded is not None and tag > self.forwarded
+        waited = self._newer_than_forwarded(src)
         self.emit(src.tail if self.cfg.tail else None, msg)  # type: ignore[misc]
         src.retry = False  # forwarded once: a later switch back to this source does not send it again
         self.forwarded_count += 1
