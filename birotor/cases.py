@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 
 from controller_nodes.base import CONTROLLER_KINDS, Controller, build_controller
-from sim_node.params import SimConfig, VehicleParams, control_steps
+from sim_node.params import SimConfig, VehicleParams, control_steps, makes_no_step
 from sim_node.task import InitialStateDistribution
 from training.export import FORMAT as POLICY_FORMAT
 from training.export import json_safe
@@ -308,7 +308,7 @@ class CaseOptions:
             raise ValueError(f"--seed must be a whole number >= 0, got {self.seed!r}")
         if self.duration is not None and not (math.isfinite(self.duration) and 0 < self.duration <= 60):
             raise ValueError(f"--duration must be a number of seconds in (0, 60], got {self.duration!r}")
-        if self.duration is not None and control_steps(self.duration, SimConfig().dt) < 1:
+        if self.duration is not None and makes_no_step(self.duration, SimConfig().dt):
             raise ValueError(f"--duration {self.duration} s is shorter than one control step")
         if not 1 <= self.jobs <= MAX_WORKERS:
             raise ValueError(f"--jobs must be 1 or {MAX_WORKERS}, got {self.jobs!r}")

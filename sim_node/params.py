@@ -32,6 +32,13 @@ def control_steps(duration: float, dt: float) -> int:
     return round(duration / dt)
 
 
+def makes_no_step(duration: float, dt: float) -> bool:
+    """Whether a run of ``duration`` s makes no control step as :func:`control_steps` counts them (exactly
+    half a step makes none): the duration checks of the command line, the tuner and the cases. Divides
+    only below ``dt``, so that a huge duration (1e308) cannot overflow ``round``."""
+    return duration < dt and control_steps(duration, dt) < 1
+
+
 def is_number(value: object) -> TypeGuard[float]:
     """A real, finite number (YAML and JSON may give ints); bools and strings are not numbers here."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)

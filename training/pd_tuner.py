@@ -48,7 +48,7 @@ from controller_nodes.pd import PDController, PDGains, tunable_names
 from controller_nodes.runner import run
 from runlog.metrics import SETTLING_FRACTION
 from runlog.metrics import settling_time as metrics_settling_time
-from sim_node.params import SimConfig, VehicleParams, control_steps
+from sim_node.params import SimConfig, VehicleParams, makes_no_step
 from sim_node.task import InitialStateDistribution
 
 # Search box per tunable, in the gain's own units. Wide around Table 6.1 (a few times
@@ -143,9 +143,8 @@ class TunerConfig:
         if self.duration <= 0:
             raise ValueError(f"duration must be > 0 s, got {self.duration}")
         dt = SimConfig().dt
-        # makes no control step (sim_node.params.control_steps, as runner.run counts them): every episode would
-        # score 0
-        if self.duration < dt and control_steps(self.duration, dt) < 1:
+        # makes no control step (as runner.run counts them): every episode would score 0
+        if makes_no_step(self.duration, dt):
             raise ValueError(f"duration {self.duration:g} s is shorter than one control step ({dt:g} s)")
         if self.duration > MAX_DURATION:
             raise ValueError(f"duration must be at most {MAX_DURATION:g} s (an episode's trajectory is held in "

@@ -7,9 +7,11 @@ line (``birotor <cmd>: error: ...``): a bad value is refused before any work or 
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Sequence
+from pathlib import Path
 
-from sim_node.params import control_steps
+from sim_node.params import makes_no_step
 
 # An in-process rollout holds its whole trajectory in memory (about 120 bytes a step) and writes
 # it at the end; an hour of sim time is 360,000 steps, some 45 MB, and a few minutes of CPU.
@@ -27,9 +29,7 @@ def check_duration(duration: float, dt: float, maximum: float, streams: bool = F
             raise ValueError(f"--duration {duration:.15g} s is more than a run's sim time can count ({maximum:g} s)")
         raise ValueError(f"--duration {duration:.15g} s is more than a rollout holds ({maximum:g} s, kept in memory); "
                          "fly longer runs with `birotor fly`, whose recorder streams to the file")
-    # Makes no step at all, as the runs count them (sim_node.params.control_steps: exactly half a step makes
-    # none); below dt only, so that 1e308 / dt cannot overflow round().
-    if duration < dt and control_steps(duration, dt) < 1:
+    if makes_no_step(duration, dt):
         raise ValueError(f"--duration {duration} s is shorter than one step ({dt} s)")
 
 
@@ -44,3 +44,15 @@ def check_positions(start: Sequence[float] | None, goal: Sequence[float]) -> Non
 def check_seed(seed: int | None) -> None:
     if seed is not None and seed < 0:
         raise ValueError(f"--seed must be a non-negative integer, got {seed}")
+
+
+def say_filled_gains(command: str, gains: str | Path | None, tail: bool) -> None:
+    """On stderr, what a partial ``--gains`` file took from the shipped gains (``birotor rollout`` and
+    ``birotor fly``; :func:`controller_nodes.pd.filled_gains_note`); nothing for none or a full file."""
+    if not gains:
+        return
+    from controller_nodes.pd import filled_gains_note
+
+    note = filled_gains_note(gains, tail)
+    if note:
+        print(f"birotor {command}: {note}", file=sys.stderr)

@@ -34,7 +34,7 @@ from controller_nodes.base import build_controller
 from sim_node.lockstep import MAX_DURATION_S, SimCounters, check_start_in_box
 from sim_node.params import SimConfig, VehicleParams
 
-from .checks import check_duration, check_positions, check_seed
+from .checks import check_duration, check_positions, check_seed, say_filled_gains
 from .rollout import policy_inputs, start_state
 
 HELP = "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"
@@ -245,12 +245,8 @@ def describe_controller(spec: ControllerSpec, vehicle: VehicleParams, config: Si
     and its description (gains, or policy file and hash) goes into the run metadata. A partial gains
     file is said to have been completed from the shipped gains."""
     desc = build_controller(spec.kind, vehicle, config, spec.gains_file, spec.policy_file).describe()
-    if spec.kind == "pd" and spec.gains_file:
-        from controller_nodes.pd import filled_gains_note
-
-        note = filled_gains_note(spec.gains_file, vehicle.tail)
-        if note:
-            print(f"birotor fly: {note}", file=sys.stderr)
+    if spec.kind == "pd":
+        say_filled_gains("fly", spec.gains_file, vehicle.tail)
     return desc
 
 

@@ -27,7 +27,7 @@ from sim_node.lockstep import check_start_in_box
 from sim_node.params import SimConfig, VehicleParams, control_steps
 from sim_node.task import InitialStateDistribution
 
-from .checks import MAX_ROLLOUT_S, check_duration, check_positions, check_seed
+from .checks import MAX_ROLLOUT_S, check_duration, check_positions, check_seed, say_filled_gains
 
 HELP = "a run in one process, no ROS graph; writes a run file"
 DEFAULT_START = (2.0, 0.0)
@@ -58,12 +58,7 @@ def _controller(args: argparse.Namespace, vehicle: VehicleParams, config: SimCon
     if args.controller == "policy" and args.policy is None:
         raise ValueError("--controller policy needs --policy FILE")
     controller = build_controller(args.controller, vehicle, config, args.gains, args.policy)
-    if args.gains is not None:
-        from controller_nodes.pd import filled_gains_note
-
-        note = filled_gains_note(args.gains, vehicle.tail)
-        if note:
-            print(f"birotor rollout: {note}", file=sys.stderr)
+    say_filled_gains("rollout", args.gains, vehicle.tail)
     return controller
 
 
