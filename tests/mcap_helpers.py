@@ -1,5 +1,5 @@
-"""Byte-level helpers for tests that damage run files on purpose (tests/test_recover_more.py,
-tests/test_eval_bad_runs.py)."""
+"""Helpers for tests that damage run files on purpose (tests/test_recover_more.py,
+tests/test_recover_cli.py, tests/test_eval_bad_runs.py): the run files, and their records."""
 
 from __future__ import annotations
 
@@ -16,4 +16,15 @@ def top_level_records(path: Path) -> list[tuple[int, int, int]]:
         opcode, length = struct.unpack_from("<BQ", data, pos)
         out.append((pos, opcode, length))
         pos += 9 + length
+    return out
+
+
+def cli_pd_rollout(out: Path, duration: float, start: tuple[float, float] = (1.5, -0.5)) -> Path:
+    """``out``: a complete PD rollout of ``duration`` s from ``start``, written by ``birotor rollout``
+    (chunks of 1 s of sim time)."""
+    from birotor.cli import main
+
+    argv = ["rollout", "--controller", "pd", "--duration", f"{duration:g}", "--start", *map(str, start),
+            "--out", str(out)]
+    assert main(argv) == 0
     return out

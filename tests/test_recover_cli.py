@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 from mcap.opcode import Opcode
-from mcap_helpers import top_level_records
+from mcap_helpers import cli_pd_rollout, top_level_records
 
 from birotor.cli import main
 from runlog.metrics import evaluate
@@ -22,10 +22,7 @@ START = (1.5, -0.5)
 @pytest.fixture(scope="module")
 def run2(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A complete 2 s PD rollout written by the CLI (chunks of 1 s)."""
-    out = tmp_path_factory.mktemp("run2") / "run2.mcap"
-    argv = ["rollout", "--controller", "pd", "--duration", "2", "--start", *map(str, START), "--out", str(out)]
-    assert main(argv) == 0
-    return out
+    return cli_pd_rollout(tmp_path_factory.mktemp("run2") / "run2.mcap", 2.0, START)
 
 
 def _chunk_records(path: Path) -> list[tuple[int, int, int]]:

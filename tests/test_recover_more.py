@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap_helpers import top_level_records
+from mcap_helpers import cli_pd_rollout, top_level_records
 from mcap_ros2.decoder import DecoderFactory
 
 from birotor.cli import main
@@ -40,10 +40,7 @@ STOPPED = " (stopped early; the file is complete)"  # an intact file that ends e
 @pytest.fixture(scope="module")
 def run4(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A complete 4 s PD rollout written by the CLI: 401 states, chunks of 1 s (the last holds t = 4 s only)."""
-    out = tmp_path_factory.mktemp("run4") / "run4.mcap"
-    argv = ["rollout", "--controller", "pd", "--duration", "4", "--start", *map(str, START), "--out", str(out)]
-    assert main(argv) == 0
-    return out
+    return cli_pd_rollout(tmp_path_factory.mktemp("run4") / "run4.mcap", 4.0, START)
 
 
 def _chunks(path: Path) -> list:
