@@ -12,6 +12,7 @@ A goal point other than the origin is a shift of coordinates: :func:`error_state
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -44,6 +45,15 @@ def error_state(state: np.ndarray, goal: tuple[float, float] | np.ndarray = (0.0
     err[0] -= goal[0]
     err[1] -= goal[1]
     return err
+
+
+def wrapped_angle(angle: float) -> float:
+    """``angle`` in (-pi, pi], the same attitude (the simulator's angles are not wrapped: a vehicle that
+    turned once has theta = 2 pi; the control laws take the attitude, not the turns)."""
+    if -math.pi < angle <= math.pi:  # (nearly always: as it is, exactly)
+        return angle
+    w = math.remainder(angle, math.tau)
+    return math.pi if w == -math.pi else w
 
 
 CONTROLLER_KINDS = ("pd", "policy")

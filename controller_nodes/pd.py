@@ -36,20 +36,13 @@ from typing import Any
 import numpy as np
 import yaml
 
+from controller_nodes.base import wrapped_angle
 from sim_node.params import VehicleParams
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 BODY_GAINS = ("k_px", "k_dx", "k_py", "k_dy", "k_ptheta", "k_dtheta")
 FY_ANGLE_FLOOR = 0.1  # of the weight M g: the least vertical force the desired angle is taken of (module doc)
 TAIL_GAINS = ("k_ptheta_tail", "k_dtheta_tail", "k_pphi", "k_dphi")
-
-
-def _wrapped(angle: float) -> float:
-    """``angle`` in (-pi, pi] (the same attitude)."""
-    if -math.pi < angle <= math.pi:  # (nearly always: as it is, exactly)
-        return angle
-    w = math.remainder(angle, math.tau)
-    return math.pi if w == -math.pi else w
 
 
 def _gains_mapping(path: Path) -> dict[Any, Any]:
@@ -291,7 +284,7 @@ class PDController:
         e = error.tolist() if isinstance(error, np.ndarray) else [float(x) for x in error]
         k = self.gains
         v = self.vehicle
-        e[2] = theta = _wrapped(e[2])
+        e[2] = theta = wrapped_angle(e[2])
         omega = e[5]
         f, theta_des = self.outer_loop(e)
         tau = k.k_ptheta * (theta_des - theta) - k.k_dtheta * omega  # 3.20
@@ -301,7 +294,7 @@ class PDController:
         # simulator for the impossible (which it would clip and count).
         out = [min(max(f_l, 0.0), f_max), min(max(f_r, 0.0), f_max)]
         if v.tail:
-            phi, phi_dot = _wrapped(e[6]), e[7]
+            phi, phi_dot = wrapped_angle(e[6]), e[7]
             # 5.4: the joint torque reacts on the body with the opposite sign (4.15), so the
             # tail helps the body's attitude loop with -(PD on theta).
             tau_tail1 = -(k.k_ptheta_tail * (theta_des - theta) - k.k_dtheta_tail * omega)

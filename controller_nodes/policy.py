@@ -30,6 +30,12 @@ vehicle received since its reset came from this controller (the simulator clips
 thrust to [0, f_max], as the controller does before feeding its model). The
 ``state+prev_action`` observation uses the controller's own previous (clipped) action,
 the hover action after ``reset()``, exactly as the training env does.
+
+**Angles.** ``compute`` wraps theta (and the tail's phi) to (-pi, pi] before the network sees them,
+as the PD does: the simulator's angles count the turns (a vehicle that turned once has theta =
+2 pi), and a policy trained near level knows the attitude, not the turns. The training env feeds
+them as they are (the thesis's state; changing it would change every shipped policy's training
+run): the two agree wherever |theta| <= pi, i.e. on every start of SPEC's distributions.
 """
 
 from __future__ import annotations
@@ -45,6 +51,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
+from controller_nodes.base import wrapped_angle
 from sim_node.motor import MotorModel
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.task import hover_action
@@ -287,6 +294,8 @@ class PolicyController:
         self.motors = MotorModel(vehicle, (config or SimConfig()).dt)
         self._hover = hover_action(vehicle)
         self.prev_action = self._hover.copy()
+        names = vehicle.state_names
+        self._angles = tuple(names.index(a) for a in ("theta", "phi") if a in names)  # wrapped in compute
 
     def reset(self) -> None:
         self.motors.reset()
@@ -304,11 +313,13 @@ class PolicyController:
         return build_observation(np.asarray(error, dtype=float), self.motors.speed, self.prev_action, self.obs)
 
     def compute(self, error: np.ndarray) -> np.ndarray:
-        err = np.asarray(error, dtype=float)
+        err = np.array(error, dtype=float)  # a copy: the angles are wrapped in it
         if err.shape != (self.vehicle.state_dim,) or not np.all(np.isfinite(err)):
             raise ValueError(
                 f"error state must be {self.vehicle.state_dim} finite values {self.vehicle.state_names}, got {error!r}"
             )
+        for i in self._angles:  # the attitude, not the turns (module doc, "Angles")
+            err[i] = wrapped_angle(err[i])
         a, command = action_to_command(self.action(self.observation(err)), self.vehicle)
         self.prev_action = a
         self.motors.step(command[:2])  # the rotor-speed estimate follows our own command (4.27)

@@ -179,6 +179,46 @@ def test_controller_rejects_bad_error_state(tmp_path):
         ctrl.compute(np.array([np.nan, 0, 0, 0, 0, 0]))
 
 
+@pytest.mark.parametrize("tail", [False, True])
+def test_angles_are_wrapped_before_the_network(tmp_path, tail):
+    """theta (and phi) = 2 pi - 0.2 is the attitude -0.2: the network sees -0.2, as the PD does (the
+    simulator's angles count the turns); an angle within (-pi, pi] reaches it unchanged."""
+    path, arrays = _write(tmp_path, tail=tail)
+    v = VehicleParams.for_tail(tail)
+    ctrl = load_policy_controller(path, v)
+    e = np.zeros(v.state_dim)
+    e[:3] = (0.5, -0.3, -0.2)
+    if tail:
+        e[6] = 0.3 - 4 * np.pi
+    wrapped = e.copy()
+    if tail:
+        wrapped[6] = 0.3
+    turned = e.copy()
+    turned[2] = 2 * np.pi - 0.2
+    for x in (e, turned):
+        ctrl.reset()
+        given = x.copy()
+        got = ctrl.compute(x)
+        np.testing.assert_array_equal(x, given)  # the caller's array is left as it was
+        ctrl.reset()
+        np.testing.assert_allclose(got, ctrl.compute(wrapped), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ctrl.action(ctrl.observation(wrapped)), _reference(arrays, wrapped), atol=1e-12)
+
+
+def test_a_shipped_policy_flies_a_turned_start_as_the_level_one():
+    """A start at theta = 2 pi - 0.2 flies as the one at -0.2 (before: the network saw 6.08 rad)."""
+    from controller_nodes.runner import run
+
+    v = VehicleParams.no_tail()
+    x0 = np.zeros(6)
+    x0[:3] = (1.0, 0.5, -0.2)
+    ref = run(load_policy_controller(POLICY_DIR / "vanilla_no_tail.npz", v), x0, 4.0)
+    x0[2] = 2 * np.pi - 0.2
+    turned = run(load_policy_controller(POLICY_DIR / "vanilla_no_tail.npz", v), x0, 4.0)
+    assert not turned.terminated
+    np.testing.assert_allclose(turned.states[:, :2], ref.states[:, :2], atol=1e-6)
+
+
 def test_policy_module_imports_neither_torch_nor_sb3():
     code = (
         "import sys, controller_nodes.policy as p;"
