@@ -78,9 +78,38 @@ def test_curriculum_advances_through_the_scaled_table_6_4(tmp_path, capsys):
     out = capsys.readouterr().out
     for stage in range(1, 6):  # every stage visited, none skipped
         assert f": stage {stage}, p_max=" in out, out
+    from training.curves import read_episodes
+
+    # each episode line records the stage it was flown in (so short a run's later stages finish none)
+    stages = read_episodes(tmp_path).stages
+    assert stages.size and stages[0] == 0 and np.all(np.diff(stages) >= 0), stages
     training = _strict_json(tmp_path / "policy.json")["training"]
     if training["best_mean_return_last_20_episodes"] is None:  # (so short a last stage scores nothing)
         assert "nothing was scored in curriculum stage 5" in training["selection_note"], training
+
+
+def test_the_episode_log_records_each_episode_at_its_stage(tmp_path):
+    """EpisodeLogCallback on the step's locals: an episode info per done world, its stage the curriculum's."""
+    from types import SimpleNamespace
+
+    from training.curves import read_episodes
+    from training.ppo import EpisodeLogCallback
+
+    stage = SimpleNamespace(stage=0)
+    cb = EpisodeLogCallback(tmp_path / "episodes.csv", stage)  # type: ignore[arg-type]
+    cb._on_training_start()
+    for steps, dones, infos, now in (
+        (8, [False, True], [{}, {"episode": {"r": -10.0, "l": 4}}], 0),
+        (12, [True, True], [{"episode": {"r": 5.5, "l": 6}, "TimeLimit.truncated": True}, {}], 2),
+    ):
+        stage.stage = now
+        cb.num_timesteps = steps
+        cb.locals = {"dones": np.array(dones), "infos": infos}
+        cb._on_step()
+    cb._on_rollout_end()
+    ep = read_episodes(tmp_path)
+    assert ep.timesteps.tolist() == [8, 12] and ep.returns.tolist() == [-10.0, 5.5]
+    assert ep.lengths.tolist() == [4, 6] and ep.stages.tolist() == [0, 2] and ep.left_box.tolist() == [True, False]
 
 
 def test_a_curriculum_too_short_to_visit_every_stage_is_refused(capsys):
@@ -729,3 +758,27 @@ def test_a_second_ctrl_c_quits_at_once_without_a_checkpoint(tmp_path, monkeypatc
     assert "quit at once at 2048 steps" in err and "no checkpoint saved" in err and "none to resume from" in err
     assert not list(run.rglob("*.zip"))
     assert "interrupted_at_timesteps" not in _strict_json(run / "config.json")
+
+
+def test_the_episode_log_and_the_reward_curve_of_a_run_and_its_resume(tmp_path):
+    """Every finished training episode is a line of episodes.csv (Monitor's return and length, as SB3's
+    ep_info_buffer has them) and reward_curve.png is drawn; a resume in the run's own folder continues the
+    log from its checkpoint's step, dropping the lines the first run wrote after it."""
+    from training.curves import CURVE_PNG, read_episodes
+
+    run = tmp_path / "run"
+    config = TrainConfig(strategy="vanilla", timesteps=2048, seed=4, **SMALL)
+    result = train(config, run, progress=False)
+    first = read_episodes(run)
+    assert len(first) >= 4 and first.timesteps[-1] <= 2048 and np.all(np.diff(first.timesteps) >= 0)
+    buffer = list(result.model.ep_info_buffer)
+    np.testing.assert_allclose(first.returns[-len(buffer):], [e["r"] for e in buffer], rtol=1e-5)
+    np.testing.assert_array_equal(first.lengths[-len(buffer):], [e["l"] for e in buffer])
+    assert set(first.stages) == {0}
+    assert (run / CURVE_PNG).read_bytes()[:4] == b"\x89PNG"
+    train(replace(config, timesteps=3072), run, resume=run / "checkpoints" / "ppo_1024_steps.zip", progress=False)
+    resumed = read_episodes(run)
+    kept = first.timesteps <= 1024
+    np.testing.assert_array_equal(resumed.timesteps[:kept.sum()], first.timesteps[kept])
+    assert np.all(resumed.timesteps[kept.sum():] > 1024) and resumed.timesteps[-1] > 2048
+    assert np.all(np.diff(resumed.timesteps) >= 0)

@@ -29,6 +29,9 @@
   that the later stages anneal it as a vanilla run does; "none"), and the 20-episode window and the best return
   are cleared (returns of different stages are not comparable). A schedule with a stage
   shorter than it takes to reach a rollout's end inside it is refused (the stage would be skipped).
+* **Episode log** (``episodes.csv``, :class:`EpisodeLogCallback`): every finished training episode,
+  written at each rollout's end, and the thesis's training figure drawn from it at the end of the run
+  (``reward_curve.png``, :mod:`training.curves`; also after an interrupt).
 * **Steps**: learning goes in whole rollouts (``n_envs * n_steps`` steps), so a total that is
   not a multiple is rounded up; ``config.json`` and ``policy.json`` record the rounded count as
   ``total_timesteps`` and the asked one as ``requested_timesteps``.
@@ -88,6 +91,7 @@ from runlog.writer import StagedFile
 from sim_node.params import VehicleParams
 from sim_node.task import hover_action
 from training import SEED_MAX
+from training.curves import CURVE_PNG, EPISODES_CSV, EpisodeWriter, plot_run
 from training.env import distribution_for
 from training.export import FORMAT, actor_arrays, check_exportable, export_policy, json_safe
 from training.observation import check_obs_mode
@@ -129,7 +133,7 @@ LOG_STD_INIT_RANGE = (-20.0, 2.0)
 LEARNING_RATE_MAX = 1.0
 # What a run writes into its folder (train): another run's files there are refused unless overwrite.
 RUN_OUTPUTS = ("config.json", "policy.npz", "policy.json", "best_model.zip", "final_model.zip", "warm_start.json",
-               "checkpoints", "tb")
+               EPISODES_CSV, CURVE_PNG, "checkpoints", "tb")
 RUN_OUTPUT_PATTERNS = ("stage*_policy.npz", "stage*_policy.json")
 # Settings a resumed run must share with its checkpoint's run: the task and the inputs it learned.
 IDENTITY_FIELDS = ("strategy", "tail", "obs", "p_max", "p2p_distance", "reward_scale")
@@ -388,6 +392,55 @@ class ProgressCallback(BaseCallback):
     def _on_training_end(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+class EpisodeLogCallback(BaseCallback):
+    """Every finished training episode (Monitor's ``episode`` info: return, length) as a line of
+    ``episodes.csv`` (:mod:`training.curves`), written at each rollout's end and at the end of training.
+    Reads the step's infos only: the run's random streams, and so its weights, are the same with it.
+    ``curriculum``: the callback whose ``stage`` the lines record. ``keep_until``: a resume in the
+    run's own folder continues its log from the checkpoint's step (:class:`~training.curves.EpisodeWriter`)."""
+
+    def __init__(self, path: Path, curriculum: CurriculumCallback | None = None,
+                 keep_until: int | None = None) -> None:
+        super().__init__()
+        self.path = path
+        self.curriculum = curriculum
+        self.keep_until = keep_until
+        self.writer: EpisodeWriter | None = None
+
+    def _on_training_start(self) -> None:
+        self.writer = EpisodeWriter(self.path, self.keep_until)
+
+    def _on_step(self) -> bool:
+        assert self.writer is not None
+        infos, dones = self.locals["infos"], self.locals["dones"]
+        for i in np.flatnonzero(dones):
+            episode = infos[i].get("episode")
+            if episode is None:
+                continue
+            stage = self.curriculum.stage if self.curriculum is not None else 0
+            self.writer.add(self.num_timesteps, episode["r"], episode["l"], stage,
+                            not infos[i].get("TimeLimit.truncated", False))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        assert self.writer is not None
+        self.writer.flush()
+
+    def _on_training_end(self) -> None:
+        if self.writer is not None:
+            self.writer.flush()
+
+
+def _draw_curve(out_dir: Path) -> None:
+    """``reward_curve.png`` of the run so far; a failure is said and loses nothing else (the log stays)."""
+    try:
+        path = plot_run(out_dir, log=sys.stderr)
+    except (ValueError, OSError) as exc:
+        print(f"[train] no reward curve: {exc}", file=sys.stderr, flush=True)
+        return
+    print(f"[train] reward curve (mean of the last 200 episodes): {path}", flush=True)
 
 
 class TrainInterrupted(KeyboardInterrupt):
@@ -1430,8 +1483,13 @@ def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, r
             name_prefix="ppo",
         )
     )
+    curriculum = None
     if config.strategy == "curriculum":
-        callbacks.insert(0, CurriculumCallback(config.schedule, best, config.log_std_init, config.stage_reset_std))
+        curriculum = CurriculumCallback(config.schedule, best, config.log_std_init, config.stage_reset_std)
+        callbacks.insert(0, curriculum)
+    # After the curriculum's: a line records the stage its episode was flown in.
+    callbacks.append(EpisodeLogCallback(out_dir / EPISODES_CSV, curriculum,
+                                        keep_until=model.num_timesteps if in_place is not None else None))
     try:
         model.learn(
             total_timesteps=remaining,
@@ -1448,6 +1506,7 @@ def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, r
     if stop.requested:
         try:
             _save_interrupted(model, out_dir, record)
+            _draw_curve(out_dir)
         except KeyboardInterrupt:
             raise TrainInterrupted(stop.signum) from None
         finally:
@@ -1468,6 +1527,11 @@ def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, r
         raise TrainInterrupted(stop.signum) from None
     finally:
         env.close()
+    try:
+        _draw_curve(out_dir)
+    except KeyboardInterrupt:  # the run's outputs are complete: only the figure is missing
+        print(f"[train] no reward curve (interrupted): `birotor curves {out_dir}` draws it", file=sys.stderr,
+              flush=True)
     if stop.requested:
         print(f"[train] {_signal_name(stop.signum)} after the last update: the run finished, its outputs are "
               "complete", file=sys.stderr, flush=True)
