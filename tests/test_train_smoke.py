@@ -567,9 +567,15 @@ def test_ctrl_c_saves_a_checkpoint_to_resume_from(tmp_path):
     ckpt = out / "checkpoints" / f"ppo_{steps}_steps.zip"
     assert ckpt.is_file() and f"--resume {ckpt}" in err
     assert not (out / "final_model.zip").exists()
+    from training.curves import read_episodes
+
+    logged = read_episodes(out)  # the episodes until the stop, and their figure (or why there is none)
+    assert logged.timesteps.size == 0 or logged.timesteps[-1] <= steps
+    assert (out / "reward_curve.png").is_file() if logged.timesteps.size else "no reward curve" in err, err
     cfg = TrainConfig(strategy="vanilla", n_envs=4, batch_size=1024, timesteps=steps + 1024)
     result = train(cfg, out, resume=ckpt, progress=False)
     assert result.timesteps >= steps + 1024 and (out / "final_model.zip").is_file()
+    assert read_episodes(out).timesteps[: logged.timesteps.size].tolist() == logged.timesteps.tolist()
 
 
 def test_bench_train_compares_the_pipelines_with_the_same_ppo_settings(capsys):
