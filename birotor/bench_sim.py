@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from birotor.commands.checks import positive_int
 from sim_node import reference
 from sim_node.params import SimConfig, VehicleParams
 from sim_node.world import World
@@ -344,24 +345,14 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return value
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Control steps per second of World.step (1 sub-step and the default) and of a PD rollout, "
         "for both vehicles, each beside bare pymunk.Space.step on the same bodies."
     )
     parser.add_argument("--seconds", type=_positive_float, default=1.0, help="wall time per measurement (default 1)")
-    parser.add_argument("--repeats", type=_positive_int, default=5, help="repeats per measurement (default 5)")
-    parser.add_argument("--substeps", type=_positive_int, nargs="+", help="sub-step counts for World.step")
+    parser.add_argument("--repeats", type=positive_int, default=5, help="repeats per measurement (default 5)")
+    parser.add_argument("--substeps", type=positive_int, nargs="+", help="sub-step counts for World.step")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 
 
@@ -389,7 +380,7 @@ def configure_converge(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seconds", type=_positive_float, default=1.0, help="simulated time (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="input sequence seed (default 0)")
-    parser.add_argument("--substeps", type=_positive_int, nargs="+", default=list(CONVERGENCE_SUBSTEPS))
+    parser.add_argument("--substeps", type=positive_int, nargs="+", default=list(CONVERGENCE_SUBSTEPS))
     parser.add_argument("--timing", type=float, default=0.3, help="seconds of World.step timing per row (0: none)")
     parser.add_argument("--no-solver", action="store_true", help="skip the joint-solver settings table")
 

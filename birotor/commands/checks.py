@@ -2,10 +2,13 @@
 
 Each raises ``ValueError`` with a message naming the option, which ``birotor`` prints as one
 line (``birotor <cmd>: error: ...``): a bad value is refused before any work or process starts.
+:func:`positive_int` is an argparse ``type`` (``bench sim``'s counts, ``curves``' window): argparse
+names the option in its usage error.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 from collections.abc import Sequence
@@ -17,6 +20,17 @@ from sim_node.params import makes_no_step
 # it at the end; an hour of sim time is 360,000 steps, some 45 MB, and a few minutes of CPU.
 # Longer runs are `birotor fly`'s job: its recorder streams to the file.
 MAX_ROLLOUT_S = 3600.0
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type``: a whole number >= 1 (``1e3`` is not one here, as it is for ``train``'s step counts)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
 
 
 def check_duration(duration: float, dt: float, maximum: float, streams: bool = False) -> None:

@@ -15,23 +15,15 @@ import argparse
 import sys
 from pathlib import Path
 
-HELP = "training reward curves of birotor train runs (Figs. 6.8, 6.19, 6.21)"
+from birotor.commands.checks import positive_int
 
-
-def _window(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number of episodes, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1 episode, got {n}")
-    return n
+HELP = "training reward curves of birotor train runs (Figs. 6.8, 6.12, 6.19, 6.21)"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs", nargs="+", type=Path, metavar="RUN",
                         help="birotor train output folders (or their episodes.csv)")
-    parser.add_argument("--window", type=_window, default=200, metavar="N",
+    parser.add_argument("--window", type=positive_int, default=200, metavar="N",
                         help="episodes averaged at each point (default 200, the thesis's)")
     parser.add_argument("--plots", type=Path, metavar="DIR",
                         help="write the figures into DIR (default: reward_curve.png in each run folder)")
