@@ -216,31 +216,60 @@ def test_killed_controller_without_fallback_cuts_the_motors(controller_kills: di
     assert np.all(np.isfinite(run.state.values))
 
 
-def test_lockstep_killed_controller_falls_back_without_a_late_step(tmp_path: Path) -> None:
-    """Lockstep, birotor fly's timeouts (sources 0.5 s, the sim's answer 1 s): a, the active source, is
-    SIGKILLed mid-flight; b has answered the state a never will, then waits (no newer state comes). Was
-    (2026-12-22, a third-party controller flown by hand): both silent past 0.5 s, `no source alive`,
-    the sim's late step, then `selected`. Now: `timeout fallback` to b, and no late step."""
-    out = tmp_path / "run.mcap"
-    names = ["a", "b"]
-    with _new_graph(tmp_path / "logs") as g:
+def _kill_the_active_source(tmp: Path) -> tuple[float, list[str | None], dict[str, str], dict[str, str], str]:
+    """One lockstep flight of _start_two_controllers' a and b whose active a is SIGKILLed mid-run: the
+    mux's fallback delay after the kill [s], its switch reasons, the sim's and the mux's last status,
+    the mux's log."""
+    out = tmp / "run.mcap"
+    with _new_graph(tmp / "logs") as g:
         # 120 s of sim time: several wall seconds at any speed seen, so that a is killed mid-run, and the
         # run ends with the sim's `finished` (after which the mux judges no silence)
-        _start_two_controllers(g, out, names, 0.5, {"mode": "lockstep", "duration": 120.0, "lockstep_timeout": 1.0})
+        _start_two_controllers(g, out, ["a", "b"], 0.5,
+                               {"mode": "lockstep", "duration": 120.0, "lockstep_timeout": 1.0})
         _wait_log(g, "sim", "running lockstep")
         _wait_log(g, "mux", "-> a")
         time.sleep(0.5)
         g.procs["a"].send_signal(signal.SIGKILL)
+        killed_at = time.time()  # the ROS log's stamps are wall-clock seconds too
         _wait_log(g, "mux", "active source: a -> b")
         rc = g.wait("sim", 100)
         assert rc == 0, g.log("sim")
         assert g.stop(["recorder"], timeout=20) == {"recorder": 0}, g.log("recorder")
         mux_log = g.log("mux", last=200_000)
-    reasons = [d.get("reason") for d in recorded_statuses(out, "mux") if d.get("reason")]
-    assert reasons == ["selected", "timeout fallback"], (reasons, mux_log[-3000:])
-    final = sim_diagnostics(out)[-1]
-    assert final["late_steps"] == "0" and final["steps"] == "12000", final
-    print(f"FIGURES lockstep fallback: {final['steps']} steps, {final['late_steps']} late, mux {reasons}")
+    stamp = re.search(r"\[(\d+\.\d+)\] \[[^]]*mux\]: timeout fallback: active source: a -> b", mux_log)
+    assert stamp, mux_log[-3000:]
+    statuses = recorded_statuses(out, "mux")
+    reasons = [d.get("reason") for d in statuses if d.get("reason")]
+    return float(stamp.group(1)) - killed_at, reasons, sim_diagnostics(out)[-1], statuses[-1], mux_log
+
+
+def test_lockstep_killed_controller_falls_back_without_a_late_step(tmp_path: Path) -> None:
+    """Lockstep, birotor fly's timeouts (sources 0.5 s, the sim's answer 1 s): a, the active source, is
+    SIGKILLed mid-flight; b has answered the state a never will, then waits (no newer state comes). Was
+    (2026-12-22, a third-party controller flown by hand): both silent past 0.5 s, `no source alive`,
+    the sim's late step, then `selected`. Now: `timeout fallback` to b, and no late step.
+
+    Unless the graph stalls: seen 1 in 6 flights beside two busy loops and once in a full suite
+    (2026-12-22), the mux's fallback came about 1.0 s after the kill instead of 0.5 s (by the sim's step
+    times), with the sim's late step and a `no source alive` and `selected` after the fallback. Most
+    likely (not proven) the SIGKILLed Fast DDS participant holding up the others' writes to it over shared
+    memory (synchronous publication: in the writer's own thread) until Fast DDS's port health check
+    (`healthy_check_timeout_ms`, 1000 ms by default) finds its ports dead. So a flight that shows the
+    stall is flown once more, and the strict figures are asked of the second; a mux that falls back too
+    late every time, or never, still fails."""
+    tries = []
+    for attempt in range(2):
+        delay, reasons, final, mux_status, mux_log = _kill_the_active_source(tmp_path / f"try{attempt}")
+        print(f"FIGURES lockstep fallback: {delay:.2f} s after the kill, {final['steps']} steps, "
+              f"{final['late_steps']} late, mux {reasons}")
+        # In every flight: all steps flown, a -> b the first fallback, b active at the end.
+        assert final["steps"] == "12000", final
+        assert reasons[:2] == ["selected", "timeout fallback"] and mux_status.get("active") == "b", \
+            (reasons, mux_status, mux_log[-3000:])
+        tries.append((delay, reasons, final["late_steps"]))
+        if reasons == ["selected", "timeout fallback"] and final["late_steps"] == "0":
+            return
+    pytest.fail(f"the graph stalled in both flights, or the mux fell back late: {tries}\n{mux_log[-3000:]}")
 
 
 # --- 2. the recorder SIGKILLed: recovery keeps all but the last second ---------------------------------
