@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "cases": ("birotor.commands.cases", "the thesis's experiments side by side with its numbers"),
     "tune-pd": ("birotor.commands.tune_pd", "PSO then Nelder-Mead tuning of the PD gains"),
     "train": ("birotor.commands.train", "PPO training (vanilla, curriculum, point-to-point)"),
-    "curves": ("birotor.commands.curves", "training reward curves of birotor train runs (Figs. 6.8, 6.19, 6.21)"),
+    "curves": ("birotor.commands.curves", "training reward curves of birotor train runs (Figs. 6.8, 6.12, 6.19, 6.21)"),
     "bench": ("birotor.commands.bench", "the benchmarks"),
     "node": ("birotor.commands.node", "run one ROS node (sim, controller, mux, recorder; ping, pong) in this process"),
 }

@@ -6,7 +6,7 @@
 * :mod:`training.ppo`: PPO (stable-baselines3), best-model selection, curriculum, checkpoints;
 * :mod:`training.export`: the weights-only policy file and its JSON description;
 * :mod:`training.assess`: Case 1 / Case 2 figures of a controller, in process;
-* :mod:`training.curves`: the episode log of a training run and its reward curve (Figs. 6.8, 6.19, 6.21);
+* :mod:`training.curves`: the episode log of a training run and its reward curve (Figs. 6.8, 6.12, 6.19, 6.21);
 * :mod:`training.pd_tuner`: PSO + Nelder-Mead tuning of the PD gains.
 
 Importing this package imports nothing heavy: the controller node uses

@@ -254,10 +254,13 @@ def run_title(run_dir: Path) -> str:
     return f"{run_dir.name}: {what}"
 
 
-def plot_run(run_dir: str | Path, out: Path | None = None, window: int = WINDOW, log: TextIO | None = None) -> Path:
-    """``reward_curve.png`` (or ``out``) of a run folder; ValueError if its episode log is missing or bad."""
+def plot_run(run_dir: str | Path, out: Path | None = None, window: int = WINDOW, log: TextIO | None = None,
+             episodes: Episodes | None = None) -> Path:
+    """``reward_curve.png`` (or ``out``) of a run folder; ValueError if its episode log is missing or bad.
+    ``episodes``: its log as the caller already read it (:func:`read_episodes`), not read again."""
     run_dir = Path(run_dir)
-    episodes = read_episodes(run_dir)
+    if episodes is None:
+        episodes = read_episodes(run_dir)
     path = plot_curve(episodes, out or run_dir / CURVE_PNG, run_title(run_dir), window, selected_policies(run_dir))
     if episodes.cut_short and log is not None:
         print(f"{run_dir / EPISODES_CSV}: its last line was cut short (a killed run) and is left out", file=log)

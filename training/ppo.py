@@ -91,7 +91,7 @@ from runlog.writer import StagedFile
 from sim_node.params import VehicleParams
 from sim_node.task import hover_action
 from training import SEED_MAX
-from training.curves import CURVE_PNG, EPISODES_CSV, EpisodeWriter, plot_run
+from training.curves import CURVE_PNG, EPISODES_CSV, WINDOW, EpisodeWriter, plot_run
 from training.env import distribution_for
 from training.export import FORMAT, actor_arrays, check_exportable, export_policy, json_safe
 from training.observation import check_obs_mode
@@ -440,7 +440,7 @@ def _draw_curve(out_dir: Path) -> None:
     except (ValueError, OSError) as exc:
         print(f"[train] no reward curve: {exc}", file=sys.stderr, flush=True)
         return
-    print(f"[train] reward curve (mean of the last 200 episodes): {path}", flush=True)
+    print(f"[train] reward curve (mean of the last {WINDOW} episodes): {path}", flush=True)
 
 
 class TrainInterrupted(KeyboardInterrupt):

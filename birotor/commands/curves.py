@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
             out = folder / CURVE_PNG if args.plots is None else args.plots / f"{stem}_reward_curve.png"
             if not figures["episodes"]:
                 raise ValueError(f"{folder / EPISODES_CSV}: no episode finished yet")
-            path = plot_run(folder, out, args.window, log=sys.stderr)
+            path = plot_run(folder, out, args.window, log=sys.stderr, episodes=episodes)
         except (ValueError, OSError) as exc:
             failed += 1
             print(f"birotor curves: {exc}", file=sys.stderr)
