@@ -158,9 +158,10 @@ class PolicyFile:
 
 
 # Training options that belong to the strategy itself (and provenance), not to the recipe both
-# strategies of a comparison share: the curriculum's budget scales its own schedule.
+# strategies of a comparison share: the curriculum's budget scales its own schedule, and the seed
+# names one run of a recipe (each strategy's shipped seed is the best of its own runs).
 STRATEGY_KEYS = frozenset({"strategy", "timesteps", "budget", "schedule", "total_timesteps", "requested_timesteps",
-                           "trained_timesteps", "command", "resumed_from", "stage_reset_std"})
+                           "trained_timesteps", "command", "resumed_from", "stage_reset_std", "seed"})
 
 
 def same_recipe(a: dict, b: dict) -> bool:

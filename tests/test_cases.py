@@ -163,6 +163,11 @@ def test_case3_pairs_the_policies_trained_with_the_same_recipe(tmp_path, capsys)
 
     assert same_recipe({"strategy": "vanilla", "obs": "state", "n_envs": 32},
                        {"strategy": "curriculum", "obs": "state", "budget": 0.1})
+    # the seed names a run of the recipe (config.json records it): seeds chosen per strategy are one recipe
+    assert same_recipe({"strategy": "vanilla", "obs": "state", "seed": 6},
+                       {"strategy": "curriculum", "obs": "state", "seed": 3, "budget": 0.1})
+    assert not same_recipe({"strategy": "vanilla", "obs": "state", "seed": 6},
+                           {"strategy": "curriculum", "obs": "state+rotor", "seed": 6})
     assert not same_recipe({"obs": "state"}, {"obs": "state+rotor"}) and not same_recipe({}, {})
 
 
