@@ -28,8 +28,6 @@ from typing import SupportsFloat
 
 import numpy as np
 
-HELP = "env steps/s of our PPO pipeline vs stable-baselines3's DummyVecEnv pipeline (same PPO settings)"
-
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=20_000, help="env steps per training measurement (default 20000)")

@@ -1,8 +1,9 @@
 """``birotor``: one entry point, one module per subcommand under :mod:`birotor.commands`.
 
-Each command module defines ``HELP`` (one line), ``configure(parser)`` and
-``run(args) -> int``. Modules are imported only when their subcommand runs, so that
-``birotor eval`` does not pay for torch and ``birotor --help`` stays instant.
+Each command module defines ``configure(parser)`` and ``run(args) -> int``; its one-line help is
+its entry in :data:`COMMANDS`, the only copy (``birotor --help`` lists it without importing the
+module). Modules are imported only when their subcommand runs, so that ``birotor eval`` does not
+pay for torch and ``birotor --help`` stays instant.
 """
 
 from __future__ import annotations

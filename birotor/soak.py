@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 
-HELP = "realtime soak of the ROS 2 graph under CPU load: missed steps and resident memory"
 HOG = "while True:\n    pass\n"
 
 

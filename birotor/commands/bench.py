@@ -12,8 +12,6 @@ import argparse
 import importlib
 import sys
 
-HELP = "the benchmarks: sim, converge, loop, train, soak"
-
 # name -> (module, configure function, run function, one-line help)
 BENCHMARKS: dict[str, tuple[str, str, str, str]] = {
     "sim": ("birotor.bench_sim", "configure", "run", "World.step and PD rollout speed beside bare pymunk"),

@@ -17,8 +17,6 @@ from pathlib import Path
 
 from birotor import cases
 
-HELP = "the thesis's experiments side by side with its numbers"
-
 
 def _case(text: str) -> int:
     try:

@@ -17,8 +17,6 @@ from pathlib import Path
 
 from birotor.commands.checks import positive_int
 
-HELP = "training reward curves of birotor train runs (Figs. 6.8, 6.12, 6.19, 6.21)"
-
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs", nargs="+", type=Path, metavar="RUN",

@@ -29,7 +29,6 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-HELP = "metrics, tables and plots from run files alone"
 LARGE_RUN_BYTES = 20_000_000  # a run file this large is announced on stderr before it is read (~1,000 s of flight)
 
 

@@ -37,7 +37,6 @@ from sim_node.params import SimConfig, VehicleParams
 from .checks import check_duration, check_positions, check_seed, say_filled_gains
 from .rollout import policy_inputs, start_state
 
-HELP = "the ROS 2 graph: sim, controller(s), mux and recorder, each its own process"
 # --lockstep-timeout's bound: a minute per step is already a flight that mostly waits; more is a typo.
 MAX_LOCKSTEP_TIMEOUT_S = 60.0
 STARTUP_TIMEOUT = 90.0  # s of wall time for the processes to start and match (a loaded 2-core machine)

@@ -15,8 +15,6 @@ import argparse
 import importlib
 import sys
 
-HELP = "run one ROS node (sim, controller, mux, recorder; ping, pong) in this process"
-
 NODES: dict[str, tuple[str, str]] = {
     "sim": ("sim_node.node", "main"),
     "controller": ("controller_nodes.node", "main"),

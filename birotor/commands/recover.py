@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-HELP = "recover a run file whose recorder was killed"
-
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("broken", type=Path, metavar="BROKEN.mcap", help="the damaged run file")

@@ -29,7 +29,6 @@ from sim_node.task import InitialStateDistribution
 
 from .checks import MAX_ROLLOUT_S, check_duration, check_positions, check_seed, say_filled_gains
 
-HELP = "a run in one process, no ROS graph; writes a run file"
 DEFAULT_START = (2.0, 0.0)
 PROGRESS_BAR_STEPS = 6000  # runs longer than a minute of sim time show a progress bar
 

@@ -29,8 +29,6 @@ from typing import Any
 from training import SEED_MAX
 from training.observation import OBS_MODES
 
-HELP = "PPO training (vanilla, curriculum, point-to-point)"
-
 
 def _positive_int(text: str) -> int:
     try:

@@ -36,8 +36,6 @@ from training.pd_tuner import TunerConfig, TuneResult, tune
 
 from .checks import check_duration
 
-HELP = "PSO then Nelder-Mead tuning of the PD gains"
-
 
 def configure(parser: argparse.ArgumentParser) -> None:
     d = TunerConfig()
