@@ -19,10 +19,12 @@ from birotor.commands.checks import positive_int
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from training.curves import WINDOW
+
     parser.add_argument("runs", nargs="+", type=Path, metavar="RUN",
                         help="birotor train output folders (or their episodes.csv)")
-    parser.add_argument("--window", type=positive_int, default=200, metavar="N",
-                        help="episodes averaged at each point (default 200, the thesis's)")
+    parser.add_argument("--window", type=positive_int, default=WINDOW, metavar="N",
+                        help=f"episodes averaged at each point (default {WINDOW}, the thesis's)")
     parser.add_argument("--plots", type=Path, metavar="DIR",
                         help="write the figures into DIR (default: reward_curve.png in each run folder)")
 
