@@ -185,6 +185,8 @@ def recipe_text(config: dict) -> str:
     if config.get("strategy") == "curriculum" and config.get("stage_reset_std") in ("first", "none"):
         words.append("std reset on leaving p_max 0 only" if config["stage_reset_std"] == "first"
                      else "std never reset")
+    if isinstance(config.get("final_std"), int | float):
+        words.append(f"std capped to {config['final_std']:g} at the end")
     if config.get("select") in SELECTION_WORDS:
         words.append(SELECTION_WORDS[config["select"]])
     steps = config.get("total_timesteps") or config.get("timesteps")

@@ -180,6 +180,8 @@ def test_recipe_text_names_what_sets_two_policies_of_one_strategy_apart():
     assert recipe_text({"strategy": "curriculum", "lr_schedule": "constant", "select": "return20",
                         "total_timesteps": 10_750_000}) == \
         "Gaussian noise, constant step size, best of the last 20 training episodes, 10.75 M steps"
+    assert recipe_text({"strategy": "curriculum", "final_std": 0.05, "select": "return20"}) == \
+        "Gaussian noise, constant step size, std capped to 0.05 at the end, best of the last 20 training episodes"
     assert recipe_text({}) == ""
 
 

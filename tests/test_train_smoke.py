@@ -261,6 +261,35 @@ def test_stage_std_resets_at_every_first_or_no_boundary(reset, after_stage_1, af
         assert torch.allclose(model.policy.log_std, torch.full_like(model.policy.log_std, expected)), (reset, stage)
 
 
+@pytest.mark.parametrize("strategy", ["curriculum", "vanilla"])
+def test_final_std_caps_the_std_over_the_last_stage_falling_to_it(strategy):
+    """``final_std`` (``birotor train --final-std``): from the last stage's start (vanilla: the run's) the
+    log-std is capped at each rollout's start by a ceiling falling linearly in log-std from log_std_init to
+    log(final_std) at the end; before that stage, nothing is capped. Out-of-range values are refused."""
+    from training.ppo import StdCeilingCallback, make_model, make_vec_env
+
+    for bad in (0.0, -0.1, float("nan"), math.exp(-0.5), 1.0):
+        with pytest.raises(ValueError, match="final_std must be above 0 and below the initial std"):
+            TrainConfig(strategy=strategy, final_std=bad)
+    config = TrainConfig(strategy=strategy, timesteps=16384, final_std=0.05, **{**SMALL, "n_steps": 64})
+    model = make_model(config, make_vec_env(config), None)
+    cb = StdCeilingCallback(config.schedule, config.log_std_init, config.final_std)
+    cb.init_callback(model)
+    start = sum(n for _, n in config.schedule[:-1])
+    assert (start > 0) == (strategy == "curriculum")
+    if start:
+        assert cb.ceiling(start - 1) is None
+    assert cb.ceiling(start) == pytest.approx(-0.5)
+    assert cb.ceiling(16384) == pytest.approx(math.log(0.05)) == cb.ceiling(10**9)
+    half = start + config.schedule[-1][1] // 2
+    for before, after in ((0.0, (-0.5 + math.log(0.05)) / 2), (-4.0, -4.0)):  # capped; below the cap: kept
+        with torch.no_grad():
+            model.policy.log_std.fill_(before)
+        model.num_timesteps = half
+        cb.on_rollout_start()
+        assert torch.allclose(model.policy.log_std, torch.full_like(model.policy.log_std, after), atol=1e-3)
+
+
 def test_linear_lr_schedule_anneals_to_zero_and_survives_a_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="lr_schedule must be one of"):
         TrainConfig(lr_schedule="cosine")

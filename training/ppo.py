@@ -9,7 +9,10 @@
 * **Exploration**: independent Gaussian noise per step around the mean (the default), or gSDE
   (``use_sde``, ``birotor train --sde``): noise that is a linear function of the actor's last
   hidden layer, with weights redrawn every ``sde_sample_freq`` steps, so that it varies with
-  the state and is smooth in time. Either way the policy file holds the mean only.
+  the state and is smooth in time. Either way the policy file holds the mean only. ``final_std``
+  (``--final-std``) caps the std over the last stage (the curriculum's p_max 3; otherwise the whole run)
+  by a ceiling falling geometrically to it (:class:`StdCeilingCallback`), so that the mean the policy file
+  holds was last fitted under little noise.
 * **Environment**: :class:`training.vec_env.BirotorVecEnv`, many worlds in one process.
 * **Best parameters** (5.2.2): after every rollout, the mean return of the last 20
   finished training episodes; when it beats the best so far, the parameters are kept
@@ -143,7 +146,7 @@ OPTION_NAMES = {"strategy": "--strategy", "tail": "--tail", "obs": "--obs", "log
                 "gamma": "--gamma", "target_kl": "--target-kl", "sde_sample_freq": "--sde-sample-freq",
                 "n_envs": "--n-envs", "select": "--select", "budget": "--budget", "timesteps": "--timesteps",
                 "seed": "--seed", "checkpoint_every": "--checkpoint-every", "init": "--init",
-                "stage_reset_std": "--stage-std"}
+                "stage_reset_std": "--stage-std", "final_std": "--final-std"}
 # The PPO settings a resume applies to the loaded model (PPO.load(custom_objects=...)).
 RESUME_APPLIED = ("n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range", "ent_coef", "vf_coef",
                   "max_grad_norm", "target_kl", "sde_sample_freq")
@@ -201,6 +204,10 @@ class TrainConfig:
     # curriculum: which stage boundaries set the exploration std back to log_std_init (CurriculumCallback):
     # "every" one, only the "first" (leaving p_max 0, where hovering shrank it), or "none"
     stage_reset_std: str = "every"
+    # The exploration std at the end of the run: over the last stage (the curriculum's p_max 3; vanilla and
+    # point-to-point: the whole run) it is capped by a ceiling falling geometrically from e^log_std_init to
+    # final_std (StdCeilingCallback); None: PPO alone sets it (the thesis's recipe).
+    final_std: float | None = None
     select: str = "return20"  # or "eval" / "settling": scored on validation starts (BestModelCallback)
     eval_episodes: int = 50
     eval_every: int = 250_000
@@ -250,6 +257,10 @@ class TrainConfig:
         if self.strategy != "curriculum" and self.stage_reset_std != "every":
             raise ValueError(f"--stage-std applies only to the curriculum (got stage_reset_std "
                              f"{self.stage_reset_std!r} with strategy {self.strategy!r})")
+        if self.final_std is not None and not (math.isfinite(self.final_std)
+                                               and 0 < self.final_std < math.exp(self.log_std_init)):
+            raise ValueError(f"final_std must be above 0 and below the initial std e^log_std_init = "
+                             f"{math.exp(self.log_std_init):.3g}, got {self.final_std!r}")
         if self.select not in SELECTIONS:
             raise ValueError(f"select must be one of {list(SELECTIONS)}, got {self.select!r}")
         if self.init not in ("none", "pd"):
@@ -702,6 +713,43 @@ class CurriculumCallback(BaseCallback):
         self.model._last_episode_starts = np.ones((env.num_envs,), dtype=bool)
         self.best.restart(stage)
         print(f"[curriculum] steps={self.num_timesteps}: stage {stage}, p_max={p_max}", flush=True)
+
+
+class StdCeilingCallback(BaseCallback):
+    """``final_std``: over the last stage of the schedule, cap the exploration std (gSDE: every entry of its
+    noise scale) by a ceiling that falls geometrically from e^``log_std_init`` at the stage's start to
+    ``final_std`` at the run's end.
+
+    Why: the deterministic policy flies the Gaussian's mean, but PPO fits the mean to the returns of the noisy
+    actions. The curriculum restarts each stage at std 0.61 and its last stage (a tenth of the run) ends near
+    0.3, where a vanilla run anneals to 0.02-0.09: flown with its own noise, a curriculum policy holds the goal
+    1.5-7 mm lower than without (controller_nodes/policies/README.md), so its mean was fitted to a noise its
+    flights do not have. The cap is applied at each rollout's start, so a rollout's samples and their
+    log-probabilities come from the capped policy and PPO's ratio stays consistent; the updates can raise the
+    std again only up to the next cap. It reads the step count only, so a resumed run caps alike."""
+
+    def __init__(self, schedule: list[tuple[float, int]], log_std_init: float, final_std: float) -> None:
+        super().__init__()
+        self.start = int(sum(n for _, n in schedule[:-1]))
+        self.length = max(1, int(schedule[-1][1]))
+        self.high = float(log_std_init)
+        self.low = math.log(final_std)
+
+    def ceiling(self, timesteps: int) -> float | None:
+        """The cap on log-std at ``timesteps`` (None before the last stage)."""
+        if timesteps < self.start:
+            return None
+        frac = min(1.0, (timesteps - self.start) / self.length)
+        return self.high + frac * (self.low - self.high)
+
+    def _on_rollout_start(self) -> None:
+        cap = self.ceiling(self.model.num_timesteps)  # (BaseCallback's own count is updated in on_step only)
+        if cap is not None:
+            with torch.no_grad():
+                self.model.policy.log_std.clamp_(max=cap)  # type: ignore[operator]
+
+    def _on_step(self) -> bool:
+        return True
 
 
 def _sb3_version() -> str:
@@ -1487,6 +1535,8 @@ def _learn(config: TrainConfig, out_dir: Path, model: PPO, env: BirotorVecEnv, r
     if config.strategy == "curriculum":
         curriculum = CurriculumCallback(config.schedule, best, config.log_std_init, config.stage_reset_std)
         callbacks.insert(0, curriculum)
+    if config.final_std is not None:
+        callbacks.append(StdCeilingCallback(config.schedule, config.log_std_init, config.final_std))
     # After the curriculum's: a line records the stage its episode was flown in.
     callbacks.append(EpisodeLogCallback(out_dir / EPISODES_CSV, curriculum,
                                         keep_until=model.num_timesteps if in_place is not None else None))

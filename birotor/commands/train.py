@@ -106,6 +106,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="curriculum only: the stage boundaries at which the exploration std is set back to "
                              "--log-std-init: every one (default), only the first (leaving p_max 0, where hovering "
                              "shrinks it to ~0.01), or none")
+    parser.add_argument("--final-std", type=float, default=None, metavar="STD",
+                        help="cap the exploration std over the last stage (the curriculum's p_max 3; vanilla and "
+                             "p2p: the whole run) by a ceiling falling geometrically from e^--log-std-init to STD "
+                             "at the end (default: no cap, PPO alone sets it)")
     parser.add_argument("--learning-rate", type=float, default=None, help="Adam step size (default 3e-4)")
     parser.add_argument("--lr-schedule", choices=["constant", "linear"], default=None,
                         help="linear: anneal the step size to 0 over the run (the curriculum: over each stage); "
