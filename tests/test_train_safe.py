@@ -188,6 +188,7 @@ def test_absurd_log_std_is_a_one_line_error_and_writes_nothing(tmp_path, capsys)
     (["--stage-std", "first"], "--stage-std applies only to the curriculum (got --stage-std 'first' with "
                                "--strategy 'vanilla')"),
     (["--budget", "0.5"], "give one of them (got --budget 0.5 and --timesteps 1024)"),
+    (["--final-std", "0.9"], "--final-std must be above 0 and below the initial std e^log_std_init = 0.607, got 0.9"),
 ])
 def test_bad_hyperparameters_name_the_option(argv, message, tmp_path, capsys):
     """TrainConfig's messages name its fields (gamma, learning_rate); the command's name the options."""
@@ -197,7 +198,7 @@ def test_bad_hyperparameters_name_the_option(argv, message, tmp_path, capsys):
     assert err.startswith("birotor train: error: ") and message in err, err
     assert err.count("\n") == 1 and "Traceback" not in err and not out.exists()
     left = re.search(r"(?<![-^\w])(gamma|learning_rate|log_std_init|target_kl|sde_sample_freq|use_sde|"
-                     r"stage_reset_std|budget|timesteps|strategy)\b", err)
+                     r"stage_reset_std|final_std|budget|timesteps|strategy)\b", err)
     assert left is None, err  # no field name is left (but in the formula e^log_std_init)
 
 
