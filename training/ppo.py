@@ -726,7 +726,8 @@ class StdCeilingCallback(BaseCallback):
     1.5-7 mm lower than without (controller_nodes/policies/README.md), so its mean was fitted to a noise its
     flights do not have. The cap is applied at each rollout's start, so a rollout's samples and their
     log-probabilities come from the capped policy and PPO's ratio stays consistent; the updates can raise the
-    std again only up to the next cap. It reads the step count only, so a resumed run caps alike."""
+    std again only up to the next cap. It reads the step count only, so a resumed run caps alike. Measured
+    (curriculum, seeds 1-4, policies README): it closes that gap, but not the offset."""
 
     def __init__(self, schedule: list[tuple[float, int]], log_std_init: float, final_std: float) -> None:
         super().__init__()
